@@ -1,0 +1,21 @@
+import pytest
+import torch
+
+import torchcal as tc
+
+
+@pytest.fixture(scope="session")
+def chain():
+    return tc.puma560()
+
+
+@pytest.fixture(scope="session")
+def true_errors(chain):
+    return chain.errors_from_dict(tc.true_errors_si())
+
+
+def random_q(chain, n, seed=0):
+    """Joint angles uniform inside the joint limits, rad, shape (n, 6)."""
+    g = torch.Generator().manual_seed(seed)
+    lim = chain.limits_tensor()
+    return lim[:, 0] + (lim[:, 1] - lim[:, 0]) * torch.rand(n, chain.n_joints, generator=g, dtype=torch.float64)

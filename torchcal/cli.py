@@ -1,0 +1,112 @@
+"""Command line: ``python -m torchcal ...`` and the ``torchcal`` console script share :func:`main`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+
+import torch
+
+__all__ = ["main"]
+
+
+def _read_poses(path: str, n_joints: int) -> torch.Tensor:
+    """Joint angles in rad, shape (N, n_joints), from a CSV with columns q1_deg..qn_deg."""
+    import pandas as pd
+
+    df = pd.read_csv(path)
+    cols = [f"q{j + 1}_deg" for j in range(n_joints)]
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing}; expected a header {','.join(cols)}")
+    q = torch.tensor(df[cols].to_numpy(dtype=float), dtype=torch.float64)
+    if not torch.isfinite(q).all():
+        raise ValueError(f"{path}: joint angles must be finite numbers")
+    return torch.deg2rad(q)
+
+
+def _read_errors(path: str | None, chain) -> torch.Tensor | None:
+    if path is None:
+        return None
+    with open(path) as f:
+        values = json.load(f)
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: expected a JSON object {{name: value in m or rad}}")
+    return chain.errors_from_dict(values)
+
+
+def _robot(args):
+    from .robots import puma560
+
+    return puma560(eq25=args.eq25)
+
+
+def _cmd_fk(args) -> int:
+    from .kinematics import tcp_position
+
+    chain = _robot(args)
+    q = _read_poses(args.poses, chain.n_joints)
+    p = tcp_position(chain, q, _read_errors(args.errors, chain)) * 1000.0
+    out = sys.stdout
+    out.write("x_mm,y_mm,z_mm\n")
+    for row in p.tolist():
+        out.write(",".join(f"{v:.6f}" for v in row) + "\n")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    """The main job until the reproduction exists: nominal vs true TCP and the Jacobian rank."""
+    from .jacobian import position_jacobian
+    from .kinematics import tcp_position
+    from .robots import puma560, puma560_params, true_errors_si
+
+    chain = puma560(eq25=args.eq25)
+    e = chain.errors_from_dict(true_errors_si())
+    q = torch.deg2rad(torch.tensor([[0, 0, 0, 0, 0, 0], [30, 20, -80, 10, 45, 0], [-45, 60, -120, -30, -60, 90]],
+                                   dtype=torch.float64))
+    print("q_deg | nominal TCP mm | true-robot TCP mm | |difference| mm")
+    for qi, pn, pt in zip(q, tcp_position(chain, q) * 1e3, tcp_position(chain, q, e) * 1e3):
+        print(f"{[round(math.degrees(v)) for v in qi.tolist()]} | {[round(v, 2) for v in pn.tolist()]} | "
+              f"{[round(v, 2) for v in pt.tolist()]} | {float((pt - pn).norm()):.2f}")
+    g = torch.Generator().manual_seed(0)
+    lim = chain.limits_tensor()
+    qr = lim[:, 0] + (lim[:, 1] - lim[:, 0]) * torch.rand(32, 6, generator=g, dtype=torch.float64)
+    J = position_jacobian(chain, qr, params=puma560_params("position")).reshape(-1, 27)
+    print(f"identification Jacobian (32 random poses, 27 position parameters): rank {int(torch.linalg.matrix_rank(J))}")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="torchcal", description="Robot kinematic calibration in PyTorch.")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+
+    def robot_args(p):
+        p.add_argument("--eq25", choices=("z", "y"), default="z", help="reading of eq. 25 (default z)")
+
+    p = sub.add_parser("fk", help="TCP positions (mm) of the PUMA-560 model at given poses")
+    p.add_argument("--poses", required=True, help="CSV with columns q1_deg..q6_deg")
+    p.add_argument("--errors", help="JSON {parameter: value in m or rad}; missing names are zero")
+    robot_args(p)
+    p.set_defaults(func=_cmd_fk)
+
+    p = sub.add_parser("demo", help="nominal vs true robot at a few poses, Jacobian rank")
+    robot_args(p)
+    p.set_defaults(func=_cmd_demo)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the process exit code (2 for bad input, with the reason on stderr)."""
+    ap = _parser()
+    args = ap.parse_args(argv)
+    if not getattr(args, "func", None):
+        ap.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, TypeError, KeyError, FileNotFoundError) as exc:
+        print(f"torchcal {args.command}: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,509 @@
+"""Elementary transforms, serial chains of them, and the batched forward model.
+
+Conventions (written once, used everywhere in torchcal)
+-------------------------------------------------------
+* Homogeneous frames are 4x4 matrices acting on column vectors: a point ``x``
+  given in frame ``i`` is ``T_0i @ [x, 1]`` in frame ``0``.
+* A chain is composed left to right, in the order the equations are written:
+  ``T = E_1 @ E_2 @ ... @ E_K``. Each elementary transform ``E_k`` is moved
+  *relative to the frame reached so far* (post-multiplication), so a base or
+  world->base transform is the first element and the tool the last.
+* Every elementary ``E_k`` is a translation along, or a rotation about, one
+  axis of the current frame by the value ``v_k = nominal_k + q_j + e_p``:
+  its nominal value, plus a joint variable if it is a joint, plus an error
+  parameter if it has one. Each error parameter enters exactly one elementary.
+* SI units: metres and radians. float64 unless the inputs say otherwise;
+  dtype and device follow the inputs.
+* Batch dimensions lead and broadcast: joint angles ``(..., n_joints)`` and
+  error vectors ``(..., n_params)`` broadcast against each other, so ``B``
+  robots x ``N`` poses is ``q`` of shape ``(B, N, n)`` with errors ``(B, 1, P)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import torch
+
+from .errors import JointLimitError, ShapeError, check_finite, check_floating, check_last_dim
+
+__all__ = [
+    "KINDS",
+    "Elementary",
+    "Link",
+    "Chain",
+    "elementary",
+    "tx",
+    "ty",
+    "tz",
+    "rx",
+    "ry",
+    "rz",
+    "forward_kinematics",
+    "tcp_position",
+    "link_frames",
+]
+
+KINDS = ("tx", "ty", "tz", "rx", "ry", "rz")
+_AXIS = {"x": 0, "y": 1, "z": 2}
+
+
+# ----------------------------------------------------------------------------------------------
+# Elementary transforms as batched 4x4 matrices (public, for users and tests)
+# ----------------------------------------------------------------------------------------------
+def elementary(kind: str, value: torch.Tensor | float) -> torch.Tensor:
+    """Batched elementary transform.
+
+    Args:
+        kind: one of ``"tx", "ty", "tz"`` (translation, m) or ``"rx", "ry", "rz"`` (rotation, rad).
+        value: tensor of shape ``(...)``; a Python float gives a float64 scalar transform.
+
+    Returns:
+        Tensor of shape ``(..., 4, 4)``.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    v = torch.as_tensor(value, dtype=torch.float64) if not isinstance(value, torch.Tensor) else value
+    check_floating("value", v)
+    axis = _AXIS[kind[1]]
+    T = torch.zeros(v.shape + (4, 4), dtype=v.dtype, device=v.device)
+    T[..., range(4), range(4)] = 1.0
+    if kind[0] == "t":
+        T[..., axis, 3] = v
+        return T
+    i, j = (axis + 1) % 3, (axis + 2) % 3
+    c, s = torch.cos(v), torch.sin(v)
+    T[..., i, i] = c
+    T[..., j, j] = c
+    T[..., i, j] = -s
+    T[..., j, i] = s
+    return T
+
+
+def tx(d):
+    """Translation along x by ``d`` (m), shape ``(...)`` -> ``(..., 4, 4)``."""
+    return elementary("tx", d)
+
+
+def ty(d):
+    """Translation along y by ``d`` (m), shape ``(...)`` -> ``(..., 4, 4)``."""
+    return elementary("ty", d)
+
+
+def tz(d):
+    """Translation along z by ``d`` (m), shape ``(...)`` -> ``(..., 4, 4)``."""
+    return elementary("tz", d)
+
+
+def rx(a):
+    """Rotation about x by ``a`` (rad), shape ``(...)`` -> ``(..., 4, 4)``."""
+    return elementary("rx", a)
+
+
+def ry(a):
+    """Rotation about y by ``a`` (rad), shape ``(...)`` -> ``(..., 4, 4)``."""
+    return elementary("ry", a)
+
+
+def rz(a):
+    """Rotation about z by ``a`` (rad), shape ``(...)`` -> ``(..., 4, 4)``."""
+    return elementary("rz", a)
+
+
+# ----------------------------------------------------------------------------------------------
+# Chain description
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Elementary:
+    """One elementary transform of a chain.
+
+    Attributes:
+        kind: ``"tx" | "ty" | "tz" | "rx" | "ry" | "rz"``.
+        nominal: nominal value, m or rad.
+        joint: index of the joint variable added to the value, or None for a fixed transform.
+        error: name of the error parameter added to the value, or None.
+    """
+
+    kind: str
+    nominal: float = 0.0
+    joint: int | None = None
+    error: str | None = None
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"Elementary.kind must be one of {KINDS}, got {self.kind!r}")
+        if not math.isfinite(self.nominal):
+            raise ValueError(f"Elementary.nominal must be finite, got {self.nominal}")
+        if self.joint is not None and self.joint < 0:
+            raise ValueError(f"Elementary.joint must be a joint index >= 0, got {self.joint}")
+
+    @property
+    def axis(self) -> int:
+        return _AXIS[self.kind[1]]
+
+    @property
+    def is_rotation(self) -> bool:
+        return self.kind[0] == "r"
+
+
+@dataclass(frozen=True)
+class Link:
+    """A named, ordered product of elementary transforms (e.g. one equation of the paper)."""
+
+    name: str
+    elementaries: tuple[Elementary, ...]
+
+
+@dataclass(frozen=True)
+class Chain:
+    """A serial kinematic chain: links composed in order (see the module conventions).
+
+    Attributes:
+        links: the links, first (world/base side) to last (tool side).
+        joint_limits: per joint ``(lower, upper)`` in rad, or None.
+        name: a label for reports.
+
+    Derived:
+        n_joints, error_names (in order of appearance), n_params.
+    """
+
+    links: tuple[Link, ...]
+    joint_limits: tuple[tuple[float, float], ...] | None = None
+    name: str = "chain"
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        joints = [e.joint for e in self.elementaries if e.joint is not None]
+        if sorted(joints) != list(range(len(joints))):
+            raise ValueError(
+                f"Chain {self.name!r}: joint indices must be 0..n-1, each used once, got {joints}"
+            )
+        names = [e.error for e in self.elementaries if e.error is not None]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"Chain {self.name!r}: error parameter(s) {dup} appear more than once")
+        if self.joint_limits is not None:
+            if len(self.joint_limits) != len(joints):
+                raise ValueError(
+                    f"Chain {self.name!r}: joint_limits has {len(self.joint_limits)} entries "
+                    f"for {len(joints)} joints"
+                )
+            for j, (lo, hi) in enumerate(self.joint_limits):
+                if not lo < hi:
+                    raise ValueError(f"Chain {self.name!r}: joint {j + 1} limits need lower < upper, got ({lo}, {hi})")
+
+    @cached_property
+    def elementaries(self) -> tuple[Elementary, ...]:
+        return tuple(e for link in self.links for e in link.elementaries)
+
+    @cached_property
+    def n_joints(self) -> int:
+        return sum(e.joint is not None for e in self.elementaries)
+
+    @cached_property
+    def error_names(self) -> tuple[str, ...]:
+        return tuple(e.error for e in self.elementaries if e.error is not None)
+
+    @property
+    def n_params(self) -> int:
+        return len(self.error_names)
+
+    def param_index(self, names: Sequence[str]) -> list[int]:
+        """Indices of ``names`` in :attr:`error_names`; unknown names raise with the valid list."""
+        from .errors import check_names
+
+        names = check_names("params", names, self.error_names)
+        return [self.error_names.index(n) for n in names]
+
+    def limits_tensor(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        """Joint limits as a tensor of shape ``(n_joints, 2)``, rad."""
+        if self.joint_limits is None:
+            raise ValueError(f"Chain {self.name!r} has no joint limits")
+        return torch.tensor(self.joint_limits, dtype=dtype, device=device)
+
+    def errors_from_dict(self, values: dict[str, float], dtype=torch.float64, device=None) -> torch.Tensor:
+        """Error vector ``(n_params,)`` from a ``{name: value}`` mapping (SI); missing names are 0."""
+        self.param_index(list(values))
+        e = torch.zeros(self.n_params, dtype=dtype, device=device)
+        for k, v in values.items():
+            e[self.error_names.index(k)] = float(v)
+        return e
+
+    def errors_to_dict(self, errors: torch.Tensor) -> dict[str, float]:
+        """``{name: value}`` (SI) from an error vector of shape ``(n_params,)``."""
+        check_last_dim("errors", errors, self.n_params, "one value per error parameter")
+        return {n: float(v) for n, v in zip(self.error_names, errors.tolist())}
+
+    # ---- compiled form: segments of (joint elementary, fixed elementaries) -------------------
+    @cached_property
+    def _segments(self):
+        """``[(None, base_fixed), (joint_elem_idx, fixed_idx...), ...]`` as index lists."""
+        segs: list[tuple[int | None, list[int]]] = [(None, [])]
+        for k, e in enumerate(self.elementaries):
+            if e.joint is not None:
+                segs.append((k, []))
+            else:
+                segs[-1][1].append(k)
+        return segs
+
+    def _tensors(self, dtype, device):
+        key = (dtype, device)
+        if key not in self._cache:
+            els = self.elementaries
+            nominal = torch.tensor([e.nominal for e in els], dtype=dtype, device=device)
+            err_of = torch.tensor(
+                [self.error_names.index(e.error) if e.error is not None else -1 for e in els],
+                dtype=torch.long,
+                device=device,
+            )
+            self._cache[key] = (nominal, err_of)
+        return self._cache[key]
+
+
+# ----------------------------------------------------------------------------------------------
+# Forward model
+# ----------------------------------------------------------------------------------------------
+def _rotate(R: torch.Tensor, axis: int, v: torch.Tensor) -> torch.Tensor:
+    """``R @ Rot_axis(v)`` by mixing two columns; R (..., 3, 3), v (...)."""
+    i, j = (axis + 1) % 3, (axis + 2) % 3
+    c, s = torch.cos(v)[..., None], torch.sin(v)[..., None]
+    ci, cj = R[..., :, i], R[..., :, j]
+    new_i = c * ci + s * cj
+    new_j = c * cj - s * ci
+    cols = [None, None, None]
+    cols[axis], cols[i], cols[j] = R[..., :, axis].expand(new_i.shape), new_i, new_j
+    return torch.stack(cols, dim=-1)
+
+
+def _apply(R, p, e: Elementary, v):
+    """Post-multiply frame (R, p) by elementary ``e`` with value ``v``."""
+    if e.is_rotation:
+        return _rotate(R, e.axis, v), p
+    return R, p + R[..., :, e.axis] * v[..., None]
+
+
+def _values(chain: Chain, errors: torch.Tensor | None, dtype, device, batch_shape):
+    """Per-elementary values from nominal + errors, shape ``batch_shape + (K,)``."""
+    nominal, err_of = chain._tensors(dtype, device)
+    if errors is None or chain.n_params == 0:
+        return nominal.expand(batch_shape + nominal.shape)
+    has = err_of >= 0
+    gathered = errors[..., err_of.clamp(min=0)] * has.to(errors.dtype)
+    return nominal + gathered
+
+
+def _identity(batch_shape, dtype, device):
+    R = torch.eye(3, dtype=dtype, device=device).expand(batch_shape + (3, 3))
+    p = torch.zeros(batch_shape + (3,), dtype=dtype, device=device)
+    return R, p
+
+
+def _segment_frames(chain: Chain, vals: torch.Tensor, ebatch) -> list:
+    """Products of the fixed elementaries of every segment, on the errors' batch shape.
+
+    Returns one ``(R, p)`` per segment of ``chain._segments`` (the base, then the fixed part
+    after each joint), or None where a segment has no fixed elementaries.
+    """
+    els = chain.elementaries
+    out = []
+    for _, fixed in chain._segments:
+        if not fixed:
+            out.append(None)
+            continue
+        R, p = _identity(ebatch, vals.dtype, vals.device)
+        for k in fixed:
+            R, p = _apply(R, p, els[k], vals[..., k])
+        out.append((R, p))
+    return out
+
+
+def _joint_values(chain: Chain, q: torch.Tensor, vals: torch.Tensor) -> list:
+    """Value of every joint elementary (joint variable + nominal + error), one tensor per joint."""
+    els = chain.elementaries
+    return [q[..., els[k].joint] + vals[..., k] for k, _ in chain._segments[1:]]
+
+
+def _through_joints(chain: Chain, thetas: list, segs: list, batch, dtype, device):
+    """Compose base, joints and fixed segments: ``S_0 J_1(theta_1) S_1 J_2(theta_2) ...``."""
+    els = chain.elementaries
+    R, p = segs[0] if segs[0] is not None else _identity(torch.Size(), dtype, device)
+    for (joint_k, _), theta, F in zip(chain._segments[1:], thetas, segs[1:]):
+        R, p = _apply(R, p, els[joint_k], theta)
+        if F is not None:  # einsum: far faster than broadcasting matmul for many 3x3 products
+            p = p + torch.einsum("...ij,...j->...i", R, F[1])
+            R = torch.einsum("...ij,...jk->...ik", R, F[0])
+    return R.expand(batch + (3, 3)), p.expand(batch + (3,))
+
+
+def _components(F):
+    """``(R, p)`` -> 12 tensors ``R00 R01 R02 R10 ... R22 p0 p1 p2`` (None stays None)."""
+    if F is None:
+        return None
+    R, p = F
+    return [R[..., i, j] for i in range(3) for j in range(3)] + [p[..., i] for i in range(3)]
+
+
+def _joint_inputs(chain: Chain, thetas: list) -> list:
+    """Per joint: ``(cos, sin)`` of a revolute joint's value, the value of a prismatic one."""
+    els = chain.elementaries
+    return [(torch.cos(t), torch.sin(t)) if els[k].is_rotation else t
+            for (k, _), t in zip(chain._segments[1:], thetas)]
+
+
+def _tcp_from_tip(chain: Chain, joints: list, comps: list):
+    """TCP position by carrying the tool point from the tip back to the base.
+
+    Only 3-vectors move (no 3x3 products), as separate component tensors: the cheapest form
+    for a forward pass and for its reverse passes. ``joints`` come from :func:`_joint_inputs`,
+    ``comps`` are :func:`_components` of the segments; returns ``[x, y, z]``.
+    """
+    els = chain.elementaries
+    joint_ks = [k for k, _ in chain._segments[1:]]
+    v = None
+    for i in range(len(comps) - 1, -1, -1):
+        C = comps[i]
+        if C is not None:
+            if v is None:
+                v = [C[9], C[10], C[11]]
+            else:
+                v = [C[3 * r] * v[0] + C[3 * r + 1] * v[1] + C[3 * r + 2] * v[2] + C[9 + r] for r in range(3)]
+        if i == 0:
+            break
+        e, J = els[joint_ks[i - 1]], joints[i - 1]
+        if v is None:
+            ref = J[0] if e.is_rotation else J
+            v = [torch.zeros_like(ref)] * 3
+        v = list(v)
+        a = e.axis
+        if e.is_rotation:
+            ii, jj = (a + 1) % 3, (a + 2) % 3
+            c, s = J
+            vi, vj = v[ii], v[jj]
+            v[ii], v[jj] = c * vi - s * vj, s * vi + c * vj
+        else:
+            v[a] = v[a] + J
+    if v is None:
+        raise ValueError(f"chain {chain.name!r} is empty")
+    return v
+
+
+def _compose(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
+    """End frame ``(R (..., 3, 3), p (..., 3))``.
+
+    Fixed elementaries between two joints depend only on the errors, so they are composed on
+    the errors' batch shape (e.g. ``(B, 1)``) and applied per pose with one 3x3 product.
+    """
+    dtype, device = q.dtype, q.device
+    ebatch = errors.shape[:-1] if errors is not None else torch.Size()
+    vals = _values(chain, errors, dtype, device, ebatch)
+    segs = _segment_frames(chain, vals, ebatch)
+    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    return _through_joints(chain, _joint_values(chain, q, vals), segs, batch, dtype, device)
+
+
+def _elementary_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
+    """Frames *before* each elementary, unfused: lists of ``R_k (..., 3, 3)``, ``p_k (..., 3)``,
+    plus the end frame. Used by the hand-derived Jacobian."""
+    dtype, device = q.dtype, q.device
+    ebatch = errors.shape[:-1] if errors is not None else torch.Size()
+    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    vals = _values(chain, errors, dtype, device, ebatch)
+    R, p = _identity(batch, dtype, device)
+    Rs, ps = [], []
+    for k, e in enumerate(chain.elementaries):
+        Rs.append(R)
+        ps.append(p)
+        v = vals[..., k] + (q[..., e.joint] if e.joint is not None else 0.0)
+        R, p = _apply(R, p, e, v.expand(batch))
+    return Rs, ps, (R, p)
+
+
+def _check_inputs(chain: Chain, q, errors, enforce_limits: bool):
+    check_floating("q", q)
+    check_last_dim("q", q, chain.n_joints, "joint angles, rad")
+    check_finite("q", q)
+    if errors is not None:
+        check_floating("errors", errors)
+        check_last_dim("errors", errors, chain.n_params, f"error parameters {list(chain.error_names)}")
+        check_finite("errors", errors)
+        if errors.dtype != q.dtype:
+            raise TypeError(f"errors dtype {errors.dtype} differs from q dtype {q.dtype}; use one dtype")
+        try:
+            torch.broadcast_shapes(q.shape[:-1], errors.shape[:-1])
+        except RuntimeError:
+            raise ShapeError(
+                f"batch shapes of q {tuple(q.shape)} and errors {tuple(errors.shape)} do not broadcast"
+            ) from None
+    if enforce_limits:
+        lim = chain.limits_tensor(q.dtype, q.device)
+        bad = (q < lim[:, 0]) | (q > lim[:, 1])
+        if bool(bad.any()):
+            where = bad.nonzero()[0].tolist()
+            j = where[-1]
+            raise JointLimitError(
+                f"q has {int(bad.sum())} value(s) outside the joint limits; first at index "
+                f"{tuple(where)}: joint {j + 1} = {math.degrees(float(q[tuple(where)])):.3f} deg, limits "
+                f"[{math.degrees(chain.joint_limits[j][0]):.1f}, {math.degrees(chain.joint_limits[j][1]):.1f}] deg"
+            )
+
+
+def forward_kinematics(
+    chain: Chain, q: torch.Tensor, errors: torch.Tensor | None = None, *, enforce_limits: bool = False
+) -> torch.Tensor:
+    """End frame of the chain (the tool frame).
+
+    Args:
+        chain: the chain description.
+        q: joint variables, rad (m for prismatic joints), shape ``(..., n_joints)``.
+        errors: error parameters, SI, shape ``(..., n_params)`` in ``chain.error_names`` order;
+            None means zero errors (the nominal model).
+        enforce_limits: raise :class:`JointLimitError` when ``q`` is outside the joint limits.
+
+    Returns:
+        Homogeneous frames, shape ``broadcast(q, errors batch) + (4, 4)``.
+    """
+    _check_inputs(chain, q, errors, enforce_limits)
+    R, p = _compose(chain, q, errors)
+    bottom = torch.zeros(R.shape[:-2] + (1, 4), dtype=R.dtype, device=R.device)
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([torch.cat([R, p[..., None]], dim=-1), bottom], dim=-2)
+
+
+def tcp_position(
+    chain: Chain, q: torch.Tensor, errors: torch.Tensor | None = None, *, enforce_limits: bool = False
+) -> torch.Tensor:
+    """Tool-centre-point position, m, shape ``broadcast(q, errors batch) + (3,)``.
+
+    Arguments as in :func:`forward_kinematics`.
+    """
+    _check_inputs(chain, q, errors, enforce_limits)
+    return _tcp(chain, q, errors)
+
+
+def _tcp(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None) -> torch.Tensor:
+    """TCP position without input checks (the solver's inner loop)."""
+    dtype, device = q.dtype, q.device
+    ebatch = errors.shape[:-1] if errors is not None else torch.Size()
+    vals = _values(chain, errors, dtype, device, ebatch)
+    comps = [_components(F) for F in _segment_frames(chain, vals, ebatch)]
+    x = _tcp_from_tip(chain, _joint_inputs(chain, _joint_values(chain, q, vals)), comps)
+    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    return torch.stack(torch.broadcast_tensors(*x), -1).expand(batch + (3,))
+
+
+def link_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None = None) -> torch.Tensor:
+    """Frame at the end of every link, shape ``batch + (n_links, 4, 4)`` (for plots and checks)."""
+    _check_inputs(chain, q, errors, False)
+    Rs, ps, end = _elementary_frames(chain, q, errors)
+    ends, k = [], 0
+    for link in chain.links:
+        k += len(link.elementaries)
+        R, p = (Rs[k], ps[k]) if k < len(Rs) else end
+        ends.append(torch.cat([R, p[..., None]], dim=-1))
+    M = torch.stack(ends, dim=-3)
+    bottom = torch.zeros(M.shape[:-2] + (1, 4), dtype=M.dtype, device=M.device)
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([M, bottom], dim=-2)
