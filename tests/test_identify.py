@@ -1,0 +1,154 @@
+"""Batched identification against exact recovery, SciPy's least_squares, and degenerate cases."""
+
+import numpy as np
+import pytest
+import torch
+
+import torchcal as tc
+from torchcal.errors import NonFiniteError, ShapeError, UnknownParameterError
+from torchcal.identifiability import extreme_scaling, random_joint_configurations
+from torchcal.identify import identify
+from torchcal.kinematics import Chain, Elementary, Link
+from torchcal.solve import Status, least_squares
+
+PARAMS = tc.puma560_params("position")
+
+
+@pytest.fixture(scope="module")
+def scale(chain):
+    return extreme_scaling(chain, PARAMS)
+
+
+def _poses(chain, n, seed):
+    return random_joint_configurations(chain, n, torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("method", ["lm", "gn"])
+def test_noise_free_recovery_of_the_true_robot(chain, true_errors, scale, method):
+    q = _poses(chain, 48, seed=20)
+    res = identify(chain, q, tc.tcp_position(chain, q, true_errors), PARAMS, scale=scale, method=method)
+    assert bool(res.success.all()), res.solver.messages
+    truth = true_errors[chain.param_index(PARAMS)]
+    rel = ((res.x[0] - truth) / scale).norm() / (truth / scale).norm()
+    assert rel < 1e-9
+    assert res.rms_residual[0] < 1e-12
+
+
+def _noisy_problem(chain, true_errors, n, seed, sigma=5e-5):
+    g = torch.Generator().manual_seed(seed)
+    q = _poses(chain, n, seed)
+    meas = tc.tcp_position(chain, q, true_errors) + sigma * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    return q, meas
+
+
+def test_same_minimum_as_scipy_lm(chain, true_errors, scale):
+    scipy_opt = pytest.importorskip("scipy.optimize")
+    idx = chain.param_index(PARAMS)
+    for seed in (21, 22):
+        q, meas = _noisy_problem(chain, true_errors, 40, seed)
+
+        def full(x):
+            e = torch.zeros(30, dtype=torch.float64)
+            e[idx] = torch.as_tensor(x)
+            return e
+
+        fun = lambda x: (tc.tcp_position(chain, q, full(x)) - meas).reshape(-1).numpy()
+        jac = lambda x: tc.position_jacobian(chain, q, full(x), PARAMS, method="analytic").reshape(-1, 27).numpy()
+        ref = scipy_opt.least_squares(fun, np.zeros(27), jac=jac, method="lm", x_scale=scale.numpy(),
+                                      ftol=1e-15, xtol=1e-15, gtol=1e-15)
+        res = identify(chain, q, meas, PARAMS, scale=scale, ftol=1e-15, xtol=1e-15, gtol=1e-15)
+        xs = torch.as_tensor(ref.x)
+        rel = ((res.x[0] - xs) / scale).norm() / (xs / scale).norm()
+        assert rel < 1e-6
+        assert abs(float(res.solver.cost[0]) / 1e6 - ref.cost) <= 1e-9 * ref.cost + 1e-20
+
+
+def test_batch_equals_loop(chain, true_errors, scale):
+    problems = [_noisy_problem(chain, true_errors * f, 32, 30 + k) for k, f in enumerate((1.0, 0.5, -1.0))]
+    q = torch.stack([p[0] for p in problems])
+    meas = torch.stack([p[1] for p in problems])
+    batched = identify(chain, q, meas, PARAMS, scale=scale)
+    for b in range(3):
+        single = identify(chain, q[b], meas[b], PARAMS, scale=scale)
+        torch.testing.assert_close(batched.x[b], single.x[0], rtol=0, atol=1e-12)
+        assert int(batched.status[b]) == int(single.status[0])
+        assert int(batched.solver.n_iter[b]) == int(single.solver.n_iter[0])
+
+
+def test_degenerate_problems_are_marked_and_the_others_solved(chain, true_errors, scale):
+    q0, m0 = _noisy_problem(chain, true_errors, 32, 40)
+    q = torch.stack([q0, q0[:1].expand(32, 6), q0])
+    meas = torch.stack([m0, m0[:1].expand(32, 3), m0.clone()])
+    meas[2, 5, 1] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"problem\(s\) \[2\]"):
+        identify(chain, q, meas, PARAMS, scale=scale)
+    res = identify(chain, q, meas, PARAMS, scale=scale, on_nonfinite="mark")
+    assert bool(res.success[0])
+    assert res.status[1:].tolist() == [int(Status.RANK_DEFICIENT), int(Status.NONFINITE)]
+    assert torch.isfinite(res.x[:2]).all()
+    alone = identify(chain, q0, m0, PARAMS, scale=scale)
+    torch.testing.assert_close(res.x[0], alone.x[0], rtol=0, atol=1e-12)
+    assert int(res.solver.rank[1]) == 3  # one point seen 32 times: 3 independent equations
+
+
+def _puma_with_redundant_params():
+    """The paper's PUMA plus a joint-1 offset dq1 (same axis as the base yaw dgb) and a shoulder
+    height error dpz1 (along z, like dpzb when the base angles are nominal zero)."""
+    base = tc.puma560()
+    links = list(base.links)
+    a01 = links[1].elementaries
+    links[1] = Link(links[1].name, (Elementary("rz", a01[0].nominal, joint=0, error="dq1"),
+                                    Elementary("tz", a01[1].nominal, error="dpz1")) + a01[2:])
+    return Chain(tuple(links), base.joint_limits, name="puma_redundant")
+
+
+def test_known_exact_dependencies_are_named():
+    chain = _puma_with_redundant_params()
+    params = [n for n in chain.error_names if n not in ("dgt", "dbt", "dat")]
+    rep = tc.identifiability.identifiability(chain, _poses(chain, 64, 50), params)
+    assert rep.rank == len(params) - 2
+    assert set(rep.dependencies) == {("dpzb", "dpz1"), ("dgb", "dq1")}
+    assert {s.removed for s in rep.pruning[:2]} <= {"dpzb", "dpz1", "dgb", "dq1"}
+
+
+@pytest.mark.parametrize("method", ["lm", "gn"])
+def test_rank_deficient_problem_gives_no_nan(method):
+    chain = _puma_with_redundant_params()
+    params = [n for n in chain.error_names if n not in ("dgt", "dbt", "dat")]
+    q = _poses(chain, 40, 51)
+    e = torch.zeros(chain.n_params, dtype=torch.float64)
+    e[chain.param_index(["dgb", "dpx2"])] = torch.tensor([1e-3, 1e-3], dtype=torch.float64)
+    res = identify(chain, q, tc.tcp_position(chain, q, e), params, scaling="jac", method=method)
+    assert torch.isfinite(res.x).all()
+    assert int(res.status[0]) == Status.RANK_DEFICIENT
+    assert res.rms_residual[0] < 1e-9  # the data are still fitted: only the split dgb/dq1 is undetermined
+
+
+def test_solver_reports_max_iter_and_zero_residual_gtol():
+    # Rosenbrock in least-squares form, batched: problem 0 from far, problem 1 at the minimum
+    fun = lambda x: torch.stack([10 * (x[:, 1] - x[:, 0] ** 2), 1 - x[:, 0]], -1)
+    x0 = torch.tensor([[-1.2, 1.0], [1.0, 1.0]], dtype=torch.float64)
+    short = least_squares(fun, x0, max_iter=2)
+    assert short.status.tolist() == [int(Status.MAX_ITER), int(Status.GTOL)]
+    full = least_squares(fun, x0, history=True)
+    assert bool(full.success.all())
+    torch.testing.assert_close(full.x, torch.ones(2, 2, dtype=torch.float64), atol=1e-8, rtol=0)
+    h = full.cost_history[0]
+    h = h[torch.isfinite(h)]
+    assert bool((h[1:] <= h[:-1]).all())  # LM accepts only decreasing steps
+
+
+def test_bad_inputs_are_clear_errors(chain, true_errors, scale):
+    q, meas = _noisy_problem(chain, true_errors, 32, 60)
+    with pytest.raises(ShapeError, match=r"q must have shape \(B=1, N=32, 6\)"):
+        identify(chain, q[:31], meas, PARAMS, scale=scale)
+    with pytest.raises(ShapeError, match="measured must have shape"):
+        identify(chain, q, meas[:, :2], PARAMS, scale=scale)
+    with pytest.raises(UnknownParameterError, match=r"\['dq1'\]"):
+        identify(chain, q, meas, ["dq1", "dq2"])
+    with pytest.raises(ShapeError, match=r"mask must have shape \(B=1, P=27\)"):
+        identify(chain, q, meas, PARAMS, scale=scale, mask=torch.ones(1, 26, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"27 parameters to identify but only 24 equations \(8 poses x 3\); at least 9"):
+        identify(chain, q[:8], meas[:8], PARAMS, scale=scale)
+    with pytest.raises(ValueError, match="scaling must be one of"):
+        identify(chain, q, meas, PARAMS, scaling="magic")
