@@ -1,6 +1,21 @@
-"""torchcal: differentiable, batched robot kinematic calibration in PyTorch."""
-from .kinematics import Chain, Elementary, Link, forward_kinematics, tcp_position, link_frames
-from .robots import puma560, puma560_params, PUMA560_ERROR_NAMES, true_errors_si, load_scenario_json
-from .jacobian import position_jacobian, pose_jacobian, tcp_and_jacobian
+"""torchcal: differentiable, batched robot kinematic calibration in PyTorch.
+
+Model -> plan -> simulate -> identify -> evaluate::
+
+    import torchcal as tc
+    scenario = tc.load_scenario()                       # the paper's PUMA-560 standard scenario
+    result = tc.run_campaign(scenario, tc.CampaignConfig(meas_region="S2", trials=100))
+    result.summary()                                    # accuracy before / after / floor, mm
+"""
+
+from .campaign import CampaignResult, run_campaign, summarize
+from .identifiability import extreme_scaling, identifiability
+from .identify import IdentificationResult, identify
+from .jacobian import pose_jacobian, position_jacobian, tcp_and_jacobian
+from .kinematics import Chain, Elementary, Link, forward_kinematics, link_frames, tcp_position
+from .plan import Box, Plan, box_surface_points, plan_poses
+from .robots import PUMA560_ERROR_NAMES, load_scenario_json, puma560, puma560_params, true_errors_si
+from .scenario import CampaignConfig, Scenario, load_scenario, parse_model
+from .solve import SolverResult, Status, least_squares
 
 __version__ = "0.1.0"

@@ -79,6 +79,52 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_identifiability(args) -> int:
+    from .identifiability import identifiability
+    from .robots import puma560, puma560_params
+
+    chain = puma560(eq25=args.eq25, tool="flange" if args.data == "flange" else None)
+    q = _read_poses(args.poses, chain.n_joints)
+    rep = identifiability(chain, q, puma560_params(args.data), errors=_read_errors(args.errors, chain),
+                          scaling=args.scaling, data="pose" if args.data == "pose" else "position",
+                          threshold=args.threshold)
+    if args.json:
+        print(json.dumps(rep.to_dict(), indent=1))
+        return 0
+    print(f"{rep.n_params} parameters, {rep.n_equations} equations from {rep.n_poses} poses")
+    print(f"rank {rep.rank} (tolerance {rep.rtol:.1e} x S1)")
+    print(f"condition number: unscaled {rep.cond_unscaled:.4g}, scaled ({args.scaling}) {rep.cond_scaled:.4g}")
+    print("weakest direction (|v_r|): " + ", ".join(f"{n} {w:.3f}" for n, w in rep.weakest[:6]))
+    if rep.dependencies:
+        print("exact dependencies: " + "; ".join(" ~ ".join(g) for g in rep.dependencies))
+    steps = " -> ".join(f"-{s.removed} ({s.cond_scaled_after:.4g})" for s in rep.pruning) or "none needed"
+    print(f"pruning to cond < {rep.threshold:g}: {steps}; {len(rep.kept)} parameters kept")
+    print("observability: " + ", ".join(f"{k} {v:.3e}" for k, v in rep.indices.items() if k != "L"))
+    return 0
+
+
+def _cmd_campaign(args) -> int:
+    from .campaign import run_campaign
+    from .scenario import CampaignConfig, load_scenario
+
+    scenario = load_scenario(args.scenario, eq25=args.eq25)
+    evals = tuple(r for item in (args.eval or ["E1,E2,E3"]) for r in item.split(",") if r)
+    cfg = CampaignConfig(meas_region=args.meas, meas_volume=args.volume, eval_regions=evals, n_points=args.points,
+                         repeats=args.repeats, repeatability=None if args.R_mm is None else args.R_mm * 1e-3,
+                         models=tuple(m for m in args.models.split(",") if m), trials=args.trials, seed=args.seed)
+    res = run_campaign(scenario, cfg)
+    if args.out:
+        res.frame.to_csv(args.out, index=False)
+    summary = res.summary()
+    if args.json:
+        print(json.dumps({"summary": summary.to_dict(orient="records"), "wall_time_s": res.wall_time_s,
+                          "model_params": {k: list(v) for k, v in res.model_params.items()}}, indent=1))
+    else:
+        print(summary.to_string(index=False, float_format=lambda v: f"{v:.4f}"))
+        print(f"{cfg.trials} trials x {len(cfg.models)} models in {res.wall_time_s:.2f} s")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="torchcal", description="Robot kinematic calibration in PyTorch.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -91,6 +137,32 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--errors", help="JSON {parameter: value in m or rad}; missing names are zero")
     robot_args(p)
     p.set_defaults(func=_cmd_fk)
+
+    p = sub.add_parser("identifiability", help="is my pose set good? rank, condition, weakest parameters, pruning")
+    p.add_argument("--poses", required=True, help="CSV with columns q1_deg..q6_deg")
+    p.add_argument("--data", choices=("position", "pose", "flange"), default="position")
+    p.add_argument("--errors", help="linearise at this robot: JSON {parameter: value in m or rad}")
+    p.add_argument("--scaling", choices=("extreme", "jac", "none"), default="extreme")
+    p.add_argument("--threshold", type=float, default=100.0, help="condition number to prune below (100)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    robot_args(p)
+    p.set_defaults(func=_cmd_identifiability)
+
+    p = sub.add_parser("campaign", help="simulate calibrations: plan, measure, identify, evaluate")
+    p.add_argument("--scenario", help="scenario JSON (default: the shipped standard scenario)")
+    p.add_argument("--meas", default="S2")
+    p.add_argument("--volume", default="V1")
+    p.add_argument("--eval", action="append", help="evaluation region(s), repeatable or comma list (E1,E2,E3)")
+    p.add_argument("--points", type=int, default=32)
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--R-mm", dest="R_mm", type=float, default=None, help="instrument repeatability, mm (0.05)")
+    p.add_argument("--models", default="27,pruned", help="comma list: 27, 24, pruned, 27-dpz3, ...")
+    p.add_argument("--trials", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="write the long-format results CSV here")
+    p.add_argument("--json", action="store_true")
+    robot_args(p)
+    p.set_defaults(func=_cmd_campaign)
 
     p = sub.add_parser("demo", help="nominal vs true robot at a few poses, Jacobian rank")
     robot_args(p)

@@ -21,11 +21,11 @@ height ``pz1`` none (resolved into ``dpzb``), as the paper explains after eq. 19
 
 About eq. 25. The paper writes ``T_Y(p_z5)``, a translation *named* z but applied along y.
 With the nominal ``pz5 = 0`` both readings give the same nominal arm and differ only in the
-direction of the error ``dpz5``: with ``"z"`` it shifts the wrist along the joint-5 axis
-(the usual offset between the joint-4 and joint-5 axes along their common normal direction
-is then carried by ``dpx5``), with ``"y"`` it shifts it along the y axis of frame 4, which at
-the nominal ``a4 = 90deg`` is the joint-4 (forearm) axis, i.e. it duplicates the direction
-of ``dpz4`` up to the ``q4`` rotation -- see the identifiability analysis for what that does.
+direction of the error ``dpz5``. With ``"z"`` it shifts the wrist along the joint-5 axis. With
+``"y"`` it shifts it along the y axis of the frame after ``Rz(q5)``, which ``Rx(a5 = -90deg)``
+turns into the joint-6 axis: the same direction as the tool offset error ``dpzt`` after
+``Rz(q6)``, so with the literal reading ``dpz5`` and ``dpzt`` are exactly dependent for any
+data (the identifiability analysis names the pair).
 
 Parameter sets by data type (the paper's counts): ``"pose"`` 30, ``"position"`` 27 (no tool
 orientation), ``"flange"`` 24 (no tool at all; target on the flange).

@@ -1,0 +1,283 @@
+"""Simulated calibration campaigns: T Monte Carlo trials x K identification models in one batch.
+
+For a :class:`~torchcal.scenario.CampaignConfig` on a :class:`~torchcal.scenario.Scenario`:
+
+1. plan the measurement poses in the measurement box and the evaluation poses in every
+   evaluation box (:func:`torchcal.plan.plan_poses`; seeds derived from the config, so a sweep
+   over R or repeats keeps the same plan);
+2. simulate ``T`` measurement campaigns of the true robot (:mod:`torchcal.simulate`), each trial
+   with its own generator seeded from ``(config, trial)`` -- the same trial gives the same
+   numbers whatever else is in the batch or in which process it runs;
+3. identify every trial with every model at once (``B = T K`` problems, models as masks);
+4. evaluate on the evaluation poses with fresh joint noise: the error of the calibrated model's
+   prediction against the actual robot, ``|tcp_true(q + dq) - tcp_hat(q)|``; *before* uses the
+   nominal model, the *floor* the true parameters (joint noise only);
+5. compare the first-order prediction (parameter SDs, RMS error) with the Monte Carlo spread.
+
+Results are long-format pandas DataFrames (mm in the columns that say so).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import torch
+
+from .identifiability import extreme_scaling, identifiability
+from .identify import identify
+from .kinematics import _tcp
+from .plan import Plan, plan_poses
+from .robots import puma560_params
+from .scenario import CampaignConfig, Scenario, derive_seed, parse_model
+from .simulate import measure, move, noise_covariance, predicted_covariance, predicted_errors
+
+__all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans"]
+
+METRICS = ("after_mean", "after_max", "after_rms", "before_mean", "before_max", "floor_mean", "floor_max")
+
+
+@dataclass(frozen=True)
+class CampaignResult:
+    """Outcome of :func:`run_campaign`.
+
+    Attributes:
+        config: the configuration run.
+        frame: long format, one row per trial x model x evaluation region x metric, columns
+            ``trial, seed, model, n_params, meas_region, meas_volume, eval_region, n_points,
+            repeats, R_mm, metric, value_mm, cond_scaled, status, n_iter``.
+        estimates: identified parameters, SI, ``(T, K, P)`` over :attr:`params` (fixed ones 0).
+        params: the union of the models' parameter names (columns of ``estimates``).
+        model_params: ``{spec: names}`` (the pruned model resolved).
+        prediction: long format, first-order prediction vs Monte Carlo, per model: parameter SDs
+            (``kind="param_sd"``, SI) and RMS accuracy per evaluation region (``kind="rms_mm"``).
+        plan: the measurement plan. eval_plans: ``{region: Plan}``.
+        cond_plan: ``{spec: scaled condition number of the plan at the nominal model}``.
+        truth: true errors per trial, ``(T, n_params)``.
+        wall_time_s: time of simulation + identification + evaluation (planning excluded).
+    """
+
+    config: CampaignConfig
+    frame: object
+    estimates: torch.Tensor
+    params: tuple[str, ...]
+    model_params: dict
+    prediction: object
+    plan: Plan
+    eval_plans: dict
+    cond_plan: dict
+    truth: torch.Tensor
+    wall_time_s: float
+
+    def summary(self):
+        """Per model and evaluation region (see :func:`summarize`)."""
+        return summarize(self.frame)
+
+
+def summarize(frame):
+    """Mean over trials per ``model, eval_region``: ``after_mean_mm`` (mean of the per-trial mean
+    error), ``after_sd_mm`` (its spread over trials), ``after_max_mm`` (mean of the per-trial
+    maximum), ``floor_mm``, ``before_mm``, ``cond_scaled`` (median) and ``failed`` (trials whose
+    solver did not succeed)."""
+    import pandas as pd
+
+    wide = frame.pivot_table(index=["model", "n_params", "eval_region", "trial"], columns="metric", values="value_mm")
+    wide = wide.join(frame.drop_duplicates(["model", "eval_region", "trial"]).set_index(
+        ["model", "n_params", "eval_region", "trial"])[["cond_scaled", "status"]])
+    rows = []
+    for (model, n_params, region), g in wide.groupby(level=["model", "n_params", "eval_region"], sort=False):
+        rows.append({
+            "model": model, "eval_region": region, "n_params": int(n_params),
+            "after_mean_mm": float(g["after_mean"].mean()), "after_sd_mm": float(g["after_mean"].std(ddof=1))
+            if len(g) > 1 else 0.0, "after_max_mm": float(g["after_max"].mean()),
+            "floor_mm": float(g["floor_mean"].mean()), "before_mm": float(g["before_mean"].mean()),
+            "cond_scaled": float(g["cond_scaled"].median()), "failed": int((g["status"] <= 0).sum()),
+        })
+    return pd.DataFrame(rows)
+
+
+def _scale(scenario: Scenario, chain, params):
+    key = ("scale", chain.name, tuple(params))
+    cache = scenario._cache
+    if key not in cache:
+        cache[key] = extreme_scaling(chain, params, n_poses=scenario.scaling_poses, seed=0)
+    return cache[key]
+
+
+def campaign_plans(scenario: Scenario, config: CampaignConfig, chain=None):
+    """The measurement plan and the evaluation plans of a configuration (cached per scenario)."""
+    chain = chain if chain is not None else scenario.chain(config.target)
+    cache = scenario._cache
+
+    def get(box, m, seed):
+        key = ("plan", chain.name, box, m, seed)
+        if key not in cache:
+            cache[key] = plan_poses(chain, box, m, seed=seed, layers=scenario.layers)
+        return cache[key]
+
+    box = scenario.measurement_box(config.meas_region, config.meas_volume)
+    plan = get(box, config.n_points, derive_seed(config.seed, "plan", box.name, config.n_points))
+    evals = {r: get(scenario.evaluation_box(r), config.eval_points, derive_seed(config.seed, "eval", r, config.eval_points))
+             for r in config.eval_regions}
+    return plan, evals
+
+
+def _progress(enabled, total, desc):
+    if enabled is None:
+        enabled = sys.stderr.isatty()
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, leave=False)
+
+
+def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool | None = None,
+                 max_iter: int = 50) -> CampaignResult:
+    """Run a simulated calibration campaign (module docstring). Returns :class:`CampaignResult`."""
+    import pandas as pd
+
+    chain = scenario.chain(config.target)
+    data_kind = "flange" if config.target == "flange" else "position"
+    base = puma560_params(data_kind)
+    plan, eval_plans = campaign_plans(scenario, config, chain)
+    scale_all = _scale(scenario, chain, base)
+
+    # identification models: masks over the base columns; the pruned one decided on this plan
+    rep = identifiability(chain, plan.q, base, scale=scale_all, threshold=config.threshold)
+    model_params = {}
+    for spec in config.models:
+        names = parse_model(spec)
+        model_params[spec] = rep.kept if names is None else names
+    if data_kind == "flange":
+        bad = [s for s, n in model_params.items() if any(p not in base for p in n)]
+        if bad:
+            raise ValueError(f"models {bad} use tool parameters, which flange data cannot identify; use 24")
+    K, T, P = len(config.models), config.trials, len(base)
+    masks = torch.tensor([[p in model_params[s] for p in base] for s in config.models])
+    cond_plan = {}
+    for s in config.models:
+        cols = [i for i, p in enumerate(base) if masks[config.models.index(s), i]]
+        Jn = _tcp_jacobian_rows(chain, plan.q, base)[:, cols] * scale_all[cols]
+        sv = torch.linalg.svdvals(Jn)
+        cond_plan[s] = float(sv[0] / sv[-1])
+
+    t0 = time.perf_counter()
+    joint_std = torch.tensor(config.joint_noise_std or scenario.joint_noise_std, dtype=torch.float64)
+    R = scenario.repeatability if config.repeatability is None else config.repeatability
+    sigma = R / math.sqrt(3.0)
+    key = config.key()
+    seeds = [derive_seed(key, t) for t in range(T)]
+    e_true_fixed = scenario.true_error_vector(chain)
+    n, r = plan.n, config.repeats
+    dq_meas = torch.empty(T, r, n, 6, dtype=torch.float64)
+    noise = torch.empty(T, r, n, 3, dtype=torch.float64)
+    dq_eval = {k: torch.empty(T, p.n, 6, dtype=torch.float64) for k, p in eval_plans.items()}
+    truth = e_true_fixed.expand(T, -1).clone()
+    kinds = torch.tensor([chain.elementaries[[e.error for e in chain.elementaries].index(nm)].is_rotation
+                          for nm in chain.error_names])
+    for t, sd in enumerate(seeds):  # one generator per trial: its numbers never depend on the batch
+        g = torch.Generator().manual_seed(sd)
+        dq_meas[t] = torch.randn(r, n, 6, generator=g, dtype=torch.float64) * joint_std
+        noise[t] = torch.randn(r, n, 3, generator=g, dtype=torch.float64) * sigma
+        for k in eval_plans:
+            dq_eval[k][t] = torch.randn(eval_plans[k].n, 6, generator=g, dtype=torch.float64) * joint_std
+        if config.true_errors == "random":
+            std = torch.where(kinds, config.true_error_std["angle"], config.true_error_std["length"])
+            truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64) * std
+            truth[t, [i for i, nm in enumerate(chain.error_names) if nm in ("dgt", "dbt", "dat")]] = 0.0
+    measured = measure(chain, plan.q, truth, dq_meas, noise)  # (T, n, 3)
+
+    bar = _progress(progress, max_iter, f"campaign {config.meas_region}{config.meas_volume or ''} x{T * K}")
+    cb = (lambda it, x, cost, active: bar.update(1)) if bar is not None else None
+    meas_b = measured[:, None].expand(T, K, n, 3).reshape(T * K, n, 3)
+    mask_b = masks[None].expand(T, K, P).reshape(T * K, P)
+    res = identify(chain, plan.q, meas_b, base, mask=mask_b, scale=scale_all, max_iter=max_iter, callback=cb)
+    if bar is not None:
+        bar.close()
+    est = res.errors.reshape(T, K, -1)
+
+    rows = []
+    R_mm = R * 1e3
+    status = res.status.reshape(T, K)
+    n_iter = res.solver.n_iter.reshape(T, K)
+    cond = res.cond_scaled.reshape(T, K)
+    evals = {}
+    for region, ep in eval_plans.items():
+        actual = move(chain, ep.q, truth, dq_eval[region])  # (T, n_e, 3)
+        pred = _tcp(chain, ep.q, est[:, :, None, :])  # (T, K, n_e, 3)
+        after = (actual[:, None] - pred).norm(dim=-1) * 1e3
+        before = (actual - _tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
+        floor = (actual - _tcp(chain, ep.q, truth[:, None, :])).norm(dim=-1) * 1e3
+        evals[region] = after
+        vals = {
+            "after_mean": after.mean(-1), "after_max": after.amax(-1), "after_rms": after.pow(2).mean(-1).sqrt(),
+            "before_mean": before.mean(-1)[:, None].expand(T, K), "before_max": before.amax(-1)[:, None].expand(T, K),
+            "floor_mean": floor.mean(-1)[:, None].expand(T, K), "floor_max": floor.amax(-1)[:, None].expand(T, K),
+        }
+        vals = {m: v.tolist() for m, v in vals.items()}
+        st, ni, cd = status.tolist(), n_iter.tolist(), cond.tolist()
+        for t in range(T):
+            for k, spec in enumerate(config.models):
+                common = {"trial": t, "seed": seeds[t], "model": spec, "n_params": len(model_params[spec]),
+                          "meas_region": config.meas_region, "meas_volume": config.meas_volume or "",
+                          "eval_region": region, "n_points": n, "repeats": r, "R_mm": R_mm,
+                          "cond_scaled": cd[t][k], "status": st[t][k], "n_iter": ni[t][k]}
+                for m in METRICS:
+                    rows.append({**common, "metric": m, "value_mm": vals[m][t][k]})
+    wall = time.perf_counter() - t0
+    frame = pd.DataFrame(rows)
+    prediction = _prediction(chain, config, plan, eval_plans, base, masks, model_params, est, truth, joint_std, R,
+                             evals, status)
+    return CampaignResult(config=config, frame=frame, estimates=est[..., chain.param_index(base)], params=tuple(base),
+                          model_params=model_params, prediction=prediction, plan=plan, eval_plans=eval_plans,
+                          cond_plan=cond_plan, truth=truth, wall_time_s=wall)
+
+
+def _tcp_jacobian_rows(chain, q, params, errors=None):
+    from .jacobian import tcp_and_jacobian
+
+    J = tcp_and_jacobian(chain, q, errors, params)[1]
+    return J.reshape(-1, J.shape[-1])
+
+
+def _prediction(chain, config, plan, eval_plans, base, masks, model_params, est, truth, joint_std, R, evals, status):
+    """First-order prediction at the nominal model vs the Monte Carlo spread."""
+    import pandas as pd
+
+    rows = []
+    J = _tcp_jacobian_rows(chain, plan.q, base)
+    C = noise_covariance(chain, plan.q, joint_std, R, config.repeats)
+    idx_base = chain.param_index(base)
+    e_true = truth[0]
+    for k, spec in enumerate(config.models):
+        free = [i for i in range(len(base)) if bool(masks[k, i])]
+        out = [i for i in range(len(base)) if not bool(masks[k, i])]
+        Jf = J[:, free]
+        cov = predicted_covariance(Jf, C)
+        ok = status[:, k] > 0
+        x = est[ok, k][:, [idx_base[i] for i in free]]
+        obs_sd = x.std(0, unbiased=True) if x.shape[0] > 1 else torch.full((len(free),), float("nan"))
+        true_free = e_true[[idx_base[i] for i in free]]
+        e_out = e_true[[idx_base[i] for i in out]] if out else torch.zeros(0, dtype=J.dtype)
+        shift = torch.linalg.solve(Jf.T @ Jf, Jf.T @ (J[:, out] @ e_out)) if out else torch.zeros(len(free), dtype=J.dtype)
+        for j, i in enumerate(free):
+            rows.append({"model": spec, "kind": "param_sd", "name": base[i], "eval_region": "",
+                         "predicted": float(cov[j, j].sqrt()), "observed": float(obs_sd[j]),
+                         "bias_predicted": float(shift[j]),
+                         "bias_observed": float(x[:, j].mean() - true_free[j]) if x.shape[0] else float("nan")})
+        for region, ep in eval_plans.items():
+            Je = _tcp_jacobian_rows(chain, ep.q, base).reshape(ep.n, 3, -1)
+            # model-structure error at the evaluation points: what the kept columns cannot absorb
+            bias = (Je[..., free] @ shift - (Je[..., out] @ e_out if out else 0.0)) if out else \
+                torch.zeros(ep.n, 3, dtype=J.dtype)
+            Ce = noise_covariance(chain, ep.q, joint_std, 0.0, 1)
+            pred_rms = predicted_errors(Je[..., free], cov, bias, Ce).pow(2).mean().sqrt() * 1e3
+            obs_rms = evals[region][ok, k].pow(2).mean().sqrt() if bool(ok.any()) else float("nan")
+            rows.append({"model": spec, "kind": "rms_mm", "name": "after_rms", "eval_region": region,
+                         "predicted": float(pred_rms), "observed": float(obs_rms), "bias_predicted": float("nan"),
+                         "bias_observed": float("nan")})
+    return pd.DataFrame(rows)
+

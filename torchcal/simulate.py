@@ -1,0 +1,91 @@
+"""The simulated actual robot and instrument (the paper's SPM), and first-order uncertainty.
+
+Measurement of a planned pose ``q`` (the joint *reading*) on trial ``t``:
+``p = tcp(q + dq, e_true) + n`` with joint-encoder errors ``dq ~ N(0, diag(joint_std^2))`` and
+instrument noise ``n ~ N(0, sigma^2 I)``, ``sigma = R / sqrt(3)`` (eqs. 37-40: the RMS radius of
+``n`` is ``R``). Each repeat draws new ``dq`` and ``n``; repeats are averaged. Evaluation moves
+the actual robot to the evaluation poses with fresh joint errors.
+
+First-order prediction (for a planner who does not know the truth): with the identification
+Jacobian ``J`` of the free parameters and the per-point noise covariance
+``C = (sigma^2 I + J_q S_q J_q^T) / repeats``, the estimate's covariance is
+``(J^T J)^-1 J^T C J (J^T J)^-1``; a model that leaves parameters out is biased by the part of
+their effect its columns absorb, ``(J^T J)^-1 J^T J_out e_out``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .kinematics import Chain, _tcp
+from .plan import _joint_jacobian
+
+__all__ = ["draw_noise", "measure", "move", "noise_covariance", "predicted_covariance", "predicted_errors",
+           "expected_norm_rms"]
+
+
+def draw_noise(generator: torch.Generator, shape, std: torch.Tensor) -> torch.Tensor:
+    """Zero-mean Gaussian noise of ``shape`` with per-last-axis ``std``."""
+    return torch.randn(shape, generator=generator, dtype=std.dtype) * std
+
+
+def measure(chain: Chain, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor, instrument: torch.Tensor):
+    """Averaged measured TCP positions, m.
+
+    Args:
+        q: planned joint readings, rad, ``(n, n_joints)``.
+        e_true: true errors, ``(T, n_params)``.
+        joint_dq: joint errors, rad, ``(T, repeats, n, n_joints)``.
+        instrument: instrument noise, m, ``(T, repeats, n, 3)``.
+
+    Returns:
+        ``(T, n, 3)``.
+    """
+    p = _tcp(chain, q + joint_dq, e_true[:, None, None, :]) + instrument
+    return p.mean(1)
+
+
+def move(chain: Chain, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor) -> torch.Tensor:
+    """Actual TCP of the true robot at readings ``q (n, nj)`` with joint errors ``(T, n, nj)`` -> ``(T, n, 3)``."""
+    return _tcp(chain, q + joint_dq, e_true[:, None, :])
+
+
+def noise_covariance(chain: Chain, q: torch.Tensor, joint_std: torch.Tensor, repeatability: float, repeats: int,
+                     errors: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-point covariance of an averaged measurement, m^2, ``(n, 3, 3)``."""
+    Jq = _joint_jacobian(chain, q, range(chain.n_joints))[1] if errors is None else \
+        _joint_jacobian_at(chain, q, errors)
+    C = Jq @ torch.diag_embed(joint_std**2).expand(q.shape[0], -1, -1) @ Jq.transpose(-1, -2)
+    C = C + (repeatability**2 / 3.0) * torch.eye(3, dtype=q.dtype)
+    return C / repeats
+
+
+def _joint_jacobian_at(chain, q, errors):
+    from torch.func import jacfwd, vmap
+
+    return vmap(jacfwd(lambda q1: _tcp(chain, q1, errors)))(q)
+
+
+def predicted_covariance(J: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+    """Covariance of the least-squares estimate: ``J (3 n, P)`` SI, ``C (n, 3, 3)`` -> ``(P, P)``."""
+    A = torch.linalg.inv(J.T @ J)
+    n = C.shape[0]
+    Jb = J.reshape(n, 3, -1)
+    middle = torch.einsum("nip,nij,njq->pq", Jb, C, Jb)
+    return A @ middle @ A
+
+
+def predicted_errors(J_eval: torch.Tensor, cov: torch.Tensor, bias: torch.Tensor, C_eval: torch.Tensor) -> torch.Tensor:
+    """Predicted RMS position error after calibration at each evaluation point, m, ``(n_e,)``.
+
+    ``J_eval (n_e, 3, P)`` of the free parameters, ``cov (P, P)``, ``bias (n_e, 3)`` the
+    model-structure error at the points, ``C_eval (n_e, 3, 3)`` the joint-noise covariance there.
+    """
+    var = torch.einsum("nip,pq,niq->n", J_eval, cov, J_eval)
+    return (bias.pow(2).sum(-1) + var + torch.diagonal(C_eval, dim1=-2, dim2=-1).sum(-1)).sqrt()
+
+
+def expected_norm_rms(C: torch.Tensor) -> torch.Tensor:
+    """RMS of ``|x|`` for ``x ~ N(0, C)``: ``sqrt(trace C)``, ``(...,)``."""
+    return torch.diagonal(C, dim1=-2, dim2=-1).sum(-1).sqrt()
+
