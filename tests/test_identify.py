@@ -105,7 +105,7 @@ def _puma_with_redundant_params():
 def test_known_exact_dependencies_are_named():
     chain = _puma_with_redundant_params()
     params = [n for n in chain.error_names if n not in ("dgt", "dbt", "dat")]
-    rep = tc.identifiability.identifiability(chain, _poses(chain, 64, 50), params)
+    rep = tc.identifiability(chain, _poses(chain, 64, 50), params)
     assert rep.rank == len(params) - 2
     assert set(rep.dependencies) == {("dpzb", "dpz1"), ("dgb", "dq1")}
     assert {s.removed for s in rep.pruning[:2]} <= {"dpzb", "dpz1", "dgb", "dq1"}
