@@ -21,7 +21,7 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml
 setup: $(VENV)/.installed
 
 run: setup
-	$(BIN)/python -m torchcal demo
+	$(BIN)/python -m torchcal reproduce $(ARGS)
 
 test: setup
 	$(BIN)/python -m pytest -q

@@ -125,6 +125,23 @@ def _cmd_campaign(args) -> int:
     return 0
 
 
+def _cmd_reproduce(args) -> int:
+    import time
+
+    from .reproduce import Mode, load_experiments, run_experiments
+
+    exps = load_experiments(args.experiments, [o for item in (args.only or []) for o in item.split(",") if o])
+    t0 = time.perf_counter()
+    res = run_experiments(exps, args.out, mode=Mode(quick=not args.full, trials=args.trials), n_jobs=args.n_jobs,
+                          backend=args.backend, scheduler=args.scheduler, force=args.force)
+    for name, r in res.items():
+        for c in r["claims"]:
+            verdict = "agrees " if c.agrees else ("differs" if c.agrees is not None else "n/a    ")
+            print(f"[{verdict}] {c.claim}: paper {c.paper}; torchcal {c.torchcal}")
+    print(f"wrote {args.out}/REPORT.md ({len(res)} experiments) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="torchcal", description="Robot kinematic calibration in PyTorch.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -163,6 +180,20 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     robot_args(p)
     p.set_defaults(func=_cmd_campaign)
+
+    p = sub.add_parser("reproduce", help="run the paper's analyses: results, figures, REPORT.md")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="few trials (default)")
+    mode.add_argument("--full", action="store_true", help="the paper's sweeps at 100 trials a condition")
+    p.add_argument("--only", action="append", help="experiment names (repeatable or comma list)")
+    p.add_argument("--trials", type=int, default=None, help="trials per condition (overrides the mode)")
+    p.add_argument("--out", default="results")
+    p.add_argument("--n-jobs", dest="n_jobs", type=int, default=1)
+    p.add_argument("--backend", choices=("loky", "dask"), default="loky")
+    p.add_argument("--scheduler", help="Dask scheduler address (with --backend dask)")
+    p.add_argument("--force", action="store_true", help="recompute cached experiments")
+    p.add_argument("--experiments", help="folder of experiment scripts (default: the checkout's experiments/)")
+    p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser("demo", help="nominal vs true robot at a few poses, Jacobian rank")
     robot_args(p)

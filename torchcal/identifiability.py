@@ -68,7 +68,8 @@ def random_joint_configurations(chain: Chain, n: int, generator: torch.Generator
 
 
 def extreme_scaling(chain: Chain, params: Sequence[str], *, q: torch.Tensor | None = None, n_poses: int = 20000,
-                    seed: int = 0, errors: torch.Tensor | None = None, deviation: float = 1e-3) -> torch.Tensor:
+                    seed: int = 0, errors: torch.Tensor | None = None, deviation: float = 1e-3,
+                    data: str = "position") -> torch.Tensor:
     """Model-based extreme-value scaling (eqs. 31-33), ``(P,)`` in SI per unit scaled parameter.
 
     Args:
@@ -77,10 +78,12 @@ def extreme_scaling(chain: Chain, params: Sequence[str], *, q: torch.Tensor | No
             the joint limits drawn with ``seed``.
         errors: where to linearise (default the nominal model).
         deviation: the TCP deviation of one scaled unit, m (the paper's 1 mm).
+        data: ``"position"`` (TCP position) or ``"pose"`` (position and orientation, 1 mrad
+            counting as 1 mm: the tool orientation parameters move only the orientation).
     """
     if q is None:
         q = random_joint_configurations(chain, n_poses, torch.Generator().manual_seed(seed))
-    J = tcp_and_jacobian(chain, q, errors, params)[1]  # (n, 3, P)
+    J = tcp_and_jacobian(chain, q, errors, params, pose=data == "pose")[1]  # (n, 3 or 6, P)
     worst = J.norm(dim=-2).amax(0)
     dead = [p for p, w in zip(params, worst.tolist()) if w == 0.0]
     if dead:
@@ -117,7 +120,7 @@ def scaled_jacobian(chain: Chain, q: torch.Tensor, params: Sequence[str], *, err
         if scaling not in SCALINGS:
             raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
         if scaling == "extreme":
-            scale = extreme_scaling(chain, params, seed=scaling_seed).to(J.dtype)
+            scale = extreme_scaling(chain, params, seed=scaling_seed, data=data).to(J.dtype)
         elif scaling == "jac":
             scale = jacobian_scaling(J)
         else:

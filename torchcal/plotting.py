@@ -1,0 +1,56 @@
+"""Figures from long-format result frames (seaborn). Functions return the figure; nothing is shown."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import seaborn as sns  # noqa: E402
+
+__all__ = ["accuracy_figure"]
+
+
+def accuracy_figure(frame, x: str, *, hue: str | None = None, col: str | None = None, metric: str = "after_mean",
+                    floor: bool = True, title: str = "", xlabel: str | None = None, logy: bool = False,
+                    cond: bool = False, order=None):
+    """Mean and 90 % interval of ``metric`` over trials against ``x``, with the floor as a dashed line.
+
+    Args:
+        frame: a campaign frame (columns ``metric``, ``value_mm`` and the ones named here).
+        x, hue, col: columns for the x axis, colour and panels. metric: which metric to draw.
+        floor: also draw ``floor_mean`` (joint noise only) in grey.
+        cond: add the median scaled condition number on a second axis.
+    """
+    sns.set_theme(style="whitegrid", context="paper")
+    d = frame[frame.metric == metric]
+    cols = [None] if col is None else list(dict.fromkeys(d[col]))
+    fig, axes = plt.subplots(1, len(cols), figsize=(4.2 * len(cols), 3.4), squeeze=False, sharey=True)
+    for ax, c in zip(axes[0], cols):
+        dd = d if c is None else d[d[col] == c]
+        categorical = dd[x].dtype == object
+        kw = dict(data=dd, x=x, y="value_mm", hue=hue, ax=ax, errorbar=("pi", 90), marker="o")
+        if order is not None:
+            kw["hue_order"] = order
+        sns.lineplot(**kw, sort=not categorical)
+        if floor:
+            f = frame[(frame.metric == "floor_mean")] if c is None else frame[(frame.metric == "floor_mean") & (frame[col] == c)]
+            sns.lineplot(data=f, x=x, y="value_mm", ax=ax, color="0.5", linestyle="--", errorbar=None,
+                         label="floor (joint noise)", sort=not categorical)
+        if cond:
+            ax2 = ax.twinx()
+            cd = dd.groupby(x, sort=False)["cond_scaled"].median()
+            ax2.plot(list(cd.index), cd.values, color="k", marker="s", linestyle=":", label="cond (scaled)")
+            ax2.set_yscale("log")
+            ax2.set_ylabel("scaled condition number")
+            ax2.grid(False)
+        ax.set_xlabel(xlabel or x)
+        ax.set_ylabel(f"{metric.replace('_', ' ')} error, mm")
+        if logy:
+            ax.set_yscale("log")
+        if c is not None:
+            ax.set_title(f"{col} = {c}")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
