@@ -264,7 +264,8 @@ def run_experiments(experiments: Sequence[Experiment], out: str | Path = "result
     for e, conds, key, skip in plans:
         t0 = time.perf_counter()
         if skip:
-            frame = pd.read_csv(out / e.name / "results.csv")
+            frame = pd.read_csv(out / e.name / "results.csv", dtype={"model": str, "meas_volume": str},
+                                keep_default_na=False, na_values=[""])
             pred_path = out / e.name / "prediction.csv"
             pred = pd.read_csv(pred_path) if pred_path.is_file() else None
         else:
