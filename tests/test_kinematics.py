@@ -237,3 +237,16 @@ def test_bad_inputs_say_what_was_wrong(chain):
         tc.tcp_position(chain, q_deg(0, 250, 0, 0, 0, 0), enforce_limits=True)
     with pytest.raises(ValueError, match="eq25 must be"):
         tc.puma560(eq25="x")
+
+
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-math.pi, math.pi, allow_nan=False), min_size=6, max_size=6))
+def test_fk_equals_dh_for_any_joint_angles(q):
+    chain = tc.puma560()
+    qt = torch.tensor(q, dtype=torch.float64)
+    assert np.abs(tc.tcp_position(chain, qt).numpy() - _dh_puma_tcp(qt.numpy())).max() < 1e-12
