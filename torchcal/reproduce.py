@@ -210,13 +210,12 @@ def _map(conditions, n_jobs, backend, scheduler, callback):
     if backend == "dask":
         from distributed import Client
 
-        client = Client(scheduler) if scheduler else Client(processes=False)
+        client = Client(scheduler) if scheduler else Client(processes=False, dashboard_address=None)
         try:
             with parallel_backend("dask"):
                 out = Parallel(n_jobs=-1)(delayed(_run_condition)(c) for c in conditions)
         finally:
-            if not scheduler:
-                client.close()
+            client.close()
         for _ in out:
             callback()
         return out
