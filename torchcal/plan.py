@@ -142,13 +142,9 @@ def solve_position_ik(chain: Chain, targets: torch.Tensor, q_init: torch.Tensor,
     q = q_init.clone()
     js = list(joints)
     for _ in range(iters):
-        if errors is None:
-            p, J = _joint_jacobian(chain, q, js)
-        else:
-            from .jacobian import tcp_and_jacobian  # noqa: F401  (errors enter only the position)
-
+        p, J = _joint_jacobian(chain, q, js)  # the nominal joint Jacobian steers well enough
+        if errors is not None:
             p = _tcp(chain, q, errors)
-            J = _joint_jacobian(chain, q, js)[1]
         r = targets - p
         if float(r.norm(dim=-1).max()) < tol:
             break
