@@ -20,7 +20,7 @@ import torch
 from scipy.optimize import least_squares as scipy_lsq
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _timing import machine, table  # noqa: E402
+from _timing import machine, median_time, table  # noqa: E402
 
 import torchcal as tc  # noqa: E402
 from torchcal.campaign import campaign_plans  # noqa: E402
@@ -100,19 +100,20 @@ def main():
         noise = torch.randn(a.n, 1, plan.n, 3, generator=g, dtype=torch.float64) * (sc.repeatability / 3**0.5)
         return measure(chain, plan.q, truth, dq, noise)
 
-    # torchcal: simulation + identification + evaluation, batched (warm-up first)
-    for _ in range(2):
-        t0 = time.perf_counter()
+    # torchcal: simulation + identification + evaluation, batched; medians of 5 runs after warm-up
+    def full_run():
         meas = simulate()
         res = tc.identify(chain, plan.q, meas, params, scale=scale, ftol=1e-12, xtol=1e-12, gtol=1e-12)
         ep = evals["E2"]
         dqe = torch.randn(a.n, ep.n, 6, generator=g, dtype=torch.float64) * js
         actual = tc.tcp_position(chain, ep.q + dqe, truth[:, None])
         after = (actual - tc.tcp_position(chain, ep.q, res.errors[:, None])).norm(dim=-1).mean()
-        t_tc = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    tc.identify(chain, plan.q, meas, params, scale=scale, ftol=1e-12, xtol=1e-12, gtol=1e-12)
-    t_tc_id = time.perf_counter() - t0
+        return meas, res, after
+
+    meas, res, after = full_run()
+    t_tc = median_time(full_run, repeats=5, warmup=1)
+    t_tc_id = median_time(lambda: tc.identify(chain, plan.q, meas, params, scale=scale, ftol=1e-12, xtol=1e-12,
+                                              gtol=1e-12), repeats=5, warmup=1)
 
     model = NumpyModel(chain, params)
     qn = plan.q.numpy()
@@ -132,11 +133,11 @@ def main():
         sols = torch.tensor(np.array(sols))
         rel = (((res.x[:n_sp] - sols) / scale).norm(dim=-1) / (sols / scale).norm(dim=-1)).max()
         diffs[label] = float(rel)
-        rows.append((label, f"{t:.2f}", f"{a.n / t:.0f}", f"{t / t_tc_id:.1f}", f"{float(rel):.1e}"))
-    rows.insert(0, ("torchcal identify (batched LM)", f"{t_tc_id:.2f}", f"{a.n / t_tc_id:.0f}", "1.0", "-"))
-    rows.insert(1, ("torchcal simulate+identify+evaluate", f"{t_tc:.2f}", f"{a.n / t_tc:.0f}", "-", "-"))
+        rows.append((label, f"{t:.2f}", f"{a.n / t:.0f}", f"{t / t_tc_id:.1f}", f"{t / t_tc:.1f}", f"{float(rel):.1e}"))
+    rows.insert(0, ("torchcal identify (batched LM)", f"{t_tc_id:.2f}", f"{a.n / t_tc_id:.0f}", "1.0", "-", "-"))
+    rows.insert(1, ("torchcal simulate+identify+evaluate", f"{t_tc:.2f}", f"{a.n / t_tc:.0f}", "-", "1.0", "-"))
     print(f"{a.n} calibrations, 27 parameters, 32 points ({machine()}); SciPy timed on {n_sp} problems, scaled")
-    print(table(rows, ["method", f"s per {a.n}", "calibrations/s", "time / torchcal identify",
+    print(table(rows, ["method", f"s per {a.n}", "calibrations/s", "/ torchcal identify", "/ torchcal sim+id+eval",
                        "max rel. diff of x (scaled)"]))
     print(f"torchcal: {int(res.success.sum())}/{a.n} converged, median {int(res.solver.n_iter.median())} iterations; "
           f"mean E2 error after calibration {float(after) * 1e3:.3f} mm")

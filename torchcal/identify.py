@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import torch
 
 from .errors import NonFiniteError, ShapeError, check_floating, check_names
-from .identifiability import SCALINGS, condition_numbers, extreme_scaling, jacobian_scaling
-from .jacobian import orientation_error, tcp_and_jacobian
+from .identifiability import SCALINGS, extreme_scaling, jacobian_scaling
+from .jacobian import METHODS, _tcp_and_jacobian, orientation_error
 from .kinematics import Chain, _check_inputs, _compose, _tcp
 from .solve import SolverResult, least_squares
 
@@ -148,26 +148,32 @@ def identify(
     e0 = torch.zeros(chain.n_params, dtype=dtype) if errors0 is None else errors0.to(dtype)
     _check_inputs(chain, q[~bad] if bool(bad.any()) else q, e0, False)
     e0 = e0.expand(B, chain.n_params)
-    idx = torch.tensor(chain.param_index(params), dtype=torch.long)
+    col_list = chain.param_index(params)
+    cols = torch.tensor(col_list, dtype=torch.long)
+    if jacobian not in METHODS:
+        raise ValueError(f"jacobian must be one of {METHODS}, got {jacobian!r}")
 
     q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
     meas_ = torch.where(bad.reshape((B,) + (1,) * (measured.ndim - 1)), torch.full_like(measured, float("nan")),
                         measured)
 
-    def fun(x):
-        return MM * residuals(chain, q_, meas_, _full_errors(e0, idx, x), data=data)
+    def fun(x, idx=None):  # idx: the problems x belongs to (the solver computes active ones only)
+        sel = slice(None) if idx is None else idx
+        return MM * residuals(chain, q_[sel], meas_[sel], _full_errors(e0[sel], cols, x), data=data)
 
-    def jac(x):
-        e = _full_errors(e0, idx, x)
-        out, J = tcp_and_jacobian(chain, q_, e.unsqueeze(-2), params, method=jacobian, pose=data == "pose")
+    def jac(x, idx=None):
+        sel = slice(None) if idx is None else idx
+        q_s, m_s = q_[sel], meas_[sel]
+        out, J = _tcp_and_jacobian(chain, q_s, _full_errors(e0[sel], cols, x).unsqueeze(-2), col_list, jacobian,
+                                   data == "pose")
         if data == "position":
-            r = out - meas_
+            r = out - m_s
         else:
             R, p = out
-            r = torch.cat([p - meas_[..., :3, 3], orientation_error(R, meas_[..., :3, :3])], -1)
-        return MM * r.flatten(-2), MM * J.reshape(B, n_eq, P)
+            r = torch.cat([p - m_s[..., :3, 3], orientation_error(R, m_s[..., :3, :3])], -1)
+        return MM * r.flatten(-2), MM * J.reshape(x.shape[0], n_eq, P)
 
-    x0 = e0[:, idx].clone()
+    x0 = e0[:, cols].clone()
     if scale is None:
         if scaling not in SCALINGS:
             raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
@@ -178,11 +184,12 @@ def identify(
         else:
             scale = torch.ones(P, dtype=dtype)
     scale = scale.to(dtype).expand(B, P)
-    res = least_squares(fun, x0, jac, method=method, scale=scale, mask=free, return_jac=True, **solver_options)
-    errors = _full_errors(e0, idx, res.x)
+    res = least_squares(fun, x0, jac, method=method, scale=scale, mask=free, **solver_options)
+    errors = _full_errors(e0, cols, res.x)
     r = fun(res.x) / MM
     rms = r.reshape(B, N, f)[..., :3].pow(2).mean((-1, -2)).sqrt()
-    Jz = torch.nan_to_num(res.jac) * (scale * free)[:, None, :]
-    cond, _ = condition_numbers(Jz)
+    sv = res.singular_values  # of the scaled free columns: S_1 / S_r over the numerical rank
+    s_r = torch.gather(sv, -1, (res.rank - 1).clamp_min(0)[:, None])[:, 0]
+    cond = sv[:, 0] / s_r
     return IdentificationResult(params=params, x=res.x, errors=errors, mask=free, scale=scale, rms_residual=rms,
                                 cond_scaled=cond, solver=res)

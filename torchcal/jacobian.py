@@ -63,7 +63,82 @@ def _pose_outputs(R, p, R_ref):
     return torch.cat([p, orientation_error(R, R_ref)], dim=-1)
 
 
-def _autograd_jacobian(chain: Chain, q, errors, batch, pose: bool) -> torch.Tensor:
+def _carry_point(chain: Chain, inputs: list):
+    """TCP by carrying the origin of the last frame back through every elementary, tip to base.
+
+    ``inputs[k]`` is ``(cos, sin)`` of a rotation elementary's value or a translation's value,
+    each broadcastable to the batch. Only scalar fields move: the cheapest graph to reverse.
+    """
+    v = [None, None, None]  # None: exactly zero so far
+    for e, J in zip(reversed(chain.elementaries), reversed(inputs)):
+        a = e.axis
+        if e.is_rotation:
+            i, j = (a + 1) % 3, (a + 2) % 3
+            c, s = J
+            vi, vj = v[i], v[j]
+            if vi is None and vj is None:
+                continue
+            if vi is None:
+                v[i], v[j] = -s * vj, c * vj
+            elif vj is None:
+                v[i], v[j] = c * vi, s * vi
+            else:
+                v[i], v[j] = c * vi - s * vj, s * vi + c * vj
+        else:
+            v[a] = J if v[a] is None else v[a] + J
+    return v
+
+
+def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None):
+    """Position Jacobian by autograd: per-pose leaves for every elementary that carries an error
+    (its ``(cos, sin)`` or its translation), one forward pass carrying the tool point, and three
+    reverse passes (batched) give every column for every pose. No per-robot derivative and no
+    contraction is needed: ``d p / d e_k`` is ``d p / d v_k``."""
+    dtype, device = q.dtype, q.device
+    ebatch = errors.shape[:-1]
+    vals = _values(chain, errors.detach(), dtype, device, ebatch)
+    wanted = set(chain.error_names if cols is None else (chain.error_names[c] for c in cols))
+    inputs, leaves, owner = [], [], []
+    with torch.enable_grad():
+        for k, e in enumerate(chain.elementaries):
+            v = vals[..., k]
+            if e.joint is not None:
+                v = q.detach()[..., e.joint] + v
+            if e.error not in wanted:
+                inputs.append((torch.cos(v), torch.sin(v)) if e.is_rotation else v)
+                continue
+            if e.is_rotation:  # trigonometry on the natural shape (per robot for fixed ones), then copied per pose
+                c = torch.cos(v).expand(batch).clone().requires_grad_(True)
+                s = torch.sin(v).expand(batch).clone().requires_grad_(True)
+                inputs.append((c, s))
+                leaves += [c, s]
+            else:
+                t = v.expand(batch).clone().requires_grad_(True)
+                inputs.append(t)
+                leaves.append(t)
+            owner.append(k)
+        x = _carry_point(chain, inputs)
+        zero = torch.zeros(batch, dtype=dtype, device=device)
+        out = torch.stack([zero if c is None else c.expand(batch) for c in x], -1)
+        eye = torch.eye(3, dtype=dtype, device=device).reshape((3,) + (1,) * len(batch) + (3,))
+        grads = torch.autograd.grad(out, leaves, grad_outputs=eye.expand((3,) + out.shape), is_grads_batched=True,
+                                    allow_unused=True)
+    grads = iter(torch.zeros((3,) + batch, dtype=dtype, device=device) if g is None else g for g in grads)
+    columns = {}
+    for k in owner:
+        e = chain.elementaries[k]
+        if e.is_rotation:
+            gc, gs = next(grads), next(grads)
+            c, s = inputs[k]
+            columns[e.error] = gs * c.detach() - gc * s.detach()  # d/dv = cos d/dsin - sin d/dcos
+        else:
+            columns[e.error] = next(grads)
+    names = chain.error_names if cols is None else [chain.error_names[c] for c in cols]
+    J = torch.stack([columns[n] for n in names], -1).movedim(0, -2)
+    return out.detach(), J
+
+
+def _autograd_jacobian(chain: Chain, q, errors, batch, pose: bool):
     """All columns of the Jacobian by autograd, split where the batch structure allows.
 
     The fixed segments depend on the errors only (one per robot): their derivatives
@@ -72,6 +147,8 @@ def _autograd_jacobian(chain: Chain, q, errors, batch, pose: bool) -> torch.Tens
     to one copy per pose and ``f`` reverse passes (f = 3 or 6 outputs) give ``dy/dS_i`` and
     ``dy/dtheta_j`` for all poses at once. The chain rule contracts ``dy/dS_i @ dS_i/de_i``.
     Revolute joints enter through their ``(cos, sin)``, so no trigonometry is redone backwards.
+
+    Returns ``(y, J)``: the outputs of the forward pass (position, or ``(R, p)``) and the Jacobian.
     """
     from torch.func import jacfwd, vmap
 
@@ -159,7 +236,8 @@ def _autograd_jacobian(chain: Chain, q, errors, batch, pose: bool) -> torch.Tens
     inverse = torch.empty(P, dtype=torch.long, device=device)
     inverse[torch.tensor(order, device=device)] = torch.arange(P, device=device)
     J = J[..., inverse]
-    return J
+    y = (R.detach(), p.detach()) if pose else out.detach()
+    return y, J
 
 
 def tcp_and_jacobian(
@@ -189,12 +267,18 @@ def tcp_and_jacobian(
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     errors, cols = _prepare(chain, q, errors, params)
+    return _tcp_and_jacobian(chain, q, errors, cols, method, pose, fd_step)
+
+
+def _tcp_and_jacobian(chain: Chain, q, errors, cols, method="autograd", pose=False, fd_step=1e-6):
+    """:func:`tcp_and_jacobian` without input checks; ``cols`` are column indices."""
     batch = torch.broadcast_shapes(q.shape[:-1], errors.shape[:-1])
     f = 6 if pose else 3
     if method == "autograd":
-        J = _autograd_jacobian(chain, q, errors, batch, pose)[..., cols]
-        R, p = _compose(chain, q, errors)
-        return ((R, p) if pose else p), J
+        if pose:
+            y, J = _autograd_jacobian(chain, q, errors, batch, pose)
+            return y, J[..., cols]
+        return _autograd_position_jacobian(chain, q, errors, batch, cols)
     if method == "analytic":
         Rs, ps, (R, p) = _elementary_frames(chain, q, errors)
         els = chain.elementaries

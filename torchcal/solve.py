@@ -21,6 +21,7 @@ between the residual and a Jacobian column) and ``max_iter``.
 
 from __future__ import annotations
 
+import inspect
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,7 +31,7 @@ import torch
 
 from .errors import ShapeError, check_floating
 
-__all__ = ["Status", "SolverResult", "least_squares", "autograd_jacobian"]
+__all__ = ["Status", "SolverResult", "least_squares", "autograd_jacobian", "singular_values"]
 
 log = logging.getLogger("torchcal")
 
@@ -81,8 +82,12 @@ class SolverResult:
         rank: numerical rank of the scaled Jacobian of the free parameters at ``x``, ``(B,)``.
         n_free: number of free parameters, ``(B,)``.
         mu: final damping, ``(B,)``.
+        singular_values: of the scaled Jacobian of the free parameters at ``x``, descending,
+            ``(B, P)`` (fixed columns give zeros at the end).
         cost_history: ``(B, max_iter + 1)`` cost after every iteration (NaN once stopped), or None.
-        jac: Jacobian at ``x``, ``(B, M, P)`` in the caller's units, or None.
+        jac: Jacobian at the last linearisation point, ``(B, M, P)`` in the caller's units, or None.
+            A problem that stops on ftol/xtol keeps the Jacobian from before its final (converged)
+            step rather than paying one more evaluation; rank and singular values refer to it.
     """
 
     x: torch.Tensor
@@ -94,6 +99,7 @@ class SolverResult:
     rank: torch.Tensor
     n_free: torch.Tensor
     mu: torch.Tensor
+    singular_values: torch.Tensor | None = None
     cost_history: torch.Tensor | None = None
     jac: torch.Tensor | None = None
 
@@ -122,9 +128,32 @@ def autograd_jacobian(fun: Callable[[torch.Tensor], torch.Tensor]):
     return jac
 
 
-def _rank(Jz, mask, rtol):
-    s = torch.linalg.svdvals(Jz * mask[:, None, :])
-    tol = s[:, :1] * (rtol if rtol is not None else max(Jz.shape[-2:]) * torch.finfo(Jz.dtype).eps)
+def _takes_idx(f) -> bool:
+    """Whether a residual/Jacobian callable accepts ``idx`` (then only active problems are computed)."""
+    try:
+        return "idx" in inspect.signature(f).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def singular_values(J: torch.Tensor) -> torch.Tensor:
+    """Singular values of ``J (..., M, P)``, descending, ``(..., P)``.
+
+    From the eigenvalues of ``J^T J`` (several times faster than an SVD for many small
+    problems), accurate while ``s_min / s_max > 1e-6``; where it is not, an SVD recomputes them,
+    so exact rank deficiencies are still resolved to ``eps``.
+    """
+    lam = torch.linalg.eigvalsh(J.transpose(-1, -2) @ J).flip(-1)
+    s = lam.clamp_min(0).sqrt()
+    weak = s[..., -1] <= 1e-6 * s[..., 0]
+    if bool(weak.any()):
+        s = s.clone()
+        s[weak] = torch.linalg.svdvals(J[weak])
+    return s
+
+
+def _rank(s, rtol, shape):
+    tol = s[:, :1] * (rtol if rtol is not None else max(shape) * torch.finfo(s.dtype).eps)
     return (s > tol).sum(-1)
 
 
@@ -153,6 +182,9 @@ def least_squares(
 
     Args:
         fun: residuals, ``x (B, P) -> r (B, M)``; problem ``b`` may depend only on ``x[b]``.
+            If ``fun`` and ``jac`` both accept a keyword ``idx``, they are called as
+            ``fun(x[idx], idx=idx)`` for the still active problems ``idx`` only (much cheaper
+            once most problems have stopped); otherwise on the whole batch.
         x0: initial parameters, ``(B, P)``.
         jac: ``x -> (r, J)`` with ``J (B, M, P)``; default :func:`autograd_jacobian` of ``fun``.
         method: ``"lm"`` (Levenberg-Marquardt) or ``"gn"`` (Gauss-Newton).
@@ -217,91 +249,112 @@ def least_squares(
     if hist is not None:
         hist[:, 0] = cost
 
-    def safe(t):  # keep frozen/failed problems from leaking NaN into batched linear algebra
-        return torch.where(active.reshape((B,) + (1,) * (t.ndim - 1)), t, torch.zeros_like(t))
+    subset = _takes_idx(fun) and _takes_idx(jac)
+
+    def f_at(xa, a):  # residuals of problems ``a`` at ``xa``
+        if subset:
+            return fun(xa, idx=a)
+        return fun(x.index_copy(0, a, xa))[a]
+
+    def j_at(xa, a):
+        if subset:
+            return jac(xa, idx=a)
+        r_full, J_full = jac(x.index_copy(0, a, xa))
+        return r_full[a], J_full[a]
 
     for it in range(max_iter):
-        if not bool(active.any()):
+        a = active.nonzero()[:, 0]  # only the active problems are computed
+        if a.numel() == 0:
             break
-        Jz = safe(J) * (s * freef)[:, None, :]
-        rr = safe(r)
-        g = (Jz.transpose(1, 2) @ rr[..., None])[..., 0]  # (B, P)
-        # gtol: largest |cos| between r and a column of J (MINPACK)
-        cnorm = Jz.norm(dim=1)
-        rnorm = rr.norm(dim=1)
+        whole = a.numel() == B  # no gather while every problem is still running
+        sa, fa = (s, freef) if whole else (s[a], freef[a])
+        Jz = (J if whole else J[a]) * (sa * fa)[:, None, :]
+        ra = r if whole else r[a]
+        g = (Jz.transpose(1, 2) @ ra[..., None])[..., 0]
+        JtJ = Jz.transpose(1, 2) @ Jz
+        # gtol: largest |cos| between r and a column of J (MINPACK); column norms from diag(J^T J)
+        rnorm = ra.norm(dim=1)
+        cnorm = torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(0).sqrt()
         cos = (g.abs() / (cnorm * rnorm[:, None]).clamp_min(torch.finfo(dtype).tiny)).amax(-1)
-        gdone = active & ((rnorm == 0) | (cos <= gtol))
-        status[gdone] = int(Status.GTOL)
-        active = active & ~gdone
-        if not bool(active.any()):
+        gdone = (rnorm == 0) | (cos <= gtol)
+        if bool(gdone.any()):
+            status[a[gdone]] = int(Status.GTOL)
+            active[a[gdone]] = False
+            keep = ~gdone
+            a, sa, fa, Jz, ra, g, JtJ = a[keep], sa[keep], fa[keep], Jz[keep], ra[keep], g[keep], JtJ[keep]
+        if a.numel() == 0:
             break
-        fixed_diag = eyeP * (1.0 - freef)[:, None, :]
+        n = a.numel()
         if method == "lm":
-            A = Jz.transpose(1, 2) @ Jz
+            A = JtJ
             D = torch.diag_embed(torch.diagonal(A, dim1=1, dim2=2).clamp_min(1e-300)) if damping == "marquardt" else eyeP
-            A = A + mu[:, None, None] * D * freef[:, None, :] * freef[:, :, None] + fixed_diag
+            A = A + mu[a, None, None] * D * fa[:, None, :] * fa[:, :, None] + eyeP * (1.0 - fa)[:, None, :]
             L, info = torch.linalg.cholesky_ex(A)
             ok = info == 0
-            L = torch.where(ok[:, None, None], L, eyeP.expand(B, P, P))
+            L = torch.where(ok[:, None, None], L, eyeP.expand(n, P, P))
             dz = -torch.cholesky_solve(g[..., None], L)[..., 0]
         else:
-            dz = torch.linalg.lstsq(Jz, -rr[..., None], driver="gelsd" if Jz.device.type == "cpu" else None).solution[..., 0]
+            dz = torch.linalg.lstsq(Jz, -ra[..., None], driver="gelsd" if Jz.device.type == "cpu" else None).solution[..., 0]
             ok = torch.isfinite(dz).all(-1)
-        dz = torch.where(ok[:, None], dz, torch.zeros_like(dz)) * freef
-        zn = (x / s).norm(dim=-1)
-        small = ok & (dz.norm(dim=-1) <= xtol * (xtol + zn))
+        dz = torch.where(ok[:, None], dz, torch.zeros_like(dz)) * fa
+        small = ok & (dz.norm(dim=-1) <= xtol * (xtol + (x[a] / sa).norm(dim=-1)))
         if method == "gn":
-            bad = active & ~ok
-            status[bad] = int(Status.SINGULAR)
-            active = active & ~bad
-        if not bool(active.any()):
-            break
-        x_try = torch.where(active[:, None], x + s * dz, x)
-        r_try = fun(x_try)
+            status[a[~ok]] = int(Status.SINGULAR)
+            active[a[~ok]] = False
+            a, sa, dz, small = a[ok], sa[ok], dz[ok], small[ok]
+            ok = ok[ok]
+            if a.numel() == 0:
+                break
+        x_try = x[a] + sa * dz
+        r_try = f_at(x_try, a)
         cost_try = 0.5 * (r_try * r_try).sum(-1)
-        nfev = nfev + active.long()
-        n_iter = n_iter + active.long()
+        nfev[a] += 1
+        n_iter[a] += 1
+        cost_a = cost[a]
+        finite = torch.isfinite(cost_try)
+        accept = (ok & finite & (cost_try < cost_a)) if method == "lm" else finite
+        ftol_ok = accept & (cost_a - cost_try <= ftol * cost_a)
+        acc = a[accept]
+        x[acc] = x_try[accept]
+        cost[acc] = cost_try[accept]
         if method == "lm":
-            accept = active & ok & torch.isfinite(cost_try) & (cost_try < cost)
+            mu[a] = torch.where(accept, mu[a] / factor, mu[a] * factor)
+            failed = mu[a] > mu_max
+            status[a[failed]] = int(Status.NO_PROGRESS)
         else:
-            accept = active & torch.isfinite(cost_try)
-        reduction = cost - cost_try
-        ftol_ok = accept & (reduction <= ftol * cost)
-        x = torch.where(accept[:, None], x_try, x)
-        cost = torch.where(accept, cost_try, cost)
-        if method == "lm":
-            mu = torch.where(accept, mu / factor, torch.where(active, mu * factor, mu))
-            stuck = active & (mu > mu_max)
-            status[stuck] = int(Status.NO_PROGRESS)
-            active = active & ~stuck
-        else:
-            nonfinite = active & ~torch.isfinite(cost_try)
-            status[nonfinite] = int(Status.NONFINITE)
-            active = active & ~nonfinite
-        # a small step ends the problem whether or not it was accepted (at the rounding floor
-        # no step is accepted any more); it was taken if it reduced the cost
-        xtol_ok = active & small
-        status[ftol_ok & xtol_ok] = int(Status.FTOL_XTOL)
-        status[ftol_ok & ~xtol_ok] = int(Status.FTOL)
-        status[xtol_ok & ~ftol_ok] = int(Status.XTOL)
-        active = active & ~ftol_ok & ~xtol_ok
-        if bool(accept.any()):
-            r_new, J_new = jac(x)
-            njev = njev + accept.long()
-            r = torch.where(accept[:, None], r_new, r)
-            J = torch.where(accept[:, None, None], J_new, J)
-            bad = accept & ~(torch.isfinite(J_new).flatten(1).all(-1))
+            failed = ~finite
+            status[a[failed]] = int(Status.NONFINITE)
+        # a small step ends the problem whether or not it was accepted (at the rounding floor no
+        # step is accepted any more); it was taken if it reduced the cost
+        xtol_ok = small & ~failed
+        status[a[ftol_ok & xtol_ok]] = int(Status.FTOL_XTOL)
+        status[a[ftol_ok & ~xtol_ok]] = int(Status.FTOL)
+        status[a[xtol_ok & ~ftol_ok]] = int(Status.XTOL)
+        done = failed | ftol_ok | xtol_ok
+        active[a[done]] = False
+        # problems that stop now keep the Jacobian of their last linearisation point (one
+        # converged step away: the same rank and condition), only their residual moves on
+        fin = accept & done
+        r[a[fin]] = r_try[fin]
+        acc = a[accept & ~done]
+        if acc.numel():
+            r_new, J_new = j_at(x[acc], acc)
+            njev[acc] += 1
+            r[acc] = r_new
+            J[acc] = J_new
+            bad = acc[~torch.isfinite(J_new.sum((1, 2)))]  # any NaN/Inf makes the sum non-finite
             status[bad] = int(Status.NONFINITE)
-            active = active & ~bad
+            active[bad] = False
         if hist is not None:
-            hist[:, it + 1] = torch.where(active | accept, cost, torch.full_like(cost, float("nan")))
+            hist[a, it + 1] = cost[a]
         if callback is not None:
             callback(it, x, cost, active)
         log.debug("iteration %d: %d active, mean cost %.3e", it, int(active.sum()), float(cost.mean()))
 
     converged = status > 0
-    rank = _rank(torch.where(torch.isfinite(J), J, torch.zeros_like(J)) * s[:, None, :], freef, rank_rtol)
+    sv = singular_values(torch.where(torch.isfinite(J), J, torch.zeros_like(J)) * (s * freef)[:, None, :])
+    rank = _rank(sv, rank_rtol, J.shape[-2:])
     deficient = converged & (rank < n_free)
     status[deficient] = int(Status.RANK_DEFICIENT)
     return SolverResult(x=x, cost=cost, status=status, n_iter=n_iter, nfev=nfev, njev=njev, rank=rank,
-                        n_free=n_free, mu=mu, cost_history=hist, jac=J if return_jac else None)
+                        n_free=n_free, mu=mu, singular_values=sv, cost_history=hist, jac=J if return_jac else None)
