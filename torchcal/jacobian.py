@@ -25,6 +25,7 @@ from .kinematics import (
     _compose,
     _elementary_frames,
     _joint_values,
+    _signed,
     _apply,
     _components,
     _identity,
@@ -103,7 +104,7 @@ def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None):
         for k, e in enumerate(chain.elementaries):
             v = vals[..., k]
             if e.joint is not None:
-                v = q.detach()[..., e.joint] + v
+                v = _signed(q.detach()[..., e.joint], e) + v
             if e.error not in wanted:
                 inputs.append((torch.cos(v), torch.sin(v)) if e.is_rotation else v)
                 continue

@@ -125,12 +125,15 @@ class Elementary:
         nominal: nominal value, m or rad.
         joint: index of the joint variable added to the value, or None for a fixed transform.
         error: name of the error parameter added to the value, or None.
+        direction: +1 or -1, the sign with which the joint variable enters (a URDF axis of
+            ``(0, -1, 0)`` is ``ry`` with direction -1).
     """
 
     kind: str
     nominal: float = 0.0
     joint: int | None = None
     error: str | None = None
+    direction: int = 1
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -139,6 +142,8 @@ class Elementary:
             raise ValueError(f"Elementary.nominal must be finite, got {self.nominal}")
         if self.joint is not None and self.joint < 0:
             raise ValueError(f"Elementary.joint must be a joint index >= 0, got {self.joint}")
+        if self.direction not in (1, -1):
+            raise ValueError(f"Elementary.direction must be +1 or -1, got {self.direction}")
 
     @property
     def axis(self) -> int:
@@ -165,6 +170,7 @@ class Chain:
         links: the links, first (world/base side) to last (tool side).
         joint_limits: per joint ``(lower, upper)`` in rad, or None.
         name: a label for reports.
+        meta: where the chain came from (e.g. the URDF and its joint names, for export).
 
     Derived:
         n_joints, error_names (in order of appearance), n_params.
@@ -173,6 +179,7 @@ class Chain:
     links: tuple[Link, ...]
     joint_limits: tuple[tuple[float, float], ...] | None = None
     name: str = "chain"
+    meta: dict = field(default_factory=dict, repr=False, compare=False)
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -323,7 +330,11 @@ def _segment_frames(chain: Chain, vals: torch.Tensor, ebatch) -> list:
 def _joint_values(chain: Chain, q: torch.Tensor, vals: torch.Tensor) -> list:
     """Value of every joint elementary (joint variable + nominal + error), one tensor per joint."""
     els = chain.elementaries
-    return [q[..., els[k].joint] + vals[..., k] for k, _ in chain._segments[1:]]
+    return [_signed(q[..., els[k].joint], els[k]) + vals[..., k] for k, _ in chain._segments[1:]]
+
+
+def _signed(qj: torch.Tensor, e: Elementary) -> torch.Tensor:
+    return qj if e.direction == 1 else -qj
 
 
 def _through_joints(chain: Chain, thetas: list, segs: list, batch, dtype, device):
@@ -416,7 +427,7 @@ def _elementary_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | Non
     for k, e in enumerate(chain.elementaries):
         Rs.append(R)
         ps.append(p)
-        v = vals[..., k] + (q[..., e.joint] if e.joint is not None else 0.0)
+        v = vals[..., k] + (_signed(q[..., e.joint], e) if e.joint is not None else 0.0)
         R, p = _apply(R, p, e, v.expand(batch))
     return Rs, ps, (R, p)
 

@@ -123,7 +123,7 @@ def _joint_jacobian(chain: Chain, q: torch.Tensor, joints: Sequence[int]):
     for j in joints:
         k = next(i for i, e in enumerate(chain.elementaries) if e.joint == j)
         e = chain.elementaries[k]
-        axis = Rs[k][..., :, e.axis]
+        axis = Rs[k][..., :, e.axis] * e.direction
         cols.append(torch.linalg.cross(axis, p - ps[k]) if e.is_rotation else axis)
     return p, torch.stack(cols, -1)
 

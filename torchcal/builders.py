@@ -1,0 +1,369 @@
+"""Calibration models of any serial robot: DH and modified-DH tables, URDF, and the reduction of a
+complete error model to the parameters that can be identified from a given kind of data.
+
+Error models
+------------
+* ``dh_chain`` (standard or modified DH): per link the four DH errors ``dtheta_i dd_i da_i
+  dalpha_i``; where two consecutive joint axes are parallel (or within ``parallel_tol`` of it)
+  DH is discontinuous, so the link gets Hayati's ``beta_i`` (a rotation about y) and loses
+  ``dd_i`` (standard DH; the paper's eq. 22 does the same for the PUMA's joint 2). A base frame
+  with 6 errors and a tool point with 3 (+3 orientation) errors close the chain.
+* ``urdf_chain``: the *complete* model -- every movable joint's origin carries all six errors,
+  translations ``<joint>.x .y .z`` and small rotations ``<joint>.rx .ry .rz`` about the origin's
+  own axes after its nominal ``rpy`` (rpy errors themselves lock at pitch = +-90 deg, which UR
+  URDFs use), and every joint an offset ``<joint>.q``; the tool (marker) point carries
+  ``tool.x .y .z`` (and ``tool.yaw .pitch .roll``).
+
+Both are deliberately redundant; :func:`identifiable_parameters` reduces them.
+
+Reduction rule (deterministic, the same in float32 and float64): over ``n_poses`` random
+configurations inside the joint limits, columns of the scaled identification Jacobian are
+taken in model order (base to tool), and a parameter is kept unless its column is, to a
+relative ``rtol``, a combination of the columns already kept. The kept set is therefore the
+first basis of the column space in model order: of a dependent group such as (base yaw,
+joint-1 offset) the parameter nearer the base stays. Each removed parameter is reported with
+the kept parameters it duplicates.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from .errors import ShapeError
+from .identifiability import random_joint_configurations
+from .jacobian import tcp_and_jacobian
+from .kinematics import Chain, Elementary, Link, _apply, _identity
+
+__all__ = ["dh_chain", "urdf_chain", "Reduction", "identifiable_parameters", "export_urdf", "load_robot",
+           "URDFError"]
+
+
+class URDFError(ValueError):
+    """A URDF that cannot be used as a serial calibration chain."""
+
+
+def _rpy_to_matrix(r, p, y):
+    c = torch.tensor([math.cos(r), math.cos(p), math.cos(y)], dtype=torch.float64)
+    s = torch.tensor([math.sin(r), math.sin(p), math.sin(y)], dtype=torch.float64)
+    Rx = torch.tensor([[1, 0, 0], [0, c[0], -s[0]], [0, s[0], c[0]]], dtype=torch.float64)
+    Ry = torch.tensor([[c[1], 0, s[1]], [0, 1, 0], [-s[1], 0, c[1]]], dtype=torch.float64)
+    Rz = torch.tensor([[c[2], -s[2], 0], [s[2], c[2], 0], [0, 0, 1]], dtype=torch.float64)
+    return Rz @ Ry @ Rx
+
+
+def _tool_elementaries(tool, pose: bool, named="tool"):
+    x, y, z = tool
+    els = [Elementary("tx", x, error=f"{named}.x"), Elementary("ty", y, error=f"{named}.y"),
+           Elementary("tz", z, error=f"{named}.z")]
+    if pose:
+        els += [Elementary("rz", 0.0, error=f"{named}.yaw"), Elementary("ry", 0.0, error=f"{named}.pitch"),
+                Elementary("rx", 0.0, error=f"{named}.roll")]
+    return els
+
+
+def _base_elementaries(base, named="base"):
+    x, y, z, roll, pitch, yaw = base
+    return [Elementary("tx", x, error=f"{named}.x"), Elementary("ty", y, error=f"{named}.y"),
+            Elementary("tz", z, error=f"{named}.z"), Elementary("rz", yaw, error=f"{named}.yaw"),
+            Elementary("ry", pitch, error=f"{named}.pitch"), Elementary("rx", roll, error=f"{named}.roll")]
+
+
+def dh_chain(rows: Sequence[Sequence[float]], *, convention: str = "standard", joint_types: str | None = None,
+             base: Sequence[float] = (0, 0, 0, 0, 0, 0), tool: Sequence[float] = (0, 0, 0), tool_orientation: bool = False,
+             limits: Sequence[Sequence[float]] | None = None, parallel_tol: float = math.radians(1.0),
+             name: str = "dh") -> Chain:
+    """A calibration chain from a DH table (SI: m, rad).
+
+    Args:
+        rows: per joint ``(theta_offset, d, a, alpha)``; standard DH uses
+            ``Rz(theta) Tz(d) Tx(a) Rx(alpha)`` for link i, modified (Craig) DH
+            ``Rx(alpha_{i-1}) Tx(a_{i-1}) Rz(theta_i) Tz(d_i)`` with row i holding
+            ``(theta_offset_i, d_i, a_{i-1}, alpha_{i-1})``.
+        convention: ``"standard"`` or ``"modified"``.
+        joint_types: a string of ``R``/``P`` per joint (default all revolute); a prismatic joint's
+            variable adds to ``d``.
+        base: ``(x, y, z, roll, pitch, yaw)`` of the base frame in the world, m and rad.
+        tool: tool point in the last frame, m. tool_orientation: add tool orientation errors.
+        limits: per joint ``(lower, upper)``, rad or m (default +-pi for revolute, +-1 m prismatic).
+        parallel_tol: consecutive axes closer than this to parallel get Hayati's beta.
+    """
+    if convention not in ("standard", "modified"):
+        raise ValueError(f"convention must be 'standard' or 'modified', got {convention!r}")
+    n = len(rows)
+    types = joint_types or "R" * n
+    if len(types) != n or set(types) - {"R", "P"}:
+        raise ValueError(f"joint_types must be {n} characters of R/P, got {types!r}")
+    E = Elementary
+    links = [Link("base", tuple(_base_elementaries(base)))]
+    for i, row in enumerate(rows):
+        if len(row) != 4:
+            raise ShapeError(f"DH row {i + 1} must be (theta_offset, d, a, alpha), got {row}")
+        th, d, a, al = map(float, row)
+        j = i + 1
+        revolute = types[i] == "R"
+        joint = E("rz", th, joint=i, error=f"dtheta{j}") if revolute else E("rz", th, error=f"dtheta{j}")
+        slide = E("tz", d, error=f"dd{j}") if revolute else E("tz", d, joint=i, error=f"dd{j}")
+        if convention == "standard":
+            parallel = abs(math.sin(al)) < math.sin(parallel_tol) and i < n - 1
+            if parallel and revolute:  # Hayati: beta about y replaces the ill-defined d error
+                els = (joint, E("tz", d), E("tx", a, error=f"da{j}"), E("rx", al, error=f"dalpha{j}"),
+                       E("ry", 0.0, error=f"dbeta{j}"))
+            else:
+                els = (joint, slide, E("tx", a, error=f"da{j}"), E("rx", al, error=f"dalpha{j}"))
+        else:
+            els = (E("rx", al, error=f"dalpha{j - 1}"), E("tx", a, error=f"da{j - 1}"), joint, slide)
+        links.append(Link(f"link{j}", els))
+    links.append(Link("tool", tuple(_tool_elementaries(tool, tool_orientation))))
+    lim = tuple(tuple(map(float, l)) for l in limits) if limits is not None else \
+        tuple((-math.pi, math.pi) if t == "R" else (-1.0, 1.0) for t in types)
+    return Chain(tuple(links), lim, name=name, meta={"kind": "dh", "convention": convention})
+
+
+# ----------------------------------------------------------------------------------------------
+# URDF
+# ----------------------------------------------------------------------------------------------
+def _floats(text, n, what):
+    vals = [float(v) for v in (text or " ".join(["0"] * n)).split()]
+    if len(vals) != n:
+        raise URDFError(f"{what}: expected {n} numbers, got {text!r}")
+    return vals
+
+
+def _urdf_path(root: ET.Element, tip: str, base: str | None):
+    links = {l.get("name") for l in root.findall("link")}
+    if tip not in links:
+        raise URDFError(f"tip link {tip!r} is not in the URDF; its links are {sorted(links)}")
+    parent_joint = {}
+    for j in root.findall("joint"):
+        child = j.find("child").get("link")
+        if child in parent_joint:
+            raise URDFError(f"link {child!r} has two parent joints: the URDF is not a tree (a loop?)")
+        parent_joint[child] = j
+    path, link, seen = [], tip, set()
+    while link in parent_joint and link != base:
+        if link in seen:
+            raise URDFError(f"the joints from {tip!r} loop back through {link!r}")
+        seen.add(link)
+        j = parent_joint[link]
+        path.append(j)
+        link = j.find("parent").get("link")
+    if base is not None and link != base:
+        raise URDFError(f"base link {base!r} is not above tip {tip!r}; the chain from {tip!r} ends at {link!r}")
+    return link, path[::-1]
+
+
+def urdf_chain(urdf: str | Path, tip: str, *, base: str | None = None, tool: Sequence[float] = (0.0, 0.0, 0.0),
+               tool_orientation: bool = False, name: str | None = None) -> Chain:
+    """The complete calibration model of the serial chain from ``base`` to ``tip`` in a URDF.
+
+    The structure is read with pytorch-kinematics (which also validates the file) and every
+    number again from the XML in float64 (pytorch-kinematics keeps float32).
+
+    Args:
+        urdf: URDF text or a path to it.
+        tip: the last link (the tool point is given in its frame). base: the first link
+            (default the root of the tree).
+        tool: tool / marker point in the tip frame, m. tool_orientation: add its orientation errors.
+    """
+    text = Path(urdf).read_text() if not str(urdf).lstrip().startswith("<") else str(urdf)
+    try:
+        root = ET.fromstring(text.encode())
+    except ET.ParseError as exc:
+        raise URDFError(f"not valid XML: {exc}") from None
+    root_link, path = _urdf_path(root, tip, base)
+    try:
+        import pytorch_kinematics as pk
+
+        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+            pk.build_serial_chain_from_urdf(text.encode(), tip, root_link_name=root_link)
+    except ImportError:  # pragma: no cover - pytorch-kinematics is a dependency
+        pass
+    except Exception as exc:
+        raise URDFError(f"pytorch-kinematics cannot read the chain {root_link!r} -> {tip!r}: {exc}") from None
+    E = Elementary
+    links, limits, joint_names = [], [], []
+    for j in path:
+        jname, jtype = j.get("name"), j.get("type")
+        if jtype in ("floating", "planar"):
+            raise URDFError(f"joint {jname!r} is {jtype}: only revolute, continuous, prismatic and fixed joints "
+                            "can be part of a serial calibration chain")
+        o = j.find("origin")
+        xyz = _floats(o.get("xyz") if o is not None else None, 3, f"joint {jname!r} origin xyz")
+        rpy = _floats(o.get("rpy") if o is not None else None, 3, f"joint {jname!r} origin rpy")
+        movable = jtype in ("revolute", "continuous", "prismatic")
+        # nominal origin Trans(xyz) Rz(yaw) Ry(pitch) Rx(roll), then small rotation errors about the
+        # origin's own axes: no gimbal lock at pitch = +-90 deg (as in UR URDFs), unlike rpy errors
+        els = [E("tx", xyz[0], error=f"{jname}.x"), E("ty", xyz[1], error=f"{jname}.y"),
+               E("tz", xyz[2], error=f"{jname}.z"), E("rz", rpy[2]), E("ry", rpy[1]), E("rx", rpy[0]),
+               E("rx", 0.0, error=f"{jname}.rx"), E("ry", 0.0, error=f"{jname}.ry"), E("rz", 0.0, error=f"{jname}.rz")]
+        if not movable:
+            els = [E(e.kind, e.nominal) for e in els]  # a fixed joint is rigid: its errors go to neighbours
+        else:
+            ax = j.find("axis")
+            axis = _floats(ax.get("xyz") if ax is not None else "1 0 0", 3, f"joint {jname!r} axis")
+            norm = math.sqrt(sum(a * a for a in axis))
+            axis = [a / norm for a in axis]
+            kind = "r" if jtype != "prismatic" else "t"
+            k = len(joint_names)
+            principal = [i for i, a in enumerate(axis) if abs(a) > 1 - 1e-12]
+            if principal:
+                i = principal[0]
+                els.append(E(kind + "xyz"[i], 0.0, joint=k, error=f"{jname}.q", direction=1 if axis[i] > 0 else -1))
+            else:  # a general axis: turn z onto it, move along/about z, turn back
+                yaw, pitch = math.atan2(axis[1], axis[0]), math.acos(max(-1.0, min(1.0, axis[2])))
+                els += [E("rz", yaw), E("ry", pitch), E(kind + "z", 0.0, joint=k, error=f"{jname}.q"),
+                        E("ry", -pitch), E("rz", -yaw)]
+            lim = j.find("limit")
+            if jtype == "continuous" or lim is None:
+                limits.append((-math.pi, math.pi) if kind == "r" else (-1.0, 1.0))
+            else:
+                limits.append((float(lim.get("lower", -math.pi)), float(lim.get("upper", math.pi))))
+            joint_names.append(jname)
+        links.append(Link(jname, tuple(els)))
+    if not joint_names:
+        raise URDFError(f"no movable joint between {root_link!r} and {tip!r}")
+    links.append(Link("tool", tuple(_tool_elementaries(tool, tool_orientation))))
+    return Chain(tuple(links), tuple(limits), name=name or f"urdf:{tip}",
+                 meta={"kind": "urdf", "urdf": text, "tip": tip, "base": root_link, "joints": joint_names,
+                       "path": [j.get("name") for j in path], "tool": tuple(tool)})
+
+
+# ----------------------------------------------------------------------------------------------
+# Reduction to an identifiable set
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Reduction:
+    """Outcome of :func:`identifiable_parameters`.
+
+    ``kept`` identifiable parameters (model order); ``removed`` with, for each, the kept
+    parameters it duplicates (``groups``); ``rank`` of the full model's Jacobian; ``cond``
+    the scaled condition number of the kept columns.
+    """
+
+    kept: tuple[str, ...]
+    removed: tuple[str, ...]
+    groups: tuple[tuple[str, ...], ...]
+    rank: int
+    cond: float
+    data: str
+
+    def to_dict(self):
+        return {"data": self.data, "n_identifiable": len(self.kept), "kept": list(self.kept),
+                "removed": list(self.removed), "groups": [list(g) for g in self.groups], "rank": self.rank,
+                "cond_scaled": self.cond}
+
+
+def identifiable_parameters(chain: Chain, data: str = "position", *, params: Sequence[str] | None = None,
+                            n_poses: int = 256, seed: int = 0, rtol: float | None = None,
+                            dtype=torch.float64) -> Reduction:
+    """Reduce a (redundant) error model to the parameters identifiable from ``data`` (module docstring).
+
+    Args:
+        data: ``"position"`` (3 equations a pose) or ``"pose"`` (6).
+        params: candidate parameters (default all of the chain's); tool orientation errors are
+            dropped for position data whatever the rule says (they never move the point).
+        rtol: relative residual below which a column counts as dependent; default
+            ``max(1e-6, 1000 eps(dtype))``.
+    """
+    if data not in ("position", "pose"):
+        raise ValueError(f"data must be 'position' or 'pose', got {data!r}")
+    names = list(params) if params is not None else list(chain.error_names)
+    q = random_joint_configurations(chain, n_poses, torch.Generator().manual_seed(seed), dtype=dtype)
+    J = tcp_and_jacobian(chain, q, torch.zeros(chain.n_params, dtype=dtype), names, pose=data == "pose")[1]
+    J = J.reshape(-1, len(names))
+    norms = J.norm(dim=0)
+    rt = rtol if rtol is not None else max(1e-6, 1000 * torch.finfo(dtype).eps)
+    kept, removed, groups = [], [], []
+    Q = torch.zeros(J.shape[0], 0, dtype=dtype)
+    for i, n in enumerate(names):
+        col = J[:, i]
+        if float(norms[i]) == 0.0:
+            removed.append(n)
+            groups.append((n,))
+            continue
+        resid = col - Q @ (Q.T @ col)
+        resid = resid - Q @ (Q.T @ resid)  # re-orthogonalise (classical Gram-Schmidt twice)
+        if float(resid.norm()) > rt * float(norms[i]):
+            kept.append(i)
+            Q = torch.cat([Q, (resid / resid.norm())[:, None]], 1)
+        else:
+            coef = torch.linalg.lstsq(J[:, kept], col[:, None]).solution[:, 0] * norms[kept] / norms[i]
+            partners = [names[k] for k, c in zip(kept, coef.tolist()) if abs(c) > 1e-3]
+            removed.append(n)
+            groups.append(tuple([n] + partners))
+    Js = J[:, kept] / norms[kept]
+    s = torch.linalg.svdvals(Js)
+    return Reduction(kept=tuple(names[k] for k in kept), removed=tuple(removed), groups=tuple(groups),
+                     rank=len(kept), cond=float(s[0] / s[-1]), data=data)
+
+
+# ----------------------------------------------------------------------------------------------
+# Export
+# ----------------------------------------------------------------------------------------------
+def _origin_of(chain: Chain, link: Link, errors: torch.Tensor):
+    """The corrected URDF origin of a link built by :func:`urdf_chain`: every elementary of the link
+    at joint value zero, errors folded in (a joint offset becomes a turn about the joint axis)."""
+    R, p = _identity(torch.Size(), torch.float64, None)
+    for el in link.elementaries:
+        v = torch.tensor(el.nominal, dtype=torch.float64)
+        if el.error is not None:
+            v = v + errors[chain.error_names.index(el.error)]
+        R, p = _apply(R, p, el, v)
+    return R, p
+
+
+def export_urdf(chain: Chain, errors: torch.Tensor) -> str:
+    """The original URDF with every joint origin of the chain corrected by ``errors`` (SI), the
+    structure unchanged. A joint offset error is folded into the origin as a rotation (or
+    translation) about (along) the joint axis; the tool point is not part of a URDF."""
+    from .urdf import matrix_to_xyz_rpy
+
+    if chain.meta.get("kind") != "urdf":
+        raise ValueError("export_urdf needs a chain built by urdf_chain (it rewrites that URDF)")
+    root = ET.fromstring(chain.meta["urdf"].encode())
+    joints = {j.get("name"): j for j in root.findall("joint")}
+    e = errors.detach().to(torch.float64).reshape(-1)
+    for link in chain.links:
+        if link.name not in joints:
+            continue
+        R, p = _origin_of(chain, link, e)
+        xyz, rpy = matrix_to_xyz_rpy(R, p)
+        o = joints[link.name].find("origin")
+        if o is None:
+            o = ET.SubElement(joints[link.name], "origin")
+        o.set("xyz", " ".join(f"{v:.17g}" for v in xyz))
+        o.set("rpy", " ".join(f"{v:.17g}" for v in rpy))
+    return ET.tostring(root, encoding="unicode")
+
+
+def load_robot(spec: str, *, tip: str | None = None, tool: Sequence[float] | None = None):
+    """A chain from a CLI-style spec: ``puma560``, ``dh:FILE.json`` or ``urdf:FILE.urdf`` (with ``tip``).
+
+    A DH JSON holds ``{"convention": "standard", "rows": [[theta_offset, d, a, alpha], ...]}`` in
+    m and rad, optionally ``joint_types``, ``base``, ``tool``, ``limits``.
+    """
+    import json
+
+    if spec == "puma560":
+        from .robots import puma560
+
+        return puma560(tool=tool)
+    kind, _, path = spec.partition(":")
+    if kind == "dh":
+        cfg = json.loads(Path(path).read_text())
+        return dh_chain(cfg["rows"], convention=cfg.get("convention", "standard"), joint_types=cfg.get("joint_types"),
+                        base=cfg.get("base", (0, 0, 0, 0, 0, 0)), tool=tool if tool is not None else cfg.get("tool", (0, 0, 0)),
+                        limits=cfg.get("limits"), name=Path(path).stem)
+    if kind == "urdf":
+        if not tip:
+            raise ValueError("a URDF robot needs --tip LINK (the link the tool point is given in)")
+        return urdf_chain(path, tip, tool=tool if tool is not None else (0.0, 0.0, 0.0))
+    raise ValueError(f"robot must be 'puma560', 'dh:FILE.json' or 'urdf:FILE.urdf', got {spec!r}")
