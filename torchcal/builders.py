@@ -179,6 +179,10 @@ def urdf_chain(urdf: str | Path, tip: str, *, base: str | None = None, tool: Seq
     except ET.ParseError as exc:
         raise URDFError(f"not valid XML: {exc}") from None
     root_link, path = _urdf_path(root, tip, base)
+    for j in path:
+        if j.get("type") in ("floating", "planar"):
+            raise URDFError(f"joint {j.get('name')!r} is {j.get('type')}: only revolute, continuous, prismatic and "
+                            "fixed joints can be part of a serial calibration chain")
     try:
         import pytorch_kinematics as pk
 
@@ -192,9 +196,6 @@ def urdf_chain(urdf: str | Path, tip: str, *, base: str | None = None, tool: Seq
     links, limits, joint_names = [], [], []
     for j in path:
         jname, jtype = j.get("name"), j.get("type")
-        if jtype in ("floating", "planar"):
-            raise URDFError(f"joint {jname!r} is {jtype}: only revolute, continuous, prismatic and fixed joints "
-                            "can be part of a serial calibration chain")
         o = j.find("origin")
         xyz = _floats(o.get("xyz") if o is not None else None, 3, f"joint {jname!r} origin xyz")
         rpy = _floats(o.get("rpy") if o is not None else None, 3, f"joint {jname!r} origin rpy")

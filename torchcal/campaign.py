@@ -34,7 +34,7 @@ from .robots import puma560_params
 from .scenario import CampaignConfig, Scenario, derive_seed, parse_model
 from .simulate import measure, move, noise_covariance, predicted_covariance, predicted_errors
 
-__all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans"]
+__all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans", "RobotCampaignResult", "run_robot_campaign"]
 
 METRICS = ("after_mean", "after_max", "after_rms", "before_mean", "before_max", "floor_mean", "floor_max")
 
@@ -281,3 +281,71 @@ def _prediction(chain, config, plan, eval_plans, base, masks, model_params, est,
                          "bias_observed": float("nan")})
     return pd.DataFrame(rows)
 
+
+
+@dataclass(frozen=True)
+class RobotCampaignResult:
+    """Outcome of :func:`run_robot_campaign`: long-format ``frame`` (``trial, n_points, metric,
+    value_mm``), the identified parameters ``params`` and the reduction that chose them."""
+
+    frame: object
+    params: tuple[str, ...]
+    reduction: object
+    estimates: torch.Tensor
+    truth: torch.Tensor
+    status: torch.Tensor
+    wall_time_s: float
+
+    def summary(self):
+        d = self.frame.groupby(["n_points", "metric"]).value_mm.mean().unstack("metric").reset_index()
+        return d
+
+
+def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: int = 50, data: str = "position",
+                       repeatability: float = 5e-5, joint_noise_std=None, true_error_std=None, params=None,
+                       seed: int = 0, q_meas=None, q_eval=None) -> RobotCampaignResult:
+    """Simulated calibrations of any chain, scored on held-out poses against the noise floor.
+
+    Measurement and evaluation poses are random configurations inside the joint limits (or the
+    given ``q_meas (N, n)`` / ``q_eval``); the true robot draws every error parameter per trial
+    from ``N(0, std)`` (``true_error_std``: ``{"length": m, "angle": rad}``, default 0.5 mm and
+    0.05 deg); ``params`` default to :func:`torchcal.builders.identifiable_parameters` for
+    ``data``. Joint noise defaults to 0.002 deg on every joint.
+    """
+    import pandas as pd
+
+    from .builders import identifiable_parameters
+    from .identifiability import random_joint_configurations
+
+    red = identifiable_parameters(chain, data) if params is None else None
+    params = tuple(params) if params is not None else red.kept
+    std = {"length": 5e-4, "angle": math.radians(0.05), **(true_error_std or {})}
+    js = torch.full((chain.n_joints,), math.radians(0.002), dtype=torch.float64) if joint_noise_std is None else \
+        torch.as_tensor(joint_noise_std, dtype=torch.float64)
+    n_list = (n_points,) if isinstance(n_points, int) else tuple(n_points)
+    g = torch.Generator().manual_seed(derive_seed(seed, chain.name, "poses"))
+    qm_all = q_meas if q_meas is not None else random_joint_configurations(chain, max(n_list), g)
+    qe = q_eval if q_eval is not None else random_joint_configurations(chain, eval_points, g)
+    kinds = torch.tensor([e.is_rotation for e in chain.elementaries if e.error is not None])
+    rows, t0 = [], time.perf_counter()
+    for n in n_list:
+        qm = qm_all[:n]
+        gen = torch.Generator().manual_seed(derive_seed(seed, chain.name, n))
+        truth = torch.randn(trials, chain.n_params, generator=gen, dtype=torch.float64) * \
+            torch.where(kinds, std["angle"], std["length"])
+        dq = torch.randn(trials, 1, n, chain.n_joints, generator=gen, dtype=torch.float64) * js
+        noise = torch.randn(trials, 1, n, 3, generator=gen, dtype=torch.float64) * (repeatability / math.sqrt(3))
+        meas = measure(chain, qm, truth, dq, noise)
+        res = identify(chain, qm, meas, params, scaling="jac")
+        dqe = torch.randn(trials, qe.shape[0], chain.n_joints, generator=gen, dtype=torch.float64) * js
+        actual = move(chain, qe, truth, dqe)
+        after = (actual - _tcp(chain, qe, res.errors[:, None])).norm(dim=-1) * 1e3
+        floor = (actual - _tcp(chain, qe, truth[:, None])).norm(dim=-1) * 1e3
+        before = (actual - _tcp(chain, qe, None)).norm(dim=-1) * 1e3
+        for t in range(trials):
+            for metric, v in (("after_mean", after[t].mean()), ("after_max", after[t].max()),
+                              ("floor_mean", floor[t].mean()), ("before_mean", before[t].mean())):
+                rows.append({"trial": t, "n_points": n, "metric": metric, "value_mm": float(v),
+                             "status": int(res.status[t]), "cond_scaled": float(res.cond_scaled[t])})
+    return RobotCampaignResult(frame=pd.DataFrame(rows), params=params, reduction=red, estimates=res.errors,
+                               truth=truth, status=res.status, wall_time_s=time.perf_counter() - t0)

@@ -38,10 +38,26 @@ def _read_errors(path: str | None, chain) -> torch.Tensor | None:
     return chain.errors_from_dict(values)
 
 
+def _marker(args):
+    if getattr(args, "marker_mm", None) is None:
+        return None
+    v = [float(x) * 1e-3 for x in args.marker_mm.split(",")]
+    if len(v) != 3:
+        raise ValueError(f"--marker-mm needs X,Y,Z in mm, got {args.marker_mm!r}")
+    return v
+
+
+def _is_puma(args) -> bool:
+    return getattr(args, "robot", "puma560") == "puma560"
+
+
 def _robot(args):
+    from .builders import load_robot
     from .robots import puma560
 
-    return puma560(eq25=args.eq25)
+    if _is_puma(args):
+        return puma560(eq25=args.eq25, tool=_marker(args))
+    return load_robot(args.robot, tip=args.tip, tool=_marker(args))
 
 
 def _cmd_fk(args) -> int:
@@ -83,14 +99,38 @@ def _cmd_identifiability(args) -> int:
     from .identifiability import identifiability
     from .robots import puma560, puma560_params
 
-    chain = puma560(eq25=args.eq25, tool="flange" if args.data == "flange" else None)
+    reduction = None
+    if _is_puma(args):
+        chain = puma560(eq25=args.eq25, tool="flange" if args.data == "flange" else _marker(args))
+        params = puma560_params(args.data)
+    else:
+        from .builders import identifiable_parameters, load_robot
+
+        if args.data == "flange":
+            raise ValueError("--data flange is for the paper's PUMA; for other robots give --marker-mm 0,0,0")
+        chain = load_robot(args.robot, tip=args.tip, tool=_marker(args))
+        if args.data == "pose":
+            from .builders import urdf_chain
+
+            if chain.meta.get("kind") != "urdf":
+                raise ValueError("--data pose for non-PUMA robots is supported for URDF robots")
+            chain = urdf_chain(args.robot.partition(":")[2], args.tip, tool=_marker(args) or (0, 0, 0),
+                               tool_orientation=True)
+        reduction = identifiable_parameters(chain, args.data)
+        params = reduction.kept
     q = _read_poses(args.poses, chain.n_joints)
-    rep = identifiability(chain, q, puma560_params(args.data), errors=_read_errors(args.errors, chain),
-                          scaling=args.scaling, data="pose" if args.data == "pose" else "position",
-                          threshold=args.threshold)
+    rep = identifiability(chain, q, params, errors=_read_errors(args.errors, chain),
+                          scaling="jac" if (args.scaling == "extreme" and not _is_puma(args)) else args.scaling,
+                          data="pose" if args.data == "pose" else "position", threshold=args.threshold)
     if args.json:
-        print(json.dumps(rep.to_dict(), indent=1))
+        out = rep.to_dict()
+        if reduction is not None:
+            out["reduction"] = reduction.to_dict()
+        print(json.dumps(out, indent=1))
         return 0
+    if reduction is not None:
+        print(f"complete model: {chain.n_params} parameters; identifiable from {args.data} data: "
+              f"{len(reduction.kept)} (removed {len(reduction.removed)})")
     print(f"{rep.n_params} parameters, {rep.n_equations} equations from {rep.n_poses} poses")
     print(f"rank {rep.rank} (tolerance {rep.rtol:.1e} x S1)")
     print(f"condition number: unscaled {rep.cond_unscaled:.4g}, scaled ({args.scaling}) {rep.cond_scaled:.4g}")
@@ -107,9 +147,27 @@ def _cmd_campaign(args) -> int:
     from .campaign import run_campaign
     from .scenario import CampaignConfig, load_scenario
 
+    if not _is_puma(args):
+        from .campaign import run_robot_campaign
+
+        chain = _robot(args)
+        points = tuple(int(v) for v in str(args.points).split(","))
+        res = run_robot_campaign(chain, n_points=points, trials=args.trials, seed=args.seed,
+                                 repeatability=(0.05 if args.R_mm is None else args.R_mm) * 1e-3)
+        if args.out:
+            res.frame.to_csv(args.out, index=False)
+        summary = res.summary()
+        if args.json:
+            print(json.dumps({"summary": summary.to_dict(orient="records"), "n_params": len(res.params),
+                              "params": list(res.params), "wall_time_s": res.wall_time_s}, indent=1))
+        else:
+            print(f"{len(res.params)} identifiable parameters; held-out accuracy (mm):")
+            print(summary.to_string(index=False, float_format=lambda v: f"{v:.4f}"))
+        return 0
+
     scenario = load_scenario(args.scenario, eq25=args.eq25)
     evals = tuple(r for item in (args.eval or ["E1,E2,E3"]) for r in item.split(",") if r)
-    cfg = CampaignConfig(meas_region=args.meas, meas_volume=args.volume, eval_regions=evals, n_points=args.points,
+    cfg = CampaignConfig(meas_region=args.meas, meas_volume=args.volume, eval_regions=evals, n_points=int(args.points),
                          repeats=args.repeats, repeatability=None if args.R_mm is None else args.R_mm * 1e-3,
                          models=tuple(m for m in args.models.split(",") if m), trials=args.trials, seed=args.seed)
     res = run_campaign(scenario, cfg)
@@ -142,12 +200,68 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _cmd_calibrate(args) -> int:
+    import pandas as pd
+
+    from .builders import identifiable_parameters
+    from .identifiability import identifiability
+    from .identify import identify
+    from .kinematics import tcp_position
+    from .robots import puma560_params
+
+    chain = _robot(args)
+    df = pd.read_csv(args.data)
+    cols = [f"q{j + 1}_deg" for j in range(chain.n_joints)] + ["x_mm", "y_mm", "z_mm"]
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise ValueError(f"{args.data}: missing column(s) {missing}; expected {','.join(cols)} (extra columns are ignored)")
+    q = torch.deg2rad(torch.tensor(df[cols[:-3]].to_numpy(dtype=float), dtype=torch.float64))
+    meas = torch.tensor(df[cols[-3:]].to_numpy(dtype=float), dtype=torch.float64) * 1e-3
+    params = puma560_params("position") if _is_puma(args) else identifiable_parameters(chain, "position").kept
+    res = identify(chain, q, meas, params, scaling="jac")
+    rep = identifiability(chain, q, params, errors=res.errors[0], scaling="jac")
+    M, P = 3 * q.shape[0], len(params)
+    sigma2 = float((2 * res.solver.cost[0] / 1e6) / max(M - P, 1))  # residual variance, m^2
+    from .jacobian import position_jacobian
+
+    J = position_jacobian(chain, q, res.errors[0], params).reshape(M, P)
+    cov = sigma2 * torch.linalg.pinv(J.T @ J)
+    result = {
+        "robot": args.robot, "n_points": int(q.shape[0]), "n_params": P,
+        "status": str(res.solver.messages[0]), "success": bool(res.success[0]),
+        "rms_residual_mm": float(res.rms_residual[0]) * 1e3,
+        "params": [{"name": n, "value": float(v), "sd": float(cov[i, i].clamp_min(0).sqrt()),
+                    "unit": "rad" if chain.elementaries[[e.error for e in chain.elementaries].index(n)].is_rotation else "m"}
+                   for i, (n, v) in enumerate(zip(params, res.x[0].tolist()))],
+        "errors": chain.errors_to_dict(res.errors[0]),
+        "identifiability": rep.to_dict(),
+    }
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=1)
+    if args.predict:
+        qp = _read_poses(args.predict, chain.n_joints)
+        pred = tcp_position(chain, qp, res.errors[0]) * 1e3
+        pd.DataFrame(pred.numpy(), columns=["x_mm", "y_mm", "z_mm"]).to_csv(args.predict_out, index=False,
+                                                                          float_format="%.6f")
+    if args.urdf_out:
+        from .builders import export_urdf
+
+        with open(args.urdf_out, "w") as f:
+            f.write(export_urdf(chain, res.errors[0]))
+    print(f"{P} parameters from {q.shape[0]} points: rms residual {result['rms_residual_mm']:.4f} mm, "
+          f"cond {rep.cond_scaled:.3g}; {result['status']}; wrote {args.out}")
+    return 0 if result["success"] else 1
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="torchcal", description="Robot kinematic calibration in PyTorch.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 
     def robot_args(p):
-        p.add_argument("--eq25", choices=("z", "y"), default="z", help="reading of eq. 25 (default z)")
+        p.add_argument("--eq25", choices=("z", "y"), default="z", help="reading of eq. 25 for the PUMA (default z)")
+        p.add_argument("--robot", default="puma560", help="puma560 (default), dh:FILE.json or urdf:FILE.urdf")
+        p.add_argument("--tip", help="tip link of a URDF robot")
+        p.add_argument("--marker-mm", dest="marker_mm", help="tool / marker point X,Y,Z in mm in the tip frame")
 
     p = sub.add_parser("fk", help="TCP positions (mm) of the PUMA-560 model at given poses")
     p.add_argument("--poses", required=True, help="CSV with columns q1_deg..q6_deg")
@@ -170,7 +284,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--meas", default="S2")
     p.add_argument("--volume", default="V1")
     p.add_argument("--eval", action="append", help="evaluation region(s), repeatable or comma list (E1,E2,E3)")
-    p.add_argument("--points", type=int, default=32)
+    p.add_argument("--points", default="32", help="points (a comma list for other robots: 32,64)")
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--R-mm", dest="R_mm", type=float, default=None, help="instrument repeatability, mm (0.05)")
     p.add_argument("--models", default="27,pruned", help="comma list: 27, 24, pruned, 27-dpz3, ...")
@@ -180,6 +294,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     robot_args(p)
     p.set_defaults(func=_cmd_campaign)
+
+    p = sub.add_parser("calibrate", help="identify the parameters of your robot from measured marker positions")
+    p.add_argument("--data", required=True, help="CSV: q1_deg..qn_deg,x_mm,y_mm,z_mm (marker in the base frame)")
+    p.add_argument("--out", required=True, help="result JSON")
+    p.add_argument("--predict", help="CSV of joint readings q1_deg..qn_deg to predict the marker at")
+    p.add_argument("--predict-out", dest="predict_out", default="predicted.csv")
+    p.add_argument("--urdf-out", dest="urdf_out", help="write the calibrated URDF here (URDF robots)")
+    robot_args(p)
+    p.set_defaults(func=_cmd_calibrate)
 
     p = sub.add_parser("reproduce", help="run the paper's analyses: results, figures, REPORT.md")
     mode = p.add_mutually_exclusive_group()

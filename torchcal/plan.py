@@ -255,3 +255,34 @@ def plan_poses(chain: Chain, box: Box, m: int, *, seed: int = 0, layers: int = 4
                                f"inside the joint limits (after {max_redraws} wrist redraws): {where}"
                                f"{' ...' if len(bad) > 10 else ''}; move or shrink the box")
     return Plan(points=pts, q=q, box=box, seed=seed)
+
+
+def plan_poses_generic(chain: Chain, targets: torch.Tensor, *, seed: int = 0, restarts: int = 16,
+                       iters: int = 60) -> torch.Tensor:
+    """Joint configurations reaching ``targets (m, 3)`` for any chain: damped least squares on all
+    joints from ``restarts`` random starts inside the joint limits (batched), keeping per point the
+    first start that converges to 1e-9 m inside the limits.
+
+    Raises:
+        UnreachableError: naming every point (index, mm) no start reached.
+    """
+    m = targets.shape[0]
+    lim = chain.limits_tensor()
+    g = torch.Generator().manual_seed(seed)
+    q0 = lim[:, 0] + (lim[:, 1] - lim[:, 0]) * torch.rand(restarts, m, chain.n_joints, generator=g, dtype=torch.float64)
+    q0 = 0.5 * (lim[:, 0] + lim[:, 1]) + 0.8 * (q0 - 0.5 * (lim[:, 0] + lim[:, 1]))  # start away from the limits
+    flat = q0.reshape(-1, chain.n_joints)
+    tgt = targets.expand(restarts, m, 3).reshape(-1, 3)
+    q, res = solve_position_ik(chain, tgt, flat, joints=range(chain.n_joints), iters=iters, damping=1e-6)
+    inside = ((q >= lim[:, 0]) & (q <= lim[:, 1])).all(-1)
+    ok = ((res < 1e-9) & inside).reshape(restarts, m)
+    first = torch.where(ok.any(0), ok.to(torch.int8).argmax(0), torch.zeros(m, dtype=torch.long))
+    if not bool(ok.any(0).all()):
+        bad = (~ok.any(0)).nonzero()[:, 0].tolist()
+        where = ", ".join(f"#{i} ({', '.join(f'{v * 1e3:.1f}' for v in targets[i].tolist())}) mm" for i in bad[:10])
+        raise UnreachableError(f"{len(bad)} of {m} points cannot be reached inside the joint limits from {restarts} "
+                               f"starts: {where}")
+    return q.reshape(restarts, m, -1)[first, torch.arange(m)]
+
+
+__all__.append("plan_poses_generic")
