@@ -173,3 +173,19 @@ def test_calibrate_cli_on_a_users_data_file(tmp_path, capsys):
     pred = torch.tensor(pd.read_csv(tmp_path / "pred.csv")[["x_mm", "y_mm", "z_mm"]].to_numpy())
     # noise-free data: the identifiable set reproduces the true robot at new poses
     assert float((pred - tc.tcp_position(ch, q_new, truth) * 1e3).abs().max()) < 1e-4
+
+
+def test_generic_ik_reaches_box_points_for_a_ur_arm():
+    from torchcal.plan import Box, box_surface_points, plan_poses_generic
+
+    ch = dh_chain(UR10_DH, tool=(0.06, 0.0, 0.05))
+    box = Box.from_mm([300, 600, -200, 200, 100, 500], "front")
+    pts = box_surface_points(box, 24)
+    q = plan_poses_generic(ch, pts, seed=1)
+    assert float((tc.tcp_position(ch, q) - pts).norm(dim=-1).max()) < 1e-9
+    lim = ch.limits_tensor()
+    assert bool(((q >= lim[:, 0]) & (q <= lim[:, 1])).all())
+    from torchcal.errors import UnreachableError
+
+    with pytest.raises(UnreachableError, match="cannot be reached"):
+        plan_poses_generic(ch, torch.tensor([[5.0, 0.0, 0.0]], dtype=torch.float64), restarts=2, iters=10)

@@ -303,11 +303,13 @@ class RobotCampaignResult:
 
 def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: int = 50, data: str = "position",
                        repeatability: float = 5e-5, joint_noise_std=None, true_error_std=None, params=None,
-                       seed: int = 0, q_meas=None, q_eval=None) -> RobotCampaignResult:
+                       seed: int = 0, q_meas=None, q_eval=None, meas_box=None, eval_box=None) -> RobotCampaignResult:
     """Simulated calibrations of any chain, scored on held-out poses against the noise floor.
 
-    Measurement and evaluation poses are random configurations inside the joint limits (or the
-    given ``q_meas (N, n)`` / ``q_eval``); the true robot draws every error parameter per trial
+    Measurement and evaluation poses are random configurations inside the joint limits, or points
+    in layers on ``meas_box`` / ``eval_box`` (:class:`~torchcal.plan.Box`) reached by the generic
+    IK (:func:`~torchcal.plan.plan_poses_generic`), or the given ``q_meas (N, n)`` / ``q_eval``.
+    The true robot draws every error parameter per trial
     from ``N(0, std)`` (``true_error_std``: ``{"length": m, "angle": rad}``, default 0.5 mm and
     0.05 deg); ``params`` default to :func:`torchcal.builders.identifiable_parameters` for
     ``data``. Joint noise defaults to 0.002 deg on every joint.
@@ -324,12 +326,21 @@ def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: 
         torch.as_tensor(joint_noise_std, dtype=torch.float64)
     n_list = (n_points,) if isinstance(n_points, int) else tuple(n_points)
     g = torch.Generator().manual_seed(derive_seed(seed, chain.name, "poses"))
-    qm_all = q_meas if q_meas is not None else random_joint_configurations(chain, max(n_list), g)
-    qe = q_eval if q_eval is not None else random_joint_configurations(chain, eval_points, g)
+    from .plan import box_surface_points, plan_poses_generic
+
+    def poses(box, n, given, purpose):
+        if given is not None:
+            return given
+        if box is not None:
+            return plan_poses_generic(chain, box_surface_points(box, n), seed=derive_seed(seed, purpose, n))
+        return random_joint_configurations(chain, n, g)
+
+    qm_all = poses(meas_box, max(n_list), q_meas, "meas") if meas_box is None else None
+    qe = poses(eval_box, eval_points, q_eval, "eval")
     kinds = torch.tensor([e.is_rotation for e in chain.elementaries if e.error is not None])
     rows, t0 = [], time.perf_counter()
     for n in n_list:
-        qm = qm_all[:n]
+        qm = qm_all[:n] if qm_all is not None else poses(meas_box, n, None, "meas")  # a box plan per count
         gen = torch.Generator().manual_seed(derive_seed(seed, chain.name, n))
         truth = torch.randn(trials, chain.n_params, generator=gen, dtype=torch.float64) * \
             torch.where(kinds, std["angle"], std["length"])

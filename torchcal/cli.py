@@ -150,10 +150,15 @@ def _cmd_campaign(args) -> int:
     if not _is_puma(args):
         from .campaign import run_robot_campaign
 
+        from .plan import Box
+
         chain = _robot(args)
         points = tuple(int(v) for v in str(args.points).split(","))
+        boxes = {k: Box.from_mm([float(v) for v in getattr(args, k).split(",")], k) if getattr(args, k) else None
+                 for k in ("box_mm", "eval_box_mm")}
         res = run_robot_campaign(chain, n_points=points, trials=args.trials, seed=args.seed,
-                                 repeatability=(0.05 if args.R_mm is None else args.R_mm) * 1e-3)
+                                 repeatability=(0.05 if args.R_mm is None else args.R_mm) * 1e-3,
+                                 meas_box=boxes["box_mm"], eval_box=boxes["eval_box_mm"])
         if args.out:
             res.frame.to_csv(args.out, index=False)
         summary = res.summary()
@@ -290,6 +295,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--models", default="27,pruned", help="comma list: 27, 24, pruned, 27-dpz3, ...")
     p.add_argument("--trials", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--box-mm", dest="box_mm", help="other robots: measure on this box, xmin,xmax,ymin,ymax,zmin,zmax mm "
+                   "(default random configurations)")
+    p.add_argument("--eval-box-mm", dest="eval_box_mm", help="other robots: evaluate on this box (default random)")
     p.add_argument("--out", help="write the long-format results CSV here")
     p.add_argument("--json", action="store_true")
     robot_args(p)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-__all__ = ["Mode", "CampaignCondition", "IdentifiabilityCondition", "Claim", "Experiment", "run_experiments",
+__all__ = ["Mode", "CampaignCondition", "RobotCampaignCondition", "IdentifiabilityCondition", "Claim", "Experiment", "run_experiments",
            "load_experiments", "default_experiments_dir", "standard_scenario", "mean_of",
            "increasing"]
 
@@ -66,6 +66,38 @@ class CampaignCondition:
         df["wall_time_s"] = res.wall_time_s
         df["model_params"] = df.model.map({k: " ".join(v) for k, v in res.model_params.items()})
         return df, pred
+
+
+@dataclass(frozen=True)
+class RobotCampaignCondition:
+    """A simulated campaign of any robot (:func:`torchcal.campaign.run_robot_campaign`), the
+    robot given as a DH table so the condition stays plain data."""
+
+    labels: dict
+    dh_rows: tuple
+    tool: tuple = (0.0, 0.0, 0.0)
+    n_points: tuple = (32,)
+    trials: int = 20
+    repeatability: float = 5e-5
+    seed: int = 0
+
+    def to_dict(self):
+        return {"kind": "robot_campaign", **{k: getattr(self, k) for k in
+                                             ("labels", "dh_rows", "tool", "n_points", "trials", "repeatability", "seed")}}
+
+    def run(self):
+        from .builders import dh_chain
+        from .campaign import run_robot_campaign
+
+        chain = dh_chain([list(r) for r in self.dh_rows], tool=self.tool, name=self.labels.get("robot", "dh"))
+        res = run_robot_campaign(chain, n_points=self.n_points, trials=self.trials, repeatability=self.repeatability,
+                                 seed=self.seed)
+        df = res.frame
+        for k, v in self.labels.items():
+            df[k] = v
+        df["n_params"] = len(res.params)
+        df["wall_time_s"] = res.wall_time_s
+        return df, None
 
 
 @dataclass(frozen=True)
