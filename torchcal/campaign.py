@@ -34,7 +34,8 @@ from .robots import puma560_params
 from .scenario import CampaignConfig, Scenario, derive_seed, parse_model
 from .simulate import measure, move, noise_covariance, predicted_covariance, predicted_errors
 
-__all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans", "RobotCampaignResult", "run_robot_campaign"]
+__all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans", "RobotCampaignResult", "run_robot_campaign",
+           "NONGEOMETRIC_MODELS", "run_nongeometric_campaign"]
 
 METRICS = ("after_mean", "after_max", "after_rms", "before_mean", "before_max", "floor_mean", "floor_max")
 
@@ -360,3 +361,61 @@ def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: 
                              "status": int(res.status[t]), "cond_scaled": float(res.cond_scaled[t])})
     return RobotCampaignResult(frame=pd.DataFrame(rows), params=params, reduction=red, estimates=res.errors,
                                truth=truth, status=res.status, wall_time_s=time.perf_counter() - t0)
+
+
+NONGEOMETRIC_MODELS = ("geometry", "geometry+physical", "geometry+learned", "all")
+
+
+def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), trials: int = 20, meas_region: str = "S2",
+                              meas_volume: str | None = None, eval_region: str = "E2", eval_points: int = 32,
+                              truth: dict | None = None, seed: int = 0, weight_decay: float = 1e-3,
+                              mlp_steps: int = 300):
+    """Calibrations of a PUMA with geometric and non-geometric errors, four identification models
+    (:data:`NONGEOMETRIC_MODELS`: geometry only, + physical terms, + learned residual, all) in one
+    batch, scored on held-out evaluation poses with fresh joint noise, against the floor.
+
+    Returns a long-format DataFrame ``trial, n_points, model, metric, value_mm, fit_s``.
+    """
+    import pandas as pd
+
+    from .nongeometric import DEFAULT_NONGEOMETRIC, identify_with_terms, puma560_terms, theta_from_dict
+
+    chain = scenario.chain()
+    model = puma560_terms(chain)
+    th_true = theta_from_dict(model, truth if truth is not None else DEFAULT_NONGEOMETRIC)
+    e_true = scenario.true_error_vector(chain)
+    params = puma560_params("position")
+    js = torch.tensor(scenario.joint_noise_std, dtype=torch.float64)
+    sigma = scenario.repeatability / math.sqrt(3.0)
+    K, rows = len(NONGEOMETRIC_MODELS), []
+    use_terms = torch.tensor([m in ("geometry+physical", "all") for m in NONGEOMETRIC_MODELS]).repeat(trials)
+    use_res = torch.tensor([m in ("geometry+learned", "all") for m in NONGEOMETRIC_MODELS]).repeat(trials)
+    ep = plan_poses(chain, scenario.evaluation_box(eval_region), eval_points, seed=derive_seed(seed, "eval", eval_region))
+    for n in n_points:
+        plan = plan_poses(chain, scenario.measurement_box(meas_region, meas_volume), n,
+                          seed=derive_seed(seed, "plan", meas_region, meas_volume, n))
+        g = torch.Generator().manual_seed(derive_seed(seed, "nongeometric", n, trials))
+        dq = torch.randn(trials, n, 6, generator=g, dtype=torch.float64) * js
+        noise = torch.randn(trials, n, 3, generator=g, dtype=torch.float64) * sigma
+        meas = model.tcp(plan.q + dq, e_true, th_true) + noise  # (T, n, 3)
+        t0 = time.perf_counter()
+        fit = identify_with_terms(model, plan.q, meas.repeat_interleave(K, 0), params, use_terms=use_terms,
+                                  use_residual=use_res, weight_decay=weight_decay, mlp_steps=mlp_steps,
+                                  seed=derive_seed(seed, "mlp", n), max_iter=50)
+        fit_s = time.perf_counter() - t0
+        dqe = torch.randn(trials, ep.n, 6, generator=g, dtype=torch.float64) * js
+        actual = model.tcp(ep.q + dqe, e_true, th_true)  # (T, n_e, 3)
+        pred = fit.predict(model, ep.q).reshape(trials, K, ep.n, 3)
+        after = (actual[:, None] - pred).norm(dim=-1) * 1e3
+        floor = (actual - model.tcp(ep.q, e_true, th_true)).norm(dim=-1) * 1e3
+        before = (actual - _tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
+        fitted = (meas.repeat_interleave(K, 0) - fit.predict(model, plan.q)).norm(dim=-1).reshape(trials, K, n) * 1e3
+        status = fit.solver.status.reshape(trials, K)
+        for t in range(trials):
+            for k, m in enumerate(NONGEOMETRIC_MODELS):
+                for metric, v in (("after_mean", after[t, k].mean()), ("after_max", after[t, k].max()),
+                                  ("fit_residual_mean", fitted[t, k].mean()), ("floor_mean", floor[t].mean()),
+                                  ("before_mean", before[t].mean())):
+                    rows.append({"trial": t, "n_points": n, "model": m, "metric": metric, "value_mm": float(v),
+                                 "status": int(status[t, k]), "fit_s": fit_s})
+    return pd.DataFrame(rows)

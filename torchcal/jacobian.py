@@ -90,11 +90,12 @@ def _carry_point(chain: Chain, inputs: list):
     return v
 
 
-def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None):
+def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool = False):
     """Position Jacobian by autograd: per-pose leaves for every elementary that carries an error
     (its ``(cos, sin)`` or its translation), one forward pass carrying the tool point, and three
     reverse passes (batched) give every column for every pose. No per-robot derivative and no
-    contraction is needed: ``d p / d e_k`` is ``d p / d v_k``."""
+    contraction is needed: ``d p / d e_k`` is ``d p / d v_k``. With ``with_joints`` the Jacobian
+    w.r.t. the joint variables, ``batch + (3, n_joints)``, is returned too."""
     dtype, device = q.dtype, q.device
     ebatch = errors.shape[:-1]
     vals = _values(chain, errors.detach(), dtype, device, ebatch)
@@ -105,7 +106,7 @@ def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None):
             v = vals[..., k]
             if e.joint is not None:
                 v = _signed(q.detach()[..., e.joint], e) + v
-            if e.error not in wanted:
+            if e.error not in wanted and not (with_joints and e.joint is not None):
                 inputs.append((torch.cos(v), torch.sin(v)) if e.is_rotation else v)
                 continue
             if e.is_rotation:  # trigonometry on the natural shape (per robot for fixed ones), then copied per pose
@@ -125,17 +126,24 @@ def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None):
         grads = torch.autograd.grad(out, leaves, grad_outputs=eye.expand((3,) + out.shape), is_grads_batched=True,
                                     allow_unused=True)
     grads = iter(torch.zeros((3,) + batch, dtype=dtype, device=device) if g is None else g for g in grads)
-    columns = {}
+    columns, joint_cols = {}, {}
     for k in owner:
         e = chain.elementaries[k]
         if e.is_rotation:
             gc, gs = next(grads), next(grads)
             c, s = inputs[k]
-            columns[e.error] = gs * c.detach() - gc * s.detach()  # d/dv = cos d/dsin - sin d/dcos
+            col = gs * c.detach() - gc * s.detach()  # d/dv = cos d/dsin - sin d/dcos
         else:
-            columns[e.error] = next(grads)
+            col = next(grads)
+        if e.error in wanted:
+            columns[e.error] = col
+        if with_joints and e.joint is not None:
+            joint_cols[e.joint] = col if e.direction == 1 else -col
     names = chain.error_names if cols is None else [chain.error_names[c] for c in cols]
     J = torch.stack([columns[n] for n in names], -1).movedim(0, -2)
+    if with_joints:
+        Jq = torch.stack([joint_cols[j] for j in range(chain.n_joints)], -1).movedim(0, -2)
+        return out.detach(), J, Jq
     return out.detach(), J
 
 

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-__all__ = ["Mode", "CampaignCondition", "RobotCampaignCondition", "IdentifiabilityCondition", "Claim", "Experiment", "run_experiments",
+__all__ = ["Mode", "CampaignCondition", "RobotCampaignCondition", "NonGeometricCondition",
+           "IdentifiabilityCondition", "Claim", "Experiment", "run_experiments",
            "load_experiments", "default_experiments_dir", "standard_scenario", "mean_of",
            "increasing"]
 
@@ -97,6 +98,32 @@ class RobotCampaignCondition:
             df[k] = v
         df["n_params"] = len(res.params)
         df["wall_time_s"] = res.wall_time_s
+        return df, None
+
+
+@dataclass(frozen=True)
+class NonGeometricCondition:
+    """Geometric + non-geometric truth, four identification models (see
+    :func:`torchcal.campaign.run_nongeometric_campaign`)."""
+
+    labels: dict
+    n_points: tuple = (32, 56)
+    trials: int = 10
+    meas_region: str = "S2"
+    eval_region: str = "E2"
+    seed: int = 0
+
+    def to_dict(self):
+        return {"kind": "nongeometric", **{k: getattr(self, k) for k in
+                                           ("labels", "n_points", "trials", "meas_region", "eval_region", "seed")}}
+
+    def run(self):
+        from .campaign import run_nongeometric_campaign
+
+        df = run_nongeometric_campaign(standard_scenario(), n_points=self.n_points, trials=self.trials,
+                                       meas_region=self.meas_region, eval_region=self.eval_region, seed=self.seed)
+        for k, v in self.labels.items():
+            df[k] = v
         return df, None
 
 

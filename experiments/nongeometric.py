@@ -1,0 +1,54 @@
+"""Non-geometric errors (issue 8): a PUMA with the scenario's geometric errors plus joint
+compliance and gear harmonics (10 % of the initial error), calibrated with (a) geometry only,
+(b) geometry + physical terms, (c) geometry + a learned residual (MLP), (d) all -- accuracy on the
+held-out E2 poses against the number of measured points in S2, with the floor."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import main  # noqa: E402
+
+from torchcal.campaign import NONGEOMETRIC_MODELS  # noqa: E402
+from torchcal.plotting import accuracy_figure  # noqa: E402
+from torchcal.reproduce import Claim, Experiment, NonGeometricCondition, mean_of  # noqa: E402
+
+
+def conditions(mode):
+    points = (32, 56) if mode.quick else (16, 32, 56, 100)
+    return [NonGeometricCondition({"experiment": "nongeometric"}, n_points=points,
+                                  trials=5 if mode.quick and mode.trials is None else min(mode.n_trials, 30))]
+
+
+def claims(frame):
+    top = int(frame.n_points.max())
+    acc = {m: mean_of(frame, model=m, n_points=top) for m in NONGEOMETRIC_MODELS}
+    fit = {m: mean_of(frame, "fit_residual_mean", model=m, n_points=top) for m in NONGEOMETRIC_MODELS}
+    low = int(frame.n_points.min())
+    acc_low = {m: mean_of(frame, model=m, n_points=low) for m in NONGEOMETRIC_MODELS}
+    text = "; ".join(f"{m}: {acc[m]:.3f} (fit {fit[m]:.3f})" for m in NONGEOMETRIC_MODELS)
+    return [
+        Claim(f"physical terms recover the non-geometric part ({top} points)", "(beyond the paper: ~10 % of the error)",
+              f"held-out mean error mm -- {text}; floor {mean_of(frame, 'floor_mean'):.3f}",
+              acc["geometry+physical"] < acc["geometry"]),
+        Claim("a learned residual: fits the measurements better than it predicts new poses", "(beyond the paper)",
+              f"{top} points: fit {fit['geometry']:.3f} -> {fit['geometry+learned']:.3f} mm, held out "
+              f"{acc['geometry']:.3f} -> {acc['geometry+learned']:.3f} mm; {low} points: held out "
+              f"{acc_low['geometry']:.3f} -> {acc_low['geometry+learned']:.3f} mm",
+              (fit["geometry"] - fit["geometry+learned"]) > (acc["geometry"] - acc["geometry+learned"]),
+              "the network learns the measured box and the noise; the physical terms carry over to new poses"),
+    ]
+
+
+def figure(frame):
+    return accuracy_figure(frame, "n_points", hue="model", order=list(NONGEOMETRIC_MODELS), xlabel="measured points",
+                           title="Non-geometric errors: held-out E2", logy=True)
+
+
+EXPERIMENT = Experiment("nongeometric", "Non-geometric errors and learned residuals", conditions, figure, claims,
+                        notes="Compliance of joints 2, 3, 5 and harmonics of joints 1-3 in the true robot; the "
+                              "learned residual is a small MLP per trial fitted by Adam with weight decay 1e-3, "
+                              "alternating with the LM (3 rounds).")
+
+if __name__ == "__main__":
+    main(EXPERIMENT)

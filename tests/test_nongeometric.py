@@ -1,0 +1,91 @@
+"""Non-geometric terms: exact recovery, a learned residual with nothing to learn, identifiability, gradients."""
+
+import math
+
+import pytest
+import torch
+
+import torchcal as tc
+from torchcal.identifiability import random_joint_configurations
+from torchcal.nongeometric import (DEFAULT_NONGEOMETRIC, GearHarmonics, JointCompliance, ResidualMLP, TermModel,
+                                   gravity_torques, identify_with_terms, puma560_terms, term_identifiability,
+                                   theta_from_dict, PUMA560_MASSES)
+
+PARAMS = tc.puma560_params("position")
+
+
+def _q(chain, n, seed):
+    return random_joint_configurations(chain, n, torch.Generator().manual_seed(seed))
+
+
+def test_gravity_torque_of_the_stretched_arm_is_the_hand_sum(chain):
+    # q = 0: upper arm horizontal along +y; joint 2 (axis +x) carries every mass at its y lever
+    q = torch.zeros(1, 6, dtype=torch.float64)
+    tau = gravity_torques(chain, q, PUMA560_MASSES, 1.0)[0]
+    ys = {1: 0.0, 2: 0.4318, 3: 0.45212, 4: 0.45212, 5: 0.45212, 6: 0.50212}  # ends of links 1..6 (tool)
+    masses = dict(zip(range(1, 7), PUMA560_MASSES))
+    expect = -9.81 * (sum(masses[L] * ys[L] for L in range(2, 7)) + 1.0 * ys[6])
+    assert float(tau[1]) == pytest.approx(expect, rel=1e-12)
+    assert float(tau[0]) == 0.0  # joint 1 is vertical: gravity never loads it
+
+
+def test_noise_free_recovery_of_compliance_and_harmonics(chain, true_errors):
+    model = puma560_terms(chain)
+    theta = theta_from_dict(model, DEFAULT_NONGEOMETRIC)
+    q = _q(chain, 80, 80)
+    meas = model.tcp(q, true_errors, theta)[None]
+    fit = identify_with_terms(model, q, meas, PARAMS, ftol=1e-14, xtol=1e-14, gtol=1e-14)
+    assert bool(fit.solver.success.all())
+    assert float(((fit.theta[0] - theta) / theta).abs().max()) < 1e-8
+    idx = chain.param_index(PARAMS)
+    assert float((fit.errors[0, idx] - true_errors[idx]).abs().max()) < 1e-12
+
+
+def test_learned_residual_stays_zero_with_nothing_to_learn(chain, true_errors):
+    model = TermModel(chain, ())
+    q, q_new = _q(chain, 48, 81), _q(chain, 20, 82)
+    meas = tc.tcp_position(chain, q, true_errors)[None]
+    fit = identify_with_terms(model, q, meas, PARAMS, use_residual=torch.tensor([True]), rounds=2, mlp_steps=100)
+    with torch.no_grad():
+        out = fit.residual(q_new[None])
+    # geometry explains the data (targets ~1e-13 m). Adam's normalised steps still move the weights by
+    # about the learning rate; the weight decay keeps the output at ~0.1 um, far below any instrument
+    assert float(out.abs().max()) < 1e-6
+
+
+def test_learned_residual_with_noise_only_is_bounded_by_the_noise(chain, true_errors):
+    model = TermModel(chain, ())
+    q, q_new = _q(chain, 48, 83), _q(chain, 50, 84)
+    g = torch.Generator().manual_seed(85)
+    sigma = 5e-5 / math.sqrt(3)
+    meas = (tc.tcp_position(chain, q, true_errors) + sigma * torch.randn(48, 3, generator=g, dtype=torch.float64))[None]
+    fit = identify_with_terms(model, q, meas, PARAMS, use_residual=torch.tensor([True]), rounds=2, mlp_steps=200,
+                              weight_decay=1e-3)
+    with torch.no_grad():
+        rms = float(fit.residual(q_new[None]).pow(2).sum(-1).mean().sqrt())
+    # with weight decay the network cannot follow the noise: its held-out output stays below the
+    # noise's RMS radius R = sigma sqrt(3)
+    assert rms < sigma * math.sqrt(3)
+
+
+def test_identifiability_flags_a_harmonic_that_duplicates_a_joint_offset(chain):
+    model = TermModel(chain, (GearHarmonics(6, joints=(1,), multiples=(0, 1)),))
+    rep = term_identifiability(model, _q(chain, 64, 86), PARAMS)
+    assert ("dq2", "h2c0") in rep.dependencies  # cos(0 q2) = 1: a constant, i.e. the joint-2 offset
+    assert ("h2s0",) in rep.dependencies  # sin(0 q2) = 0 never moves anything
+    full = term_identifiability(puma560_terms(chain), _q(chain, 64, 87), PARAMS)
+    assert full.rank == len(PARAMS) + 15  # the default terms are identifiable with the geometry
+
+
+def test_gradients_of_every_term_are_finite_at_zero(chain):
+    q = _q(chain, 5, 88).requires_grad_(True)
+    for term in (JointCompliance(chain), GearHarmonics(6)):
+        theta = torch.zeros(len(term.names), dtype=torch.float64, requires_grad=True)
+        gq, gt = torch.autograd.grad(term.correction(q, theta).sum(), (q, theta), allow_unused=True)
+        assert gt is not None and torch.isfinite(gt).all()
+        assert gq is None or torch.isfinite(gq).all()
+    mlp = ResidualMLP(6, batch=1)
+    out = mlp(q[None])
+    assert float(out.detach().abs().max()) == 0.0  # the untrained residual changes nothing
+    grads = torch.autograd.grad(out.sum(), list(mlp.parameters()) + [q])
+    assert all(torch.isfinite(g).all() for g in grads)

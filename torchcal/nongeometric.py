@@ -1,0 +1,351 @@
+"""Non-geometric errors: joint compliance, gear transmission harmonics and a learned residual.
+
+Interface. A *physical* term maps joint angles to a joint-space correction that is linear in
+its parameters: ``correction(q, theta) = basis(q) @ theta``, ``q (..., n)`` rad, ``theta (..., P)``
+SI, result ``(..., n)`` rad; ``names`` label the parameters. The actual joint angle is
+``q + sum of corrections``, and the TCP follows from the geometric chain at that angle, so the
+same batched solver identifies geometric and physical parameters together (the Jacobian of a
+term is ``d p / d q @ basis(q)``). A *learned* term is a torch module whose ``forward(q)`` is a
+Cartesian TCP correction, m, ``(..., 3)``; it is fitted by a gradient optimiser on what the
+physical model leaves (bi-level with the LM, see :func:`identify_with_terms`).
+
+Joint compliance: ``dq_j = k_j tau_j(q)`` with ``tau_j`` the gravity torque about joint j of a
+point-mass link model (a mass at the end of every link, at the nominal geometry) and ``k_j`` in
+rad/(N m). The PUMA-560 masses below are the usual literature values (Armstrong, Khatib & Burdick
+1986: 17.4 kg upper arm, 4.8 kg forearm, 0.82 / 0.34 / 0.09 kg wrist links) plus 1 kg at the tool,
+placed at the ends of the links (their frames' origins): crude, documented, enough to give the
+configuration dependence of real compliance errors.
+
+Gear harmonics: ``dq_j = sum_n a_jn sin(n q_j) + b_jn cos(n q_j)`` for the chosen multiples ``n``.
+A multiple ``n = 0`` is a constant -- exactly a joint offset, which the identifiability
+analysis then names as dependent.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .kinematics import Chain, _elementary_frames
+
+__all__ = ["PUMA560_MASSES", "PUMA560_PAYLOAD", "JointCompliance", "GearHarmonics", "ResidualMLP", "TermModel", "gravity_torques"]
+
+PUMA560_MASSES = (0.0, 17.4, 4.8, 0.82, 0.34, 0.09)  # kg at the end of links 1..6 (after the base link)
+PUMA560_PAYLOAD = 1.0  # kg at the tool point
+GRAVITY = (0.0, 0.0, -9.81)
+
+
+def gravity_torques(chain: Chain, q: torch.Tensor, masses: Sequence[float], payload: float = 0.0) -> torch.Tensor:
+    """Gravity torque about every joint axis, N m, ``(..., n_joints)``.
+
+    ``masses[i]`` is a point mass at the end of link ``i + 1`` of the chain (link 0 is the base),
+    ``payload`` one at the TCP; a mass loads the joints of its own and earlier links.
+    """
+    Rs, ps, (_, p_end) = _elementary_frames(chain, q, None)
+    ends, where, k = [], {}, 0
+    for L, link in enumerate(chain.links):
+        for e in link.elementaries:
+            if e.joint is not None:
+                where[e.joint] = (L, k)
+            k += 1
+        ends.append(ps[k] if k < len(ps) else p_end)
+    loads = [(L, m, ends[L]) for L, m in zip(range(1, len(chain.links)), masses) if m] + \
+        ([(len(chain.links), payload, p_end)] if payload else [])
+    g = torch.tensor(GRAVITY, dtype=q.dtype)
+    tau = []
+    for j in range(chain.n_joints):
+        Lj, kj = where[j]
+        e = chain.elementaries[kj]
+        axis = Rs[kj][..., :, e.axis] * e.direction
+        t = torch.zeros(q.shape[:-1], dtype=q.dtype)
+        for L, m, c in loads:
+            if L >= Lj:
+                t = t + (torch.linalg.cross(c - ps[kj], (m * g).expand_as(c)) * axis).sum(-1)
+        tau.append(t)
+    return torch.stack(tau, -1)
+
+
+@dataclass(frozen=True)
+class JointCompliance:
+    """``dq_j = k_j tau_j(q)`` for ``joints`` (0-based); parameters ``k<j+1>`` in rad/(N m)."""
+
+    chain: Chain
+    joints: tuple[int, ...] = (1, 2, 4)
+    masses: tuple[float, ...] = PUMA560_MASSES
+    payload: float = PUMA560_PAYLOAD
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(f"k{j + 1}" for j in self.joints)
+
+    def basis(self, q: torch.Tensor) -> torch.Tensor:
+        """``(..., n_joints, P)``: column p is the correction per unit compliance of joint p."""
+        tau = gravity_torques(self.chain, q, self.masses, self.payload)
+        B = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype)
+        for i, j in enumerate(self.joints):
+            B[..., j, i] = tau[..., j]
+        return B
+
+    def correction(self, q, theta):
+        return (self.basis(q) @ theta.unsqueeze(-1))[..., 0]
+
+
+@dataclass(frozen=True)
+class GearHarmonics:
+    """``dq_j = sum_n a sin(n q_j) + b cos(n q_j)``; parameters ``h<j+1>s<n>``, ``h<j+1>c<n>`` in rad."""
+
+    n_joints: int
+    joints: tuple[int, ...] = (0, 1, 2)
+    multiples: tuple[int, ...] = (1, 2)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(f"h{j + 1}{sc}{n}" for j in self.joints for n in self.multiples for sc in "sc")
+
+    def basis(self, q: torch.Tensor) -> torch.Tensor:
+        cols = []
+        for j in self.joints:
+            for n in self.multiples:
+                for f in (torch.sin, torch.cos):
+                    col = torch.zeros(q.shape, dtype=q.dtype)
+                    col[..., j] = f(n * q[..., j])
+                    cols.append(col)
+        return torch.stack(cols, -1)
+
+    def correction(self, q, theta):
+        return (self.basis(q) @ theta.unsqueeze(-1))[..., 0]
+
+
+class ResidualMLP(nn.Module):
+    """A learned Cartesian TCP correction, m: ``B`` independent MLPs (one per problem) on the
+    features ``(sin q, cos q)``; ``forward(q (B, N, n)) -> (B, N, 3)``. The output layer starts at
+    zero, so the untrained term changes nothing; outputs are scaled by ``out_scale`` (1 mm)."""
+
+    def __init__(self, n_joints: int, batch: int = 1, hidden: int = 32, depth: int = 2, out_scale: float = 1e-3,
+                 generator: torch.Generator | None = None, dtype=torch.float64):
+        super().__init__()
+        sizes = [2 * n_joints] + [hidden] * depth + [3]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+            last = i == len(sizes) - 2
+            w = torch.zeros(batch, a, b, dtype=dtype) if last else \
+                torch.randn(batch, a, b, generator=generator, dtype=dtype) * math.sqrt(2.0 / a)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(batch, 1, b, dtype=dtype)))
+        self.out_scale = out_scale
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        h = torch.cat([torch.sin(q), torch.cos(q)], -1)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.einsum("bni,bio->bno", h, w) + b
+            if i < len(self.weights) - 1:
+                h = torch.tanh(h)
+        return self.out_scale * h
+
+    def weight_norm2(self) -> torch.Tensor:
+        """Sum of squared weights per problem, ``(B,)`` (the weight-decay penalty)."""
+        return sum((w * w).sum((1, 2)) for w in self.weights)
+
+
+@dataclass(frozen=True)
+class TermModel:
+    """The actual robot as geometry plus physical terms: ``tcp(q, errors, theta)``."""
+
+    chain: Chain
+    terms: tuple = ()
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(n for t in self.terms for n in t.names)
+
+    def split(self, theta: torch.Tensor):
+        out, k = [], 0
+        for t in self.terms:
+            out.append(theta[..., k:k + len(t.names)])
+            k += len(t.names)
+        return out
+
+    def joint_correction(self, q, theta):
+        dq = torch.zeros_like(q)
+        for t, th in zip(self.terms, self.split(theta)):
+            dq = dq + t.correction(q, th)
+        return dq
+
+    def basis(self, q):
+        """``(..., n_joints, P_terms)``."""
+        return torch.cat([t.basis(q) for t in self.terms], -1)
+
+    def tcp(self, q, errors=None, theta=None):
+        from .kinematics import _tcp
+
+        if theta is not None and self.terms:
+            q = q + self.joint_correction(q, theta)
+        return _tcp(self.chain, q, errors)
+
+
+@dataclass(frozen=True)
+class TermIdentification:
+    """Outcome of :func:`identify_with_terms`: geometric errors ``(B, n_params)`` SI, term
+    parameters ``theta (B, P_terms)``, the fitted residual module (or None), and the last LM's
+    :class:`~torchcal.identify.IdentificationResult`-like solver result."""
+
+    errors: torch.Tensor
+    theta: torch.Tensor
+    residual: ResidualMLP | None
+    solver: object
+    params: tuple[str, ...]
+    term_names: tuple[str, ...]
+
+    def predict(self, model: TermModel, q: torch.Tensor) -> torch.Tensor:
+        """Calibrated TCP at readings ``q (N, n)`` (or ``(B, N, n)``), m, ``(B, N, 3)``."""
+        B = self.errors.shape[0]
+        qb = q.expand(B, *q.shape[-2:]) if q.ndim == 2 else q
+        p = model.tcp(qb, self.errors[:, None], self.theta[:, None] if self.theta.shape[-1] else None)
+        if self.residual is not None:
+            with torch.no_grad():
+                p = p + self.residual(qb)
+        return p
+
+
+def _fit_residual(mlp: ResidualMLP, q, target, active, *, steps: int, lr: float, weight_decay: float):
+    """Adam on ``mean |target - mlp(q)|^2 (mm^2) + weight_decay * sum W^2`` for problems ``active``."""
+    opt = torch.optim.Adam(mlp.parameters(), lr=lr)
+    w = active.to(q.dtype)
+    for _ in range(steps):
+        opt.zero_grad()
+        err = (mlp(q) - target) * 1e3
+        loss = ((err.pow(2).sum(-1).mean(-1) + weight_decay * mlp.weight_norm2()) * w).sum()
+        loss.backward()
+        opt.step()
+    return mlp
+
+
+def identify_with_terms(model: TermModel, q: torch.Tensor, measured: torch.Tensor, params: Sequence[str], *,
+                        use_terms: torch.Tensor | None = None, use_residual: torch.Tensor | None = None,
+                        rounds: int = 3, mlp_steps: int = 300, mlp_lr: float = 1e-2, weight_decay: float = 1e-3,
+                        hidden: int = 32, seed: int = 0, **solver_options) -> TermIdentification:
+    """Geometric + physical parameters by batched LM, and optionally a learned residual, for ``B`` problems.
+
+    Args:
+        model: geometry + physical terms. q: readings ``(N, n)`` shared or ``(B, N, n)``.
+        measured: ``(B, N, 3)`` m. params: the geometric columns.
+        use_terms: ``(B,)`` bool, which problems identify the physical terms (others keep them 0).
+        use_residual: ``(B,)`` bool, which problems also fit the learned residual: bi-level, ``rounds``
+            times LM on what the network does not explain, then Adam on what the LM leaves.
+        weight_decay: penalty on the network's squared weights (loss in mm^2).
+    """
+    from .identify import MM
+    from .jacobian import _autograd_position_jacobian
+    from .kinematics import _tcp
+    from .solve import least_squares
+
+    chain = model.chain
+    B, N = measured.shape[:2]
+    qb = q.expand(B, N, q.shape[-1]) if q.ndim == 2 else q
+    cols = chain.param_index(params)
+    Pg, Pt = len(cols), len(model.names)
+    use_t = torch.ones(B, dtype=torch.bool) if use_terms is None else use_terms
+    use_r = torch.zeros(B, dtype=torch.bool) if use_residual is None else use_residual
+    mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool), use_t[:, None].expand(B, Pt)], -1)
+    basis = model.basis(qb) if Pt else None  # (B, N, n, Pt), at the readings
+    idx_cols = torch.tensor(cols)
+
+    def split(x, sel):
+        e = torch.zeros(x.shape[0], chain.n_params, dtype=x.dtype).index_copy(-1, idx_cols, x[:, :Pg])
+        return e, x[:, Pg:]
+
+    offset = torch.zeros_like(measured)  # what the learned residual explains
+
+    def fun(x, idx=None):
+        sel = slice(None) if idx is None else idx
+        e, th = split(x, sel)
+        qe = qb[sel] + ((basis[sel] @ th[:, None, :, None])[..., 0] if Pt else 0.0)
+        return MM * (_tcp(chain, qe, e[:, None]) + offset[sel] - measured[sel]).flatten(-2)
+
+    def jac(x, idx=None):
+        sel = slice(None) if idx is None else idx
+        e, th = split(x, sel)
+        qe = qb[sel] + ((basis[sel] @ th[:, None, :, None])[..., 0] if Pt else 0.0)
+        p, Je, Jq = _autograd_position_jacobian(chain, qe, e[:, None], qe.shape[:-1], cols, with_joints=True)
+        J = torch.cat([Je, Jq @ basis[sel]], -1) if Pt else Je
+        return MM * (p + offset[sel] - measured[sel]).flatten(-2), MM * J.reshape(x.shape[0], 3 * N, Pg + Pt)
+
+    x0 = torch.zeros(B, Pg + Pt, dtype=measured.dtype)
+    from .identifiability import jacobian_scaling
+
+    scale = jacobian_scaling(jac(x0)[1])
+    mlp = ResidualMLP(qb.shape[-1], B, hidden=hidden, generator=torch.Generator().manual_seed(seed),
+                      dtype=measured.dtype) if bool(use_r.any()) else None
+    res = None
+    for r in range(rounds if mlp is not None else 1):
+        res = least_squares(fun, x0 if res is None else res.x, jac, scale=scale, mask=mask, **solver_options)
+        if mlp is None:
+            break
+        e, th = split(res.x, slice(None))
+        qe = qb + ((basis @ th[:, None, :, None])[..., 0] if Pt else 0.0)
+        target = (measured - _tcp(chain, qe, e[:, None])).detach()
+        _fit_residual(mlp, qb, target, use_r, steps=mlp_steps, lr=mlp_lr, weight_decay=weight_decay)
+        with torch.no_grad():
+            offset = torch.where(use_r[:, None, None], mlp(qb), torch.zeros_like(measured))
+    e, th = split(res.x, slice(None))
+    return TermIdentification(errors=e, theta=th, residual=mlp if mlp is not None else None, solver=res,
+                              params=tuple(params), term_names=model.names)
+
+
+__all__ += ["TermIdentification", "identify_with_terms"]
+
+
+# The scenario's default non-geometric truth: compliance of joints 2, 3, 5 and once/twice-per-turn
+# harmonics of joints 1-3, scaled so that their mean effect over the standard E2 evaluation poses is
+# 10 % of the geometric initial error (1.66 of 16.6 mm), as the paper's "90 % geometric" suggests.
+DEFAULT_NONGEOMETRIC = {
+    "k2": 3.6e-5, "k3": 5.4e-5, "k5": 9.0e-5,  # rad / (N m)
+    **{n: math.radians(v) for n, v in {
+        "h1s1": 0.018, "h1c1": -0.018, "h1s2": 0.009, "h1c2": 0.0126,
+        "h2s1": -0.0054, "h2c1": 0.018, "h2s2": 0.0036, "h2c2": -0.0144,
+        "h3s1": 0.018, "h3c1": 0.0072, "h3s2": -0.0108, "h3c2": 0.0162}.items()},
+}
+
+
+def puma560_terms(chain: Chain) -> TermModel:
+    """The PUMA-560 with the default physical terms: compliance of joints 2, 3, 5 and harmonics
+    (multiples 1 and 2) of joints 1-3."""
+    return TermModel(chain, (JointCompliance(chain), GearHarmonics(chain.n_joints)))
+
+
+def theta_from_dict(model: TermModel, values: dict, dtype=torch.float64) -> torch.Tensor:
+    """Term parameters ``(P_terms,)`` from ``{name: value}`` (SI); unknown names raise, missing are 0."""
+    from .errors import check_names
+
+    check_names("nongeometric", list(values), model.names)
+    return torch.tensor([float(values.get(n, 0.0)) for n in model.names], dtype=dtype)
+
+
+__all__ += ["DEFAULT_NONGEOMETRIC", "puma560_terms", "theta_from_dict"]
+
+
+def term_identifiability(model: TermModel, q: torch.Tensor, params: Sequence[str], *,
+                         errors: torch.Tensor | None = None, theta: torch.Tensor | None = None, threshold: float = 100.0):
+    """The SVD analysis (:func:`torchcal.identifiability.analyze`, Jacobian-norm scaling) of the
+    geometric columns ``params`` and every term parameter together, for the pose set ``q (N, n)``:
+    a term that duplicates a geometric parameter (a constant harmonic and a joint offset) is named
+    in ``dependencies``."""
+    from .identifiability import analyze, jacobian_scaling
+    from .jacobian import _autograd_position_jacobian
+
+    chain = model.chain
+    e = torch.zeros(chain.n_params, dtype=q.dtype) if errors is None else errors
+    th = torch.zeros(len(model.names), dtype=q.dtype) if theta is None else theta
+    qe = q + model.joint_correction(q, th)
+    _, Je, Jq = _autograd_position_jacobian(chain, qe, e, q.shape[:-1], chain.param_index(params), with_joints=True)
+    J = torch.cat([Je, Jq @ model.basis(q)], -1).reshape(-1, len(params) + len(model.names))
+    s = jacobian_scaling(J)
+    return analyze(J * s, tuple(params) + model.names, n_poses=q.shape[0], J_unscaled=J, threshold=threshold, scale=s)
+
+
+__all__ += ["term_identifiability"]
