@@ -189,3 +189,19 @@ def test_generic_ik_reaches_box_points_for_a_ur_arm():
 
     with pytest.raises(UnreachableError, match="cannot be reached"):
         plan_poses_generic(ch, torch.tensor([[5.0, 0.0, 0.0]], dtype=torch.float64), restarts=2, iters=10)
+
+
+@pytest.mark.parametrize("urdf, tip, n", [("ur5_robot.urdf", "tool0", 6), ("panda.urdf", "panda_link8", 7)])
+def test_cli_on_real_urdfs(tmp_path, capsys, urdf, tip, n):
+    path = _erd(urdf)
+    ch = urdf_chain(path, tip, tool=(0.06, 0.0, 0.05))
+    q = _q(ch, 32, 91)
+    pd.DataFrame(torch.rad2deg(q).numpy(), columns=[f"q{j + 1}_deg" for j in range(n)]).to_csv(tmp_path / "p.csv",
+                                                                                                index=False)
+    robot = ["--robot", f"urdf:{path}", "--tip", tip, "--marker-mm", "60,0,50"]
+    assert main(["identifiability", *robot, "--data", "position", "--poses", str(tmp_path / "p.csv"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["reduction"]["n_identifiable"] == 4 * n + 3 and out["rank"] == 4 * n + 3
+    assert main(["campaign", *robot, "--points", "32", "--trials", "4", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)["summary"][0]
+    assert summary["floor_mean"] < summary["after_mean"] < summary["before_mean"]

@@ -152,3 +152,36 @@ def test_bad_inputs_are_clear_errors(chain, true_errors, scale):
         identify(chain, q[:8], meas[:8], PARAMS, scale=scale)
     with pytest.raises(ValueError, match="scaling must be one of"):
         identify(chain, q, meas, PARAMS, scaling="magic")
+
+
+def test_observability_indices_follow_their_published_definitions(chain, scale):
+    import numpy as np
+
+    q = _poses(chain, 40, 90)
+    rep = tc.identifiability(chain, q, PARAMS, scale=scale)
+    s = np.asarray(rep.singular_values)
+    L, m = len(s), 40
+    assert rep.indices["O1"] == pytest.approx(np.prod(s) ** (1 / L) / np.sqrt(m), rel=1e-9)  # Borm & Menq
+    assert rep.indices["O2"] == pytest.approx(s[-1] / s[0], rel=1e-12)  # Driels & Pathre
+    assert rep.indices["O3"] == pytest.approx(s[-1], rel=1e-12)  # Nahvi et al.
+    assert rep.indices["O4"] == pytest.approx(s[-1] ** 2 / s[0], rel=1e-12)  # noise amplification
+    assert rep.indices["O5"] == pytest.approx(1 / np.sum(1 / s), rel=1e-12)  # Sun & Hollerbach
+    assert rep.cond_scaled == pytest.approx(s[0] / s[-1], rel=1e-12)
+
+
+def test_pruning_is_the_same_in_float32_and_float64():
+    from torchcal.campaign import campaign_plans
+    from torchcal.scenario import CampaignConfig, load_scenario
+
+    sc = load_scenario()
+    plan, _ = campaign_plans(sc, CampaignConfig(meas_volume="V2", eval_regions=("E2",)))  # a small box: cond ~600
+    chain = sc.chain()
+    from torchcal.identifiability import analyze, scaled_jacobian
+
+    _, Js, _ = scaled_jacobian(chain, plan.q, PARAMS)
+    r64 = analyze(Js, PARAMS, n_poses=plan.n)
+    r32 = analyze(Js.float(), PARAMS, n_poses=plan.n)
+    assert len(r64.pruning) >= 2
+    assert r32.removed == r64.removed
+    assert [round(s.cond_scaled_after, 1) for s in r32.pruning] == pytest.approx(
+        [round(s.cond_scaled_after, 1) for s in r64.pruning], rel=1e-3)
