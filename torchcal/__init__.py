@@ -8,7 +8,8 @@ Model -> plan -> simulate -> identify -> evaluate::
     result.summary()                                    # accuracy before / after / floor, mm
 """
 
-from .campaign import CampaignResult, run_campaign, summarize
+from .builders import dh_chain, export_urdf, identifiable_parameters, load_robot, urdf_chain
+from .campaign import CampaignResult, run_campaign, run_robot_campaign, summarize
 from .identifiability import extreme_scaling, identifiability
 from .identify import IdentificationResult, identify
 from .jacobian import pose_jacobian, position_jacobian, tcp_and_jacobian

@@ -27,11 +27,8 @@ from .kinematics import (
     _joint_values,
     _signed,
     _apply,
-    _components,
     _identity,
-    _joint_inputs,
     _segment_frames,
-    _tcp_from_tip,
     _through_joints,
     _values,
 )
@@ -147,24 +144,24 @@ def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None, with_
     return out.detach(), J
 
 
-def _autograd_jacobian(chain: Chain, q, errors, batch, pose: bool):
-    """All columns of the Jacobian by autograd, split where the batch structure allows.
+def _autograd_pose_jacobian(chain: Chain, q, errors, batch):
+    """Pose Jacobian (6 rows) by autograd, split where the batch structure allows.
 
     The fixed segments depend on the errors only (one per robot): their derivatives
     ``dS_i/de_i`` w.r.t. their own parameters come from forward mode on the errors' batch.
     Every pose's output depends on its own copy of the segments and joints: these are expanded
-    to one copy per pose and ``f`` reverse passes (f = 3 or 6 outputs) give ``dy/dS_i`` and
-    ``dy/dtheta_j`` for all poses at once. The chain rule contracts ``dy/dS_i @ dS_i/de_i``.
-    Revolute joints enter through their ``(cos, sin)``, so no trigonometry is redone backwards.
+    to one copy per pose and 6 batched reverse passes give ``dy/dS_i`` and ``dy/dtheta_j`` for all
+    poses at once. The chain rule contracts ``dy/dS_i @ dS_i/de_i``. (Positions alone use the
+    cheaper :func:`_autograd_position_jacobian`.)
 
-    Returns ``(y, J)``: the outputs of the forward pass (position, or ``(R, p)``) and the Jacobian.
+    Returns ``((R, p), J)``.
     """
     from torch.func import jacfwd, vmap
 
     dtype, device = q.dtype, q.device
     P = chain.n_params
     ebatch = errors.shape[:-1]
-    f = 6 if pose else 3
+    f = 6
     els = chain.elementaries
     nominal, _ = chain._tensors(dtype, device)
     errors = errors.detach()
@@ -197,27 +194,19 @@ def _autograd_jacobian(chain: Chain, q, errors, batch, pose: bool):
     segs = _segment_frames(chain, vals, ebatch)
     thetas = [t.expand(batch) for t in _joint_values(chain, q.detach(), vals)]
     with torch.enable_grad():
-        if pose:
-            leaf_thetas = [t.clone().requires_grad_(True) for t in thetas]
-            leaf_segs = [None if F is None else (F[0].expand(batch + (3, 3)).clone().requires_grad_(True),
-                                                 F[1].expand(batch + (3,)).clone().requires_grad_(True)) for F in segs]
-            R, p = _through_joints(chain, leaf_thetas, leaf_segs, batch, dtype, device)
-            out = _pose_outputs(R, p, R.detach())
-            seg_leaves = [None if F is None else list(F) for F in leaf_segs]
-            joint_leaves = [[t] for t in leaf_thetas]
-        else:  # position only: carry the tool point, component by component (much cheaper)
-            seg_leaves = [None if C is None else [c.expand(batch).clone().requires_grad_(True) for c in C]
-                          for C in map(_components, segs)]
-            joint_leaves = [[t.clone().requires_grad_(True) for t in J] if isinstance(J, tuple)
-                            else [J.clone().requires_grad_(True)] for J in _joint_inputs(chain, thetas)]
-            joints = [tuple(L) if len(L) == 2 else L[0] for L in joint_leaves]
-            out = torch.stack(_tcp_from_tip(chain, joints, seg_leaves), -1)
+        leaf_thetas = [t.clone().requires_grad_(True) for t in thetas]
+        leaf_segs = [None if F is None else (F[0].expand(batch + (3, 3)).clone().requires_grad_(True),
+                                             F[1].expand(batch + (3,)).clone().requires_grad_(True)) for F in segs]
+        R, p = _through_joints(chain, leaf_thetas, leaf_segs, batch, dtype, device)
+        out = _pose_outputs(R, p, R.detach())
+        seg_leaves = [None if F is None else list(F) for F in leaf_segs]
+        joint_leaves = [[t] for t in leaf_thetas]
         leaves = [t for L in seg_leaves if L is not None for t in L] + [t for L in joint_leaves for t in L]
         eye = torch.eye(f, dtype=dtype, device=device).reshape((f,) + (1,) * len(batch) + (f,))
         grads = torch.autograd.grad(out, leaves, grad_outputs=eye.expand((f,) + out.shape),
                                     is_grads_batched=True, allow_unused=True)
     grads = iter([torch.zeros((f,) + leaf.shape, dtype=dtype, device=device) if g is None else g
-                  for g, leaf in zip(grads, leaves)])  # e.g. the last rotation is unused for positions
+                  for g, leaf in zip(grads, leaves)])
 
     blocks, order = [], []  # columns in segment order, permuted once at the end
     for L, D, idx in zip(seg_leaves, seg_D, seg_cols):
@@ -226,27 +215,22 @@ def _autograd_jacobian(chain: Chain, q, errors, batch, pose: bool):
         g = [next(grads) for _ in L]
         if D is None:
             continue
-        G = torch.cat([g[0].reshape(g[0].shape[:-2] + (9,)), g[1]], -1) if pose else torch.stack(g, -1)
+        G = torch.cat([g[0].reshape(g[0].shape[:-2] + (9,)), g[1]], -1)
         blocks.append(torch.einsum("f...s,...sp->...fp", G, D))
         order += idx
     # joint elementaries that carry an error (e.g. dq2): d y / d e = d y / d theta
-    for (k, _), L, th in zip(chain._segments[1:], joint_leaves, thetas):
+    for (k, _), L in zip(chain._segments[1:], joint_leaves):
         g = [next(grads) for _ in L]
         name = els[k].error
         if name is None:
             continue
-        if pose or len(L) == 1:
-            dth = g[0]
-        else:  # through (cos, sin): d/dtheta = -sin d/dcos + cos d/dsin
-            dth = -torch.sin(th) * g[0] + torch.cos(th) * g[1]
-        blocks.append(dth.movedim(0, -1)[..., None])
+        blocks.append(g[0].movedim(0, -1)[..., None])
         order.append(chain.error_names.index(name))
     J = torch.cat(blocks, -1)
     inverse = torch.empty(P, dtype=torch.long, device=device)
     inverse[torch.tensor(order, device=device)] = torch.arange(P, device=device)
     J = J[..., inverse]
-    y = (R.detach(), p.detach()) if pose else out.detach()
-    return y, J
+    return (R.detach(), p.detach()), J
 
 
 def tcp_and_jacobian(
@@ -285,7 +269,7 @@ def _tcp_and_jacobian(chain: Chain, q, errors, cols, method="autograd", pose=Fal
     f = 6 if pose else 3
     if method == "autograd":
         if pose:
-            y, J = _autograd_jacobian(chain, q, errors, batch, pose)
+            y, J = _autograd_pose_jacobian(chain, q, errors, batch)
             return y, J[..., cols]
         return _autograd_position_jacobian(chain, q, errors, batch, cols)
     if method == "analytic":
