@@ -165,13 +165,13 @@ def identify(
         sel = slice(None) if idx is None else idx
         q_s, m_s = q_[sel], meas_[sel]
         out, J = _tcp_and_jacobian(chain, q_s, _full_errors(e0[sel], cols, x).unsqueeze(-2), col_list, jacobian,
-                                   data == "pose")
+                                   data == "pose", out_scale=MM)
         if data == "position":
             r = out - m_s
         else:
             R, p = out
             r = torch.cat([p - m_s[..., :3, 3], orientation_error(R, m_s[..., :3, :3])], -1)
-        return MM * r.flatten(-2), MM * J.reshape(x.shape[0], n_eq, P)
+        return MM * r.flatten(-2), J.reshape(x.shape[0], n_eq, P)
 
     x0 = e0[:, cols].clone()
     if scale is None:

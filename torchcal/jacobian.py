@@ -27,6 +27,7 @@ from .kinematics import (
     _joint_values,
     _signed,
     _apply,
+    _carry_point,
     _identity,
     _segment_frames,
     _through_joints,
@@ -61,38 +62,14 @@ def _pose_outputs(R, p, R_ref):
     return torch.cat([p, orientation_error(R, R_ref)], dim=-1)
 
 
-def _carry_point(chain: Chain, inputs: list):
-    """TCP by carrying the origin of the last frame back through every elementary, tip to base.
-
-    ``inputs[k]`` is ``(cos, sin)`` of a rotation elementary's value or a translation's value,
-    each broadcastable to the batch. Only scalar fields move: the cheapest graph to reverse.
-    """
-    v = [None, None, None]  # None: exactly zero so far
-    for e, J in zip(reversed(chain.elementaries), reversed(inputs)):
-        a = e.axis
-        if e.is_rotation:
-            i, j = (a + 1) % 3, (a + 2) % 3
-            c, s = J
-            vi, vj = v[i], v[j]
-            if vi is None and vj is None:
-                continue
-            if vi is None:
-                v[i], v[j] = -s * vj, c * vj
-            elif vj is None:
-                v[i], v[j] = c * vi, s * vi
-            else:
-                v[i], v[j] = c * vi - s * vj, s * vi + c * vj
-        else:
-            v[a] = J if v[a] is None else v[a] + J
-    return v
-
-
-def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool = False):
+def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool = False,
+                                out_scale: float = 1.0):
     """Position Jacobian by autograd: per-pose leaves for every elementary that carries an error
     (its ``(cos, sin)`` or its translation), one forward pass carrying the tool point, and three
     reverse passes (batched) give every column for every pose. No per-robot derivative and no
     contraction is needed: ``d p / d e_k`` is ``d p / d v_k``. With ``with_joints`` the Jacobian
-    w.r.t. the joint variables, ``batch + (3, n_joints)``, is returned too."""
+    w.r.t. the joint variables, ``batch + (3, n_joints)``, is returned too. ``out_scale`` multiplies
+    the Jacobians (folded into the cotangents: free)."""
     dtype, device = q.dtype, q.device
     ebatch = errors.shape[:-1]
     vals = _values(chain, errors.detach(), dtype, device, ebatch)
@@ -119,7 +96,7 @@ def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None, with_
         x = _carry_point(chain, inputs)
         zero = torch.zeros(batch, dtype=dtype, device=device)
         out = torch.stack([zero if c is None else c.expand(batch) for c in x], -1)
-        eye = torch.eye(3, dtype=dtype, device=device).reshape((3,) + (1,) * len(batch) + (3,))
+        eye = out_scale * torch.eye(3, dtype=dtype, device=device).reshape((3,) + (1,) * len(batch) + (3,))
         grads = torch.autograd.grad(out, leaves, grad_outputs=eye.expand((3,) + out.shape), is_grads_batched=True,
                                     allow_unused=True)
     grads = iter(torch.zeros((3,) + batch, dtype=dtype, device=device) if g is None else g for g in grads)
@@ -137,9 +114,9 @@ def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None, with_
         if with_joints and e.joint is not None:
             joint_cols[e.joint] = col if e.direction == 1 else -col
     names = chain.error_names if cols is None else [chain.error_names[c] for c in cols]
-    J = torch.stack([columns[n] for n in names], -1).movedim(0, -2)
+    J = torch.stack([columns[n].movedim(0, -1) for n in names], -1)  # written once, contiguous (..., 3, P)
     if with_joints:
-        Jq = torch.stack([joint_cols[j] for j in range(chain.n_joints)], -1).movedim(0, -2)
+        Jq = torch.stack([joint_cols[j].movedim(0, -1) for j in range(chain.n_joints)], -1)
         return out.detach(), J, Jq
     return out.detach(), J
 
@@ -263,15 +240,21 @@ def tcp_and_jacobian(
     return _tcp_and_jacobian(chain, q, errors, cols, method, pose, fd_step)
 
 
-def _tcp_and_jacobian(chain: Chain, q, errors, cols, method="autograd", pose=False, fd_step=1e-6):
-    """:func:`tcp_and_jacobian` without input checks; ``cols`` are column indices."""
+def _tcp_and_jacobian(chain: Chain, q, errors, cols, method="autograd", pose=False, fd_step=1e-6, out_scale=1.0):
+    """:func:`tcp_and_jacobian` without input checks; ``cols`` are column indices; the Jacobian is
+    multiplied by ``out_scale``."""
     batch = torch.broadcast_shapes(q.shape[:-1], errors.shape[:-1])
+    if method == "autograd" and not pose:
+        return _autograd_position_jacobian(chain, q, errors, batch, cols, out_scale=out_scale)
+    y, J = _tcp_and_jacobian_unscaled(chain, q, errors, cols, method, pose, fd_step, batch)
+    return y, (J if out_scale == 1.0 else out_scale * J)
+
+
+def _tcp_and_jacobian_unscaled(chain, q, errors, cols, method, pose, fd_step, batch):
     f = 6 if pose else 3
     if method == "autograd":
-        if pose:
-            y, J = _autograd_pose_jacobian(chain, q, errors, batch)
-            return y, J[..., cols]
-        return _autograd_position_jacobian(chain, q, errors, batch, cols)
+        y, J = _autograd_pose_jacobian(chain, q, errors, batch)
+        return y, J[..., cols]
     if method == "analytic":
         Rs, ps, (R, p) = _elementary_frames(chain, q, errors)
         els = chain.elementaries

@@ -349,55 +349,29 @@ def _through_joints(chain: Chain, thetas: list, segs: list, batch, dtype, device
     return R.expand(batch + (3, 3)), p.expand(batch + (3,))
 
 
-def _components(F):
-    """``(R, p)`` -> 12 tensors ``R00 R01 R02 R10 ... R22 p0 p1 p2`` (None stays None)."""
-    if F is None:
-        return None
-    R, p = F
-    return [R[..., i, j] for i in range(3) for j in range(3)] + [p[..., i] for i in range(3)]
+def _carry_point(chain: Chain, inputs: list):
+    """TCP by carrying the origin of the last frame back through every elementary, tip to base.
 
-
-def _joint_inputs(chain: Chain, thetas: list) -> list:
-    """Per joint: ``(cos, sin)`` of a revolute joint's value, the value of a prismatic one."""
-    els = chain.elementaries
-    return [(torch.cos(t), torch.sin(t)) if els[k].is_rotation else t
-            for (k, _), t in zip(chain._segments[1:], thetas)]
-
-
-def _tcp_from_tip(chain: Chain, joints: list, comps: list):
-    """TCP position by carrying the tool point from the tip back to the base.
-
-    Only 3-vectors move (no 3x3 products), as separate component tensors: the cheapest form
-    for a forward pass and for its reverse passes. ``joints`` come from :func:`_joint_inputs`,
-    ``comps`` are :func:`_components` of the segments; returns ``[x, y, z]``.
+    ``inputs[k]`` is ``(cos, sin)`` of a rotation elementary's value or a translation's value,
+    each broadcastable to the batch. Only scalar fields move: the cheapest graph to reverse.
     """
-    els = chain.elementaries
-    joint_ks = [k for k, _ in chain._segments[1:]]
-    v = None
-    for i in range(len(comps) - 1, -1, -1):
-        C = comps[i]
-        if C is not None:
-            if v is None:
-                v = [C[9], C[10], C[11]]
-            else:
-                v = [C[3 * r] * v[0] + C[3 * r + 1] * v[1] + C[3 * r + 2] * v[2] + C[9 + r] for r in range(3)]
-        if i == 0:
-            break
-        e, J = els[joint_ks[i - 1]], joints[i - 1]
-        if v is None:
-            ref = J[0] if e.is_rotation else J
-            v = [torch.zeros_like(ref)] * 3
-        v = list(v)
+    v = [None, None, None]  # None: exactly zero so far
+    for e, J in zip(reversed(chain.elementaries), reversed(inputs)):
         a = e.axis
         if e.is_rotation:
-            ii, jj = (a + 1) % 3, (a + 2) % 3
+            i, j = (a + 1) % 3, (a + 2) % 3
             c, s = J
-            vi, vj = v[ii], v[jj]
-            v[ii], v[jj] = c * vi - s * vj, s * vi + c * vj
+            vi, vj = v[i], v[j]
+            if vi is None and vj is None:
+                continue
+            if vi is None:
+                v[i], v[j] = -s * vj, c * vj
+            elif vj is None:
+                v[i], v[j] = c * vi, s * vi
+            else:
+                v[i], v[j] = c * vi - s * vj, s * vi + c * vj
         else:
-            v[a] = v[a] + J
-    if v is None:
-        raise ValueError(f"chain {chain.name!r} is empty")
+            v[a] = J if v[a] is None else v[a] + J
     return v
 
 
@@ -495,14 +469,22 @@ def tcp_position(
 
 
 def _tcp(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None) -> torch.Tensor:
-    """TCP position without input checks (the solver's inner loop)."""
+    """TCP position without input checks (the solver's inner loop): the tool point carried back
+    through every elementary (:func:`_carry_point`), trigonometry of fixed elementaries taken on
+    the errors' batch shape."""
     dtype, device = q.dtype, q.device
     ebatch = errors.shape[:-1] if errors is not None else torch.Size()
     vals = _values(chain, errors, dtype, device, ebatch)
-    comps = [_components(F) for F in _segment_frames(chain, vals, ebatch)]
-    x = _tcp_from_tip(chain, _joint_inputs(chain, _joint_values(chain, q, vals)), comps)
+    inputs = []
+    for k, e in enumerate(chain.elementaries):
+        v = vals[..., k]
+        if e.joint is not None:
+            v = _signed(q[..., e.joint], e) + v
+        inputs.append((torch.cos(v), torch.sin(v)) if e.is_rotation else v)
+    x = _carry_point(chain, inputs)
     batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
-    return torch.stack(torch.broadcast_tensors(*x), -1).expand(batch + (3,))
+    zero = torch.zeros((), dtype=dtype, device=device)
+    return torch.stack([(zero if c is None else c).expand(batch) for c in x], -1)
 
 
 def link_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None = None) -> torch.Tensor:

@@ -262,16 +262,20 @@ def least_squares(
         r_full, J_full = jac(x.index_copy(0, a, xa))
         return r_full[a], J_full[a]
 
+    J0, r0 = torch.nan_to_num(J), torch.nan_to_num(r)  # failed problems never become active
+    JtJr = (J0.transpose(1, 2) @ J0, (J0.transpose(1, 2) @ r0[..., None])[..., 0])
     for it in range(max_iter):
         a = active.nonzero()[:, 0]  # only the active problems are computed
         if a.numel() == 0:
             break
         whole = a.numel() == B  # no gather while every problem is still running
         sa, fa = (s, freef) if whole else (s[a], freef[a])
-        Jz = (J if whole else J[a]) * (sa * fa)[:, None, :]
+        sf = sa * fa
         ra = r if whole else r[a]
-        g = (Jz.transpose(1, 2) @ ra[..., None])[..., 0]
-        JtJ = Jz.transpose(1, 2) @ Jz
+        # normal equations in scaled variables from the cached unscaled J^T J and J^T r (they
+        # change only where a step was accepted)
+        g = (JtJr[1] if whole else JtJr[1][a]) * sf
+        JtJ = (JtJr[0] if whole else JtJr[0][a]) * sf[:, :, None] * sf[:, None, :]
         # gtol: largest |cos| between r and a column of J (MINPACK); column norms from diag(J^T J)
         rnorm = ra.norm(dim=1)
         cnorm = torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(0).sqrt()
@@ -281,7 +285,7 @@ def least_squares(
             status[a[gdone]] = int(Status.GTOL)
             active[a[gdone]] = False
             keep = ~gdone
-            a, sa, fa, Jz, ra, g, JtJ = a[keep], sa[keep], fa[keep], Jz[keep], ra[keep], g[keep], JtJ[keep]
+            a, sa, fa, sf, ra, g, JtJ = a[keep], sa[keep], fa[keep], sf[keep], ra[keep], g[keep], JtJ[keep]
         if a.numel() == 0:
             break
         n = a.numel()
@@ -294,6 +298,7 @@ def least_squares(
             L = torch.where(ok[:, None, None], L, eyeP.expand(n, P, P))
             dz = -torch.cholesky_solve(g[..., None], L)[..., 0]
         else:
+            Jz = J[a] * sf[:, None, :]
             dz = torch.linalg.lstsq(Jz, -ra[..., None], driver="gelsd" if Jz.device.type == "cpu" else None).solution[..., 0]
             ok = torch.isfinite(dz).all(-1)
         dz = torch.where(ok[:, None], dz, torch.zeros_like(dz)) * fa
@@ -342,6 +347,8 @@ def least_squares(
             njev[acc] += 1
             r[acc] = r_new
             J[acc] = J_new
+            JtJr[0][acc] = J_new.transpose(1, 2) @ J_new
+            JtJr[1][acc] = (J_new.transpose(1, 2) @ r_new[..., None])[..., 0]
             bad = acc[~torch.isfinite(J_new.sum((1, 2)))]  # any NaN/Inf makes the sum non-finite
             status[bad] = int(Status.NONFINITE)
             active[bad] = False
