@@ -37,7 +37,7 @@ from pathlib import Path
 
 import torch
 
-from .errors import ShapeError
+from .errors import ShapeError, check_choice
 from .identifiability import random_joint_configurations
 from .jacobian import tcp_and_jacobian
 from .kinematics import Chain, Elementary, Link, _apply, _identity
@@ -48,15 +48,6 @@ __all__ = ["dh_chain", "urdf_chain", "Reduction", "identifiable_parameters", "ex
 
 class URDFError(ValueError):
     """A URDF that cannot be used as a serial calibration chain."""
-
-
-def _rpy_to_matrix(r, p, y):
-    c = torch.tensor([math.cos(r), math.cos(p), math.cos(y)], dtype=torch.float64)
-    s = torch.tensor([math.sin(r), math.sin(p), math.sin(y)], dtype=torch.float64)
-    Rx = torch.tensor([[1, 0, 0], [0, c[0], -s[0]], [0, s[0], c[0]]], dtype=torch.float64)
-    Ry = torch.tensor([[c[1], 0, s[1]], [0, 1, 0], [-s[1], 0, c[1]]], dtype=torch.float64)
-    Rz = torch.tensor([[c[2], -s[2], 0], [s[2], c[2], 0], [0, 0, 1]], dtype=torch.float64)
-    return Rz @ Ry @ Rx
 
 
 def _tool_elementaries(tool, pose: bool, named="tool"):
@@ -95,8 +86,7 @@ def dh_chain(rows: Sequence[Sequence[float]], *, convention: str = "standard", j
         limits: per joint ``(lower, upper)``, rad or m (default +-pi for revolute, +-1 m prismatic).
         parallel_tol: consecutive axes closer than this to parallel get Hayati's beta.
     """
-    if convention not in ("standard", "modified"):
-        raise ValueError(f"convention must be 'standard' or 'modified', got {convention!r}")
+    check_choice("convention", convention, ("standard", "modified"))
     n = len(rows)
     types = joint_types or "R" * n
     if len(types) != n or set(types) - {"R", "P"}:
@@ -274,8 +264,7 @@ def identifiable_parameters(chain: Chain, data: str = "position", *, params: Seq
         rtol: relative residual below which a column counts as dependent; default
             ``max(1e-6, 1000 eps(dtype))``.
     """
-    if data not in ("position", "pose"):
-        raise ValueError(f"data must be 'position' or 'pose', got {data!r}")
+    check_choice("data", data, ("position", "pose"))
     names = list(params) if params is not None else list(chain.error_names)
     q = random_joint_configurations(chain, n_poses, torch.Generator().manual_seed(seed), dtype=dtype)
     J = tcp_and_jacobian(chain, q, torch.zeros(chain.n_params, dtype=dtype), names, pose=data == "pose")[1]

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .identifiability import extreme_scaling, identifiability
+from .identifiability import analyze, extreme_scaling
 from .identify import identify
 from .kinematics import _tcp
 from .plan import Plan, plan_poses
@@ -147,11 +147,13 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     scale_all = _scale(scenario, chain, base)
 
     # identification models: masks over the base columns; the pruned one decided on this plan
-    rep = identifiability(chain, plan.q, base, scale=scale_all, threshold=config.threshold)
+    J_plan = _tcp_jacobian_rows(chain, plan.q, base)  # nominal, SI: model choice, conditions, prediction
+    kept = analyze(J_plan * scale_all, base, n_poses=plan.n, threshold=config.threshold).kept \
+        if "pruned" in config.models else None
     model_params = {}
     for spec in config.models:
         names = parse_model(spec)
-        model_params[spec] = rep.kept if names is None else names
+        model_params[spec] = kept if names is None else names
     if data_kind == "flange":
         bad = [s for s, n in model_params.items() if any(p not in base for p in n)]
         if bad:
@@ -159,10 +161,8 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     K, T, P = len(config.models), config.trials, len(base)
     masks = torch.tensor([[p in model_params[s] for p in base] for s in config.models])
     cond_plan = {}
-    for s in config.models:
-        cols = [i for i, p in enumerate(base) if masks[config.models.index(s), i]]
-        Jn = _tcp_jacobian_rows(chain, plan.q, base)[:, cols] * scale_all[cols]
-        sv = torch.linalg.svdvals(Jn)
+    for k, s in enumerate(config.models):
+        sv = torch.linalg.svdvals((J_plan * scale_all)[:, masks[k]])
         cond_plan[s] = float(sv[0] / sv[-1])
 
     t0 = time.perf_counter()
@@ -177,8 +177,7 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     noise = torch.empty(T, r, n, 3, dtype=torch.float64)
     dq_eval = {k: torch.empty(T, p.n, 6, dtype=torch.float64) for k, p in eval_plans.items()}
     truth = e_true_fixed.expand(T, -1).clone()
-    kinds = torch.tensor([chain.elementaries[[e.error for e in chain.elementaries].index(nm)].is_rotation
-                          for nm in chain.error_names])
+    kinds = torch.tensor(chain.param_is_rotation)
     for t, sd in enumerate(seeds):  # one generator per trial: its numbers never depend on the batch
         g = torch.Generator().manual_seed(sd)
         dq_meas[t] = torch.randn(r, n, 6, generator=g, dtype=torch.float64) * joint_std
@@ -230,8 +229,8 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
                     rows.append({**common, "metric": m, "value_mm": vals[m][t][k]})
     wall = time.perf_counter() - t0
     frame = pd.DataFrame(rows)
-    prediction = _prediction(chain, config, plan, eval_plans, base, masks, model_params, est, truth, joint_std, R,
-                             evals, status)
+    prediction = _prediction(chain, config, plan, eval_plans, base, masks, J_plan, est, truth, joint_std, R, evals,
+                             status)
     return CampaignResult(config=config, frame=frame, estimates=est[..., chain.param_index(base)], params=tuple(base),
                           model_params=model_params, prediction=prediction, plan=plan, eval_plans=eval_plans,
                           cond_plan=cond_plan, truth=truth, wall_time_s=wall)
@@ -244,12 +243,11 @@ def _tcp_jacobian_rows(chain, q, params, errors=None):
     return J.reshape(-1, J.shape[-1])
 
 
-def _prediction(chain, config, plan, eval_plans, base, masks, model_params, est, truth, joint_std, R, evals, status):
-    """First-order prediction at the nominal model vs the Monte Carlo spread."""
+def _prediction(chain, config, plan, eval_plans, base, masks, J, est, truth, joint_std, R, evals, status):
+    """First-order prediction at the nominal model (``J``: the plan's Jacobian) vs the Monte Carlo spread."""
     import pandas as pd
 
     rows = []
-    J = _tcp_jacobian_rows(chain, plan.q, base)
     C = noise_covariance(chain, plan.q, joint_std, R, config.repeats)
     idx_base = chain.param_index(base)
     e_true = truth[0]
@@ -338,7 +336,7 @@ def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: 
 
     qm_all = poses(meas_box, max(n_list), q_meas, "meas") if meas_box is None else None
     qe = poses(eval_box, eval_points, q_eval, "eval")
-    kinds = torch.tensor([e.is_rotation for e in chain.elementaries if e.error is not None])
+    kinds = torch.tensor(chain.param_is_rotation)
     rows, t0 = [], time.perf_counter()
     for n in n_list:
         qm = qm_all[:n] if qm_all is not None else poses(meas_box, n, None, "meas")  # a box plan per count

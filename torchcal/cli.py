@@ -236,7 +236,7 @@ def _cmd_calibrate(args) -> int:
         "status": str(res.solver.messages[0]), "success": bool(res.success[0]),
         "rms_residual_mm": float(res.rms_residual[0]) * 1e3,
         "params": [{"name": n, "value": float(v), "sd": float(cov[i, i].clamp_min(0).sqrt()),
-                    "unit": "rad" if chain.elementaries[[e.error for e in chain.elementaries].index(n)].is_rotation else "m"}
+                    "unit": "rad" if chain.param_is_rotation[chain.error_names.index(n)] else "m"}
                    for i, (n, v) in enumerate(zip(params, res.x[0].tolist()))],
         "errors": chain.errors_to_dict(res.errors[0]),
         "identifiability": rep.to_dict(),

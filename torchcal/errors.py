@@ -23,6 +23,7 @@ __all__ = [
     "check_last_dim",
     "check_finite",
     "check_names",
+    "check_choice",
 ]
 
 
@@ -96,3 +97,9 @@ def check_names(name: str, given: Iterable[str], valid: Sequence[str]) -> list[s
         dup = sorted({g for g in given if given.count(g) > 1})
         raise ValueError(f"{name}: parameter name(s) {dup} given more than once")
     return given
+
+
+def check_choice(name: str, value, choices) -> None:
+    """Raise ValueError unless ``value`` is one of ``choices``, listing them."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {tuple(choices)}, got {value!r}")

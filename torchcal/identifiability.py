@@ -37,9 +37,10 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .errors import IdentifiabilityError, check_names
+from .errors import IdentifiabilityError, check_choice, check_names
 from .jacobian import tcp_and_jacobian
 from .kinematics import Chain
+from .solve import condition_number, numerical_rank, rank_rtol
 
 __all__ = [
     "SCALINGS",
@@ -111,14 +112,12 @@ def scaled_jacobian(chain: Chain, q: torch.Tensor, params: Sequence[str], *, err
         ``(J, Js, scale)``: unscaled ``(..., f N, P)`` (SI), scaled ``J diag(scale)``, and
         ``scale (..., P)``.
     """
-    if data not in ("position", "pose"):
-        raise ValueError(f"data must be 'position' or 'pose', got {data!r}")
+    check_choice("data", data, ("position", "pose"))
     e = None if errors is None else errors.unsqueeze(-2)
     J = tcp_and_jacobian(chain, q, e, params, pose=data == "pose")[1]
     J = J.reshape(J.shape[:-3] + (-1, J.shape[-1]))
     if scale is None:
-        if scaling not in SCALINGS:
-            raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
+        check_choice("scaling", scaling, SCALINGS)
         if scaling == "extreme":
             scale = extreme_scaling(chain, params, seed=scaling_seed, data=data).to(J.dtype)
         elif scaling == "jac":
@@ -131,10 +130,8 @@ def scaled_jacobian(chain: Chain, q: torch.Tensor, params: Sequence[str], *, err
 def condition_numbers(J: torch.Tensor, rtol: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``(cond, rank)`` of ``J (..., M, P)``: ``S_1 / S_r`` (eq. 30) and the numerical rank."""
     s = torch.linalg.svdvals(J)
-    tol = s[..., :1] * (rtol if rtol is not None else max(J.shape[-2:]) * torch.finfo(J.dtype).eps)
-    rank = (s > tol).sum(-1)
-    s_r = torch.gather(s, -1, (rank - 1).clamp_min(0)[..., None])[..., 0]
-    return s[..., 0] / s_r, rank
+    rank = numerical_rank(s, J.shape[-2:], rtol)
+    return condition_number(s, rank), rank
 
 
 @dataclass(frozen=True)
@@ -202,7 +199,7 @@ class Identifiability:
 
 def _svd(J, rtol):
     U, s, Vh = torch.linalg.svd(J, full_matrices=False)
-    rt = rtol if rtol is not None else max(J.shape) * torch.finfo(J.dtype).eps
+    rt = rank_rtol(J.shape, J.dtype, rtol)
     rank = int((s > s[0] * rt).sum())
     return s, Vh.transpose(0, 1), rank, rt
 

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import NonFiniteError, ShapeError, check_floating, check_names
+from .errors import NonFiniteError, ShapeError, check_choice, check_floating, check_names
 from .identifiability import SCALINGS, extreme_scaling, jacobian_scaling
 from .jacobian import METHODS, _tcp_and_jacobian, orientation_error
 from .kinematics import Chain, _check_inputs, _compose, _tcp
-from .solve import SolverResult, least_squares
+from .solve import SolverResult, condition_number, least_squares
 
 __all__ = ["IdentificationResult", "identify", "residuals"]
 
@@ -111,10 +111,8 @@ def identify(
     Returns:
         :class:`IdentificationResult`.
     """
-    if data not in ("position", "pose"):
-        raise ValueError(f"data must be 'position' or 'pose', got {data!r}")
-    if on_nonfinite not in ("raise", "mark"):
-        raise ValueError(f"on_nonfinite must be 'raise' or 'mark', got {on_nonfinite!r}")
+    check_choice("data", data, ("position", "pose"))
+    check_choice("on_nonfinite", on_nonfinite, ("raise", "mark"))
     check_floating("q", q)
     check_floating("measured", measured)
     params = tuple(check_names("params", params, chain.error_names)) if params is not None else chain.error_names
@@ -150,12 +148,13 @@ def identify(
     e0 = e0.expand(B, chain.n_params)
     col_list = chain.param_index(params)
     cols = torch.tensor(col_list, dtype=torch.long)
-    if jacobian not in METHODS:
-        raise ValueError(f"jacobian must be one of {METHODS}, got {jacobian!r}")
+    check_choice("jacobian", jacobian, METHODS)
 
-    q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
-    meas_ = torch.where(bad.reshape((B,) + (1,) * (measured.ndim - 1)), torch.full_like(measured, float("nan")),
-                        measured)
+    q_, meas_ = q.contiguous(), measured  # an expanded (shared) q is slow to index in the model
+    if bool(bad.any()):  # marked problems: finite readings (no NaN in the batched model), NaN data
+        q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
+        meas_ = torch.where(bad.reshape((B,) + (1,) * (measured.ndim - 1)), torch.full_like(measured, float("nan")),
+                            measured)
 
     def fun(x, idx=None):  # idx: the problems x belongs to (the solver computes active ones only)
         sel = slice(None) if idx is None else idx
@@ -175,8 +174,7 @@ def identify(
 
     x0 = e0[:, cols].clone()
     if scale is None:
-        if scaling not in SCALINGS:
-            raise ValueError(f"scaling must be one of {SCALINGS}, got {scaling!r}")
+        check_choice("scaling", scaling, SCALINGS)
         if scaling == "extreme":
             scale = extreme_scaling(chain, params, seed=scaling_seed).to(dtype)
         elif scaling == "jac":
@@ -189,7 +187,6 @@ def identify(
     r = fun(res.x) / MM
     rms = r.reshape(B, N, f)[..., :3].pow(2).mean((-1, -2)).sqrt()
     sv = res.singular_values  # of the scaled free columns: S_1 / S_r over the numerical rank
-    s_r = torch.gather(sv, -1, (res.rank - 1).clamp_min(0)[:, None])[:, 0]
-    cond = sv[:, 0] / s_r
+    cond = condition_number(sv, res.rank)
     return IdentificationResult(params=params, x=res.x, errors=errors, mask=free, scale=scale, rms_residual=rms,
                                 cond_scaled=cond, solver=res)

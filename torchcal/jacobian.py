@@ -19,15 +19,17 @@ from collections.abc import Sequence
 
 import torch
 
+from .errors import check_choice
 from .kinematics import (
     Chain,
     _check_inputs,
     _compose,
     _elementary_frames,
     _joint_values,
-    _signed,
     _apply,
     _carry_point,
+    _elementary_inputs,
+    _stack_point,
     _identity,
     _segment_frames,
     _through_joints,
@@ -71,31 +73,22 @@ def _autograd_position_jacobian(chain: Chain, q, errors, batch, cols=None, with_
     w.r.t. the joint variables, ``batch + (3, n_joints)``, is returned too. ``out_scale`` multiplies
     the Jacobians (folded into the cotangents: free)."""
     dtype, device = q.dtype, q.device
-    ebatch = errors.shape[:-1]
-    vals = _values(chain, errors.detach(), dtype, device, ebatch)
     wanted = set(chain.error_names if cols is None else (chain.error_names[c] for c in cols))
-    inputs, leaves, owner = [], [], []
+    inputs = _elementary_inputs(chain, q.detach(), errors.detach())
+    leaves, owner = [], []
     with torch.enable_grad():
         for k, e in enumerate(chain.elementaries):
-            v = vals[..., k]
-            if e.joint is not None:
-                v = _signed(q.detach()[..., e.joint], e) + v
             if e.error not in wanted and not (with_joints and e.joint is not None):
-                inputs.append((torch.cos(v), torch.sin(v)) if e.is_rotation else v)
                 continue
-            if e.is_rotation:  # trigonometry on the natural shape (per robot for fixed ones), then copied per pose
-                c = torch.cos(v).expand(batch).clone().requires_grad_(True)
-                s = torch.sin(v).expand(batch).clone().requires_grad_(True)
-                inputs.append((c, s))
-                leaves += [c, s]
+            # trigonometry was taken on the natural shape (per robot for fixed ones); copy it per pose
+            if e.is_rotation:
+                inputs[k] = tuple(t.expand(batch).clone().requires_grad_(True) for t in inputs[k])
+                leaves += list(inputs[k])
             else:
-                t = v.expand(batch).clone().requires_grad_(True)
-                inputs.append(t)
-                leaves.append(t)
+                inputs[k] = inputs[k].expand(batch).clone().requires_grad_(True)
+                leaves.append(inputs[k])
             owner.append(k)
-        x = _carry_point(chain, inputs)
-        zero = torch.zeros(batch, dtype=dtype, device=device)
-        out = torch.stack([zero if c is None else c.expand(batch) for c in x], -1)
+        out = _stack_point(_carry_point(chain, inputs), batch, dtype, device)
         eye = out_scale * torch.eye(3, dtype=dtype, device=device).reshape((3,) + (1,) * len(batch) + (3,))
         grads = torch.autograd.grad(out, leaves, grad_outputs=eye.expand((3,) + out.shape), is_grads_batched=True,
                                     allow_unused=True)
@@ -234,8 +227,7 @@ def tcp_and_jacobian(
         ``(y, J)``: ``y`` of shape ``batch + (3,)`` (position, m) or, with ``pose=True``,
         ``(R batch + (3, 3), p batch + (3,))``; ``J`` of shape ``batch + (f, P)``, f = 3 or 6.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    check_choice("method", method, METHODS)
     errors, cols = _prepare(chain, q, errors, params)
     return _tcp_and_jacobian(chain, q, errors, cols, method, pose, fd_step)
 

@@ -28,7 +28,7 @@ from functools import cached_property
 
 import torch
 
-from .errors import JointLimitError, ShapeError, check_finite, check_floating, check_last_dim
+from .errors import JointLimitError, ShapeError, check_choice, check_finite, check_floating, check_last_dim
 
 __all__ = [
     "KINDS",
@@ -64,8 +64,7 @@ def elementary(kind: str, value: torch.Tensor | float) -> torch.Tensor:
     Returns:
         Tensor of shape ``(..., 4, 4)``.
     """
-    if kind not in KINDS:
-        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    check_choice("kind", kind, KINDS)
     v = torch.as_tensor(value, dtype=torch.float64) if not isinstance(value, torch.Tensor) else value
     check_floating("value", v)
     axis = _AXIS[kind[1]]
@@ -217,6 +216,11 @@ class Chain:
     @property
     def n_params(self) -> int:
         return len(self.error_names)
+
+    @cached_property
+    def param_is_rotation(self) -> tuple[bool, ...]:
+        """Per error parameter (in :attr:`error_names` order): True for an angle (rad), False for a length (m)."""
+        return tuple(e.is_rotation for e in self.elementaries if e.error is not None)
 
     def param_index(self, names: Sequence[str]) -> list[int]:
         """Indices of ``names`` in :attr:`error_names`; unknown names raise with the valid list."""
@@ -472,17 +476,26 @@ def _tcp(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None) -> torch.Te
     """TCP position without input checks (the solver's inner loop): the tool point carried back
     through every elementary (:func:`_carry_point`), trigonometry of fixed elementaries taken on
     the errors' batch shape."""
-    dtype, device = q.dtype, q.device
     ebatch = errors.shape[:-1] if errors is not None else torch.Size()
-    vals = _values(chain, errors, dtype, device, ebatch)
+    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    return _stack_point(_carry_point(chain, _elementary_inputs(chain, q, errors)), batch, q.dtype, q.device)
+
+
+def _elementary_inputs(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None) -> list:
+    """What :func:`_carry_point` takes: per elementary ``(cos, sin)`` of a rotation's value or a
+    translation's value, fixed ones on the errors' batch shape, joints on the poses'."""
+    vals = _values(chain, errors, q.dtype, q.device, errors.shape[:-1] if errors is not None else torch.Size())
     inputs = []
     for k, e in enumerate(chain.elementaries):
         v = vals[..., k]
         if e.joint is not None:
             v = _signed(q[..., e.joint], e) + v
         inputs.append((torch.cos(v), torch.sin(v)) if e.is_rotation else v)
-    x = _carry_point(chain, inputs)
-    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    return inputs
+
+
+def _stack_point(x: list, batch, dtype, device) -> torch.Tensor:
+    """``[x, y, z]`` from :func:`_carry_point` (None for exact zeros) as one ``batch + (3,)`` tensor."""
     zero = torch.zeros((), dtype=dtype, device=device)
     return torch.stack([(zero if c is None else c).expand(batch) for c in x], -1)
 

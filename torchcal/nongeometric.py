@@ -239,7 +239,7 @@ def identify_with_terms(model: TermModel, q: torch.Tensor, measured: torch.Tenso
             times LM on what the network does not explain, then Adam on what the LM leaves.
         weight_decay: penalty on the network's squared weights (loss in mm^2).
     """
-    from .identify import MM
+    from .identify import MM, _full_errors
     from .jacobian import _autograd_position_jacobian
     from .kinematics import _tcp
     from .solve import least_squares
@@ -255,25 +255,29 @@ def identify_with_terms(model: TermModel, q: torch.Tensor, measured: torch.Tenso
     basis = model.basis(qb) if Pt else None  # (B, N, n, Pt), at the readings
     idx_cols = torch.tensor(cols)
 
-    def split(x, sel):
-        e = torch.zeros(x.shape[0], chain.n_params, dtype=x.dtype).index_copy(-1, idx_cols, x[:, :Pg])
-        return e, x[:, Pg:]
+    e_zero = torch.zeros(chain.n_params, dtype=measured.dtype)
+
+    def split(x):  # solver vector -> (full geometric errors, term parameters)
+        return _full_errors(e_zero, idx_cols, x[:, :Pg]), x[:, Pg:]
 
     offset = torch.zeros_like(measured)  # what the learned residual explains
 
+    def actual_q(sel, th):  # readings plus the joint-space corrections of the physical terms
+        return qb[sel] + ((basis[sel] @ th[:, None, :, None])[..., 0] if Pt else 0.0)
+
     def fun(x, idx=None):
         sel = slice(None) if idx is None else idx
-        e, th = split(x, sel)
-        qe = qb[sel] + ((basis[sel] @ th[:, None, :, None])[..., 0] if Pt else 0.0)
-        return MM * (_tcp(chain, qe, e[:, None]) + offset[sel] - measured[sel]).flatten(-2)
+        e, th = split(x)
+        return MM * (_tcp(chain, actual_q(sel, th), e[:, None]) + offset[sel] - measured[sel]).flatten(-2)
 
     def jac(x, idx=None):
         sel = slice(None) if idx is None else idx
-        e, th = split(x, sel)
-        qe = qb[sel] + ((basis[sel] @ th[:, None, :, None])[..., 0] if Pt else 0.0)
-        p, Je, Jq = _autograd_position_jacobian(chain, qe, e[:, None], qe.shape[:-1], cols, with_joints=True)
+        e, th = split(x)
+        qe = actual_q(sel, th)
+        p, Je, Jq = _autograd_position_jacobian(chain, qe, e[:, None], qe.shape[:-1], cols, with_joints=True,
+                                                out_scale=MM)
         J = torch.cat([Je, Jq @ basis[sel]], -1) if Pt else Je
-        return MM * (p + offset[sel] - measured[sel]).flatten(-2), MM * J.reshape(x.shape[0], 3 * N, Pg + Pt)
+        return MM * (p + offset[sel] - measured[sel]).flatten(-2), J.reshape(x.shape[0], 3 * N, Pg + Pt)
 
     x0 = torch.zeros(B, Pg + Pt, dtype=measured.dtype)
     from .identifiability import jacobian_scaling
@@ -286,13 +290,12 @@ def identify_with_terms(model: TermModel, q: torch.Tensor, measured: torch.Tenso
         res = least_squares(fun, x0 if res is None else res.x, jac, scale=scale, mask=mask, **solver_options)
         if mlp is None:
             break
-        e, th = split(res.x, slice(None))
-        qe = qb + ((basis @ th[:, None, :, None])[..., 0] if Pt else 0.0)
-        target = (measured - _tcp(chain, qe, e[:, None])).detach()
+        e, th = split(res.x)
+        target = (measured - _tcp(chain, actual_q(slice(None), th), e[:, None])).detach()
         _fit_residual(mlp, qb, target, use_r, steps=mlp_steps, lr=mlp_lr, weight_decay=weight_decay)
         with torch.no_grad():
             offset = torch.where(use_r[:, None, None], mlp(qb), torch.zeros_like(measured))
-    e, th = split(res.x, slice(None))
+    e, th = split(res.x)
     return TermIdentification(errors=e, theta=th, residual=mlp if mlp is not None else None, solver=res,
                               params=tuple(params), term_names=model.names)
 

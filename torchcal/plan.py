@@ -227,6 +227,12 @@ def _solve_points(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor):
     return best, found
 
 
+def _unreached(points: torch.Tensor, missing: torch.Tensor):
+    """Indices of the ``missing`` points and the first ten as ``#i (x, y, z) mm`` for an error message."""
+    bad = missing.nonzero()[:, 0].tolist()
+    return bad, ", ".join(f"#{i} ({', '.join(f'{v * 1e3:.1f}' for v in points[i].tolist())}) mm" for i in bad[:10])
+
+
 def plan_poses(chain: Chain, box: Box, m: int, *, seed: int = 0, layers: int = 4, max_redraws: int = 20) -> Plan:
     """Points on ``box`` (see :func:`box_surface_points`) and joint configurations by the pose policy.
 
@@ -249,8 +255,7 @@ def plan_poses(chain: Chain, box: Box, m: int, *, seed: int = 0, layers: int = 4
         q_new, f_new = _solve_points(chain, pts[miss], wrist[miss])
         q[miss], found[miss] = q_new, f_new
     if not bool(found.all()):
-        bad = (~found).nonzero()[:, 0].tolist()
-        where = ", ".join(f"#{i} ({', '.join(f'{v * 1e3:.1f}' for v in pts[i].tolist())}) mm" for i in bad[:10])
+        bad, where = _unreached(pts, ~found)
         raise UnreachableError(f"{len(bad)} of {m} points on box {box.name!r} cannot be reached elbow up, facing, "
                                f"inside the joint limits (after {max_redraws} wrist redraws): {where}"
                                f"{' ...' if len(bad) > 10 else ''}; move or shrink the box")
@@ -278,8 +283,7 @@ def plan_poses_generic(chain: Chain, targets: torch.Tensor, *, seed: int = 0, re
     ok = ((res < 1e-9) & inside).reshape(restarts, m)
     first = torch.where(ok.any(0), ok.to(torch.int8).argmax(0), torch.zeros(m, dtype=torch.long))
     if not bool(ok.any(0).all()):
-        bad = (~ok.any(0)).nonzero()[:, 0].tolist()
-        where = ", ".join(f"#{i} ({', '.join(f'{v * 1e3:.1f}' for v in targets[i].tolist())}) mm" for i in bad[:10])
+        bad, where = _unreached(targets, ~ok.any(0))
         raise UnreachableError(f"{len(bad)} of {m} points cannot be reached inside the joint limits from {restarts} "
                                f"starts: {where}")
     return q.reshape(restarts, m, -1)[first, torch.arange(m)]

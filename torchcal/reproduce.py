@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+from .errors import check_choice
+
 __all__ = ["Mode", "CampaignCondition", "RobotCampaignCondition", "NonGeometricCondition",
            "IdentifiabilityCondition", "Claim", "Experiment", "run_experiments",
            "load_experiments", "default_experiments_dir", "standard_scenario", "mean_of",
@@ -305,8 +307,7 @@ def run_experiments(experiments: Sequence[Experiment], out: str | Path = "result
 
     from . import __version__
 
-    if backend not in ("loky", "dask"):
-        raise ValueError(f"backend must be 'loky' or 'dask', got {backend!r}")
+    check_choice("backend", backend, ("loky", "dask"))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     plans = []

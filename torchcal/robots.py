@@ -39,7 +39,7 @@ from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 
-from .errors import UnknownParameterError
+from .errors import UnknownParameterError, check_choice
 from .kinematics import Chain, Elementary, Link
 
 __all__ = [
@@ -101,8 +101,7 @@ def puma560_nominal(scenario: Mapping | None = None) -> dict[str, float]:
 def puma560_params(data: str = "position") -> tuple[str, ...]:
     """Error parameter names identifiable from ``data``: ``"pose"`` (30), ``"position"`` (27),
     ``"flange"`` (24)."""
-    if data not in DATA_TYPES:
-        raise ValueError(f"data must be one of {sorted(DATA_TYPES)}, got {data!r}")
+    check_choice("data", data, DATA_TYPES)
     return tuple(PUMA560_ERROR_NAMES[: DATA_TYPES[data]])
 
 
@@ -131,8 +130,7 @@ def puma560(
         A chain with 6 joints and the 30 error parameters of :data:`PUMA560_ERROR_NAMES`,
         joint limits from the scenario.
     """
-    if eq25 not in ("z", "y"):
-        raise ValueError(f"eq25 must be 'z' or 'y', got {eq25!r}")
+    check_choice("eq25", eq25, ("z", "y"))
     sc = scenario if scenario is not None else load_scenario_json()
     n = puma560_nominal(sc)
     if nominal:

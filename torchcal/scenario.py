@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from .errors import UnknownParameterError
+from .errors import UnknownParameterError, check_choice
 from .kinematics import Chain
 from .plan import Box
 from .robots import PUMA560_ERROR_NAMES, load_scenario_json, puma560, puma560_params
@@ -57,8 +57,7 @@ class Scenario:
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        if self.eq25 not in ("z", "y"):
-            raise ValueError(f"Scenario.eq25 must be 'z' or 'y', got {self.eq25!r}")
+        check_choice("Scenario.eq25", self.eq25, ("z", "y"))
         unknown = [k for k in self.true_errors if k not in PUMA560_ERROR_NAMES]
         if unknown:
             raise UnknownParameterError(f"Scenario.true_errors: unknown parameter(s) {unknown}; "
@@ -73,8 +72,7 @@ class Scenario:
 
     def chain(self, target: str = "tcp") -> Chain:
         """The model: ``target="tcp"`` (the scenario's tool point) or ``"flange"``."""
-        if target not in ("tcp", "flange"):
-            raise ValueError(f"target must be 'tcp' or 'flange', got {target!r}")
+        check_choice("target", target, ("tcp", "flange"))
         tool = "flange" if target == "flange" else self.tool
         return puma560(eq25=self.eq25, tool=tool, scenario=self.raw)
 
@@ -205,8 +203,7 @@ class CampaignConfig:
         if self.joint_noise_std is not None and (len(self.joint_noise_std) != 6 or
                                                  any(not (s >= 0) for s in self.joint_noise_std)):
             raise ValueError(f"CampaignConfig.joint_noise_std must be 6 values >= 0 (rad), got {self.joint_noise_std}")
-        if self.true_errors not in ("fixed", "random"):
-            raise ValueError(f"CampaignConfig.true_errors must be 'fixed' or 'random', got {self.true_errors!r}")
+        check_choice("CampaignConfig.true_errors", self.true_errors, ("fixed", "random"))
         if not self.models:
             raise ValueError("CampaignConfig.models must name at least one model")
         for m in self.models:

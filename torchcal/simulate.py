@@ -20,13 +20,7 @@ import torch
 from .kinematics import Chain, _tcp
 from .plan import _joint_jacobian
 
-__all__ = ["draw_noise", "measure", "move", "noise_covariance", "predicted_covariance", "predicted_errors",
-           "expected_norm_rms"]
-
-
-def draw_noise(generator: torch.Generator, shape, std: torch.Tensor) -> torch.Tensor:
-    """Zero-mean Gaussian noise of ``shape`` with per-last-axis ``std``."""
-    return torch.randn(shape, generator=generator, dtype=std.dtype) * std
+__all__ = ["measure", "move", "noise_covariance", "predicted_covariance", "predicted_errors"]
 
 
 def measure(chain: Chain, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor, instrument: torch.Tensor):
@@ -50,20 +44,13 @@ def move(chain: Chain, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Te
     return _tcp(chain, q + joint_dq, e_true[:, None, :])
 
 
-def noise_covariance(chain: Chain, q: torch.Tensor, joint_std: torch.Tensor, repeatability: float, repeats: int,
-                     errors: torch.Tensor | None = None) -> torch.Tensor:
-    """Per-point covariance of an averaged measurement, m^2, ``(n, 3, 3)``."""
-    Jq = _joint_jacobian(chain, q, range(chain.n_joints))[1] if errors is None else \
-        _joint_jacobian_at(chain, q, errors)
+def noise_covariance(chain: Chain, q: torch.Tensor, joint_std: torch.Tensor, repeatability: float,
+                     repeats: int) -> torch.Tensor:
+    """Per-point covariance of an averaged measurement at the nominal model, m^2, ``(n, 3, 3)``."""
+    Jq = _joint_jacobian(chain, q, range(chain.n_joints))[1]
     C = Jq @ torch.diag_embed(joint_std**2).expand(q.shape[0], -1, -1) @ Jq.transpose(-1, -2)
     C = C + (repeatability**2 / 3.0) * torch.eye(3, dtype=q.dtype)
     return C / repeats
-
-
-def _joint_jacobian_at(chain, q, errors):
-    from torch.func import jacfwd, vmap
-
-    return vmap(jacfwd(lambda q1: _tcp(chain, q1, errors)))(q)
 
 
 def predicted_covariance(J: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
@@ -83,9 +70,3 @@ def predicted_errors(J_eval: torch.Tensor, cov: torch.Tensor, bias: torch.Tensor
     """
     var = torch.einsum("nip,pq,niq->n", J_eval, cov, J_eval)
     return (bias.pow(2).sum(-1) + var + torch.diagonal(C_eval, dim1=-2, dim2=-1).sum(-1)).sqrt()
-
-
-def expected_norm_rms(C: torch.Tensor) -> torch.Tensor:
-    """RMS of ``|x|`` for ``x ~ N(0, C)``: ``sqrt(trace C)``, ``(...,)``."""
-    return torch.diagonal(C, dim1=-2, dim2=-1).sum(-1).sqrt()
-

@@ -29,9 +29,10 @@ from enum import IntEnum
 
 import torch
 
-from .errors import ShapeError, check_floating
+from .errors import ShapeError, check_choice, check_floating
 
-__all__ = ["Status", "SolverResult", "least_squares", "autograd_jacobian", "singular_values"]
+__all__ = ["Status", "SolverResult", "least_squares", "autograd_jacobian", "singular_values", "numerical_rank",
+           "condition_number", "rank_rtol"]
 
 log = logging.getLogger("torchcal")
 
@@ -152,9 +153,20 @@ def singular_values(J: torch.Tensor) -> torch.Tensor:
     return s
 
 
-def _rank(s, rtol, shape):
-    tol = s[:, :1] * (rtol if rtol is not None else max(shape) * torch.finfo(s.dtype).eps)
-    return (s > tol).sum(-1)
+def rank_rtol(shape, dtype, rtol: float | None = None) -> float:
+    """The relative rank tolerance: ``rtol`` or numpy's ``max(M, P) * eps(dtype)``."""
+    return rtol if rtol is not None else max(shape) * torch.finfo(dtype).eps
+
+
+def numerical_rank(s: torch.Tensor, shape, rtol: float | None = None) -> torch.Tensor:
+    """Rank from descending singular values ``s (..., P)`` of matrices of ``shape (M, P)``."""
+    return (s > s[..., :1] * rank_rtol(shape, s.dtype, rtol)).sum(-1)
+
+
+def condition_number(s: torch.Tensor, rank: torch.Tensor) -> torch.Tensor:
+    """``S_1 / S_r`` (eq. 30) from descending singular values ``s (..., P)`` and the rank ``(...,)``."""
+    s_r = torch.gather(s, -1, (rank - 1).clamp_min(0)[..., None])[..., 0]
+    return s[..., 0] / s_r
 
 
 def least_squares(
@@ -202,10 +214,8 @@ def least_squares(
     Returns:
         :class:`SolverResult`.
     """
-    if method not in ("lm", "gn"):
-        raise ValueError(f"method must be 'lm' or 'gn', got {method!r}")
-    if damping not in ("identity", "marquardt"):
-        raise ValueError(f"damping must be 'identity' or 'marquardt', got {damping!r}")
+    check_choice("method", method, ("lm", "gn"))
+    check_choice("damping", damping, ("identity", "marquardt"))
     if not 2.5 < factor <= 10:
         raise ValueError(f"factor must lie in (2.5, 10] (Marquardt's lambda), got {factor}")
     check_floating("x0", x0)
@@ -360,7 +370,7 @@ def least_squares(
 
     converged = status > 0
     sv = singular_values(torch.where(torch.isfinite(J), J, torch.zeros_like(J)) * (s * freef)[:, None, :])
-    rank = _rank(sv, rank_rtol, J.shape[-2:])
+    rank = numerical_rank(sv, J.shape[-2:], rank_rtol)
     deficient = converged & (rank < n_free)
     status[deficient] = int(Status.RANK_DEFICIENT)
     return SolverResult(x=x, cost=cost, status=status, n_iter=n_iter, nfev=nfev, njev=njev, rank=rank,
