@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Sequence
 
@@ -70,28 +69,6 @@ def _cmd_fk(args) -> int:
     out.write("x_mm,y_mm,z_mm\n")
     for row in p.tolist():
         out.write(",".join(f"{v:.6f}" for v in row) + "\n")
-    return 0
-
-
-def _cmd_demo(args) -> int:
-    """The main job until the reproduction exists: nominal vs true TCP and the Jacobian rank."""
-    from .jacobian import position_jacobian
-    from .kinematics import tcp_position
-    from .robots import puma560, puma560_params, true_errors_si
-
-    chain = puma560(eq25=args.eq25)
-    e = chain.errors_from_dict(true_errors_si())
-    q = torch.deg2rad(torch.tensor([[0, 0, 0, 0, 0, 0], [30, 20, -80, 10, 45, 0], [-45, 60, -120, -30, -60, 90]],
-                                   dtype=torch.float64))
-    print("q_deg | nominal TCP mm | true-robot TCP mm | |difference| mm")
-    for qi, pn, pt in zip(q, tcp_position(chain, q) * 1e3, tcp_position(chain, q, e) * 1e3):
-        print(f"{[round(math.degrees(v)) for v in qi.tolist()]} | {[round(v, 2) for v in pn.tolist()]} | "
-              f"{[round(v, 2) for v in pt.tolist()]} | {float((pt - pn).norm()):.2f}")
-    g = torch.Generator().manual_seed(0)
-    lim = chain.limits_tensor()
-    qr = lim[:, 0] + (lim[:, 1] - lim[:, 0]) * torch.rand(32, 6, generator=g, dtype=torch.float64)
-    J = position_jacobian(chain, qr, params=puma560_params("position")).reshape(-1, 27)
-    print(f"identification Jacobian (32 random poses, 27 position parameters): rank {int(torch.linalg.matrix_rank(J))}")
     return 0
 
 
@@ -326,9 +303,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--experiments", help="folder of experiment scripts (default: the checkout's experiments/)")
     p.set_defaults(func=_cmd_reproduce)
 
-    p = sub.add_parser("demo", help="nominal vs true robot at a few poses, Jacobian rank")
-    robot_args(p)
-    p.set_defaults(func=_cmd_demo)
     return ap
 
 
