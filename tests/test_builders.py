@@ -12,7 +12,8 @@ import pytest
 import torch
 
 import torchcal as tc
-from torchcal.builders import URDFError, dh_chain, export_urdf, identifiable_parameters, urdf_chain
+from torchcal.builders import URDFError, dh_chain, export_urdf, urdf_chain
+from torchcal.identifiability import identifiable_parameters
 from torchcal.cli import main
 from torchcal.identifiability import random_joint_configurations
 
@@ -84,18 +85,46 @@ def test_reduction_is_deterministic_and_dtype_independent():
     assert a == b and a.kept == c.kept
 
 
-def test_export_round_trip_through_pytorch_kinematics():
+def _pk_points(urdf_text, tip, q, point):
     pk = pytest.importorskip("pytorch_kinematics")
-    ch = urdf_chain(PUMA_URDF, "tool")
+    import contextlib
+    import io
+
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+        pc = pk.build_serial_chain_from_urdf(urdf_text.encode(), tip).to(dtype=torch.float64)
+    M = pc.forward_kinematics(q).get_matrix()
+    return M[:, :3, :3] @ torch.tensor(point, dtype=torch.float64) + M[:, :3, 3]
+
+
+@pytest.mark.parametrize("tip", ["tool", "link6"])
+def test_export_round_trip_through_pytorch_kinematics(tip):
+    # the tool correction is written into the fixed joint before the tip ("tool": tool_fixed) or, when
+    # the tip hangs on a moving joint ("link6"), into an added link below it (issue 11, bug 4)
+    marker = (0.03, -0.02, 0.05)
+    ch = urdf_chain(PUMA_URDF, tip, tool=marker)
     g = torch.Generator().manual_seed(72)
     e = 1e-3 * torch.randn(ch.n_params, generator=g, dtype=torch.float64)
-    e[[ch.error_names.index(n) for n in ("tool.x", "tool.y", "tool.z")]] = 0.0  # a URDF has no marker
-    exported = export_urdf(ch, e)
-    pc = pk.build_serial_chain_from_urdf(exported.encode(), "tool").to(dtype=torch.float64)
+    exported, new_tip = export_urdf(ch, e)
+    assert new_tip == (tip if tip == "tool" else f"{tip}_calibrated")
     q = _q(ch, 300, 73)
-    assert float((pc.forward_kinematics(q).get_matrix()[:, :3, 3] - tc.tcp_position(ch, q, e)).abs().max()) < 2e-7
-    # the structure is unchanged: the same joints and links
-    assert urdf_chain(exported, "tool").meta["path"] == ch.meta["path"]
+    got = _pk_points(exported, new_tip, q, marker)
+    assert float((got - tc.tcp_position(ch, q, e)).abs().max()) < 2e-7  # pk parses in float32
+    # read back by torchcal itself: the calibrated model with zero errors, to float64 precision
+    back = urdf_chain(exported, new_tip, tool=marker)
+    assert float((tc.tcp_position(back, q) - tc.tcp_position(ch, q, e)).abs().max()) < 1e-12
+    assert [n for n in back.meta["path"] if n != f"{tip}_calibration"] == ch.meta["path"]
+
+
+def test_export_keeps_the_identified_tool_error():
+    # bug 4: with only tool errors, the exported URDF must still move the tool point
+    ch = urdf_chain(PUMA_URDF, "tool", tool=(0.0, 0.0, 0.1))
+    e = torch.zeros(ch.n_params, dtype=torch.float64)
+    e[ch.error_names.index("tool.x")] = 7e-4
+    exported, new_tip = export_urdf(ch, e)
+    q = _q(ch, 20, 5)
+    back = urdf_chain(exported, new_tip, tool=(0.0, 0.0, 0.1))
+    assert float((tc.tcp_position(back, q) - tc.tcp_position(ch, q, e)).norm(dim=-1).max()) < 1e-12
+    assert float((tc.tcp_position(back, q) - tc.tcp_position(ch, q)).norm(dim=-1).min()) > 6.9e-4
 
 
 def test_bad_urdfs_are_clear_errors():

@@ -60,7 +60,7 @@ def test_same_minimum_as_scipy_lm(chain, true_errors, scale):
         xs = torch.as_tensor(ref.x)
         rel = ((res.x[0] - xs) / scale).norm() / (xs / scale).norm()
         assert rel < 1e-6
-        assert abs(float(res.solver.cost[0]) / 1e6 - ref.cost) <= 1e-9 * ref.cost + 1e-20
+        assert abs(float(res.cost[0]) - ref.cost) <= 1e-9 * ref.cost + 1e-20
 
 
 def test_batch_equals_loop(chain, true_errors, scale):

@@ -14,15 +14,10 @@ Error models
   URDFs use), and every joint an offset ``<joint>.q``; the tool (marker) point carries
   ``tool.x .y .z`` (and ``tool.yaw .pitch .roll``).
 
-Both are deliberately redundant; :func:`identifiable_parameters` reduces them.
-
-Reduction rule (deterministic, the same in float32 and float64): over ``n_poses`` random
-configurations inside the joint limits, columns of the scaled identification Jacobian are
-taken in model order (base to tool), and a parameter is kept unless its column is, to a
-relative ``rtol``, a combination of the columns already kept. The kept set is therefore the
-first basis of the column space in model order: of a dependent group such as (base yaw,
-joint-1 offset) the parameter nearer the base stays. Each removed parameter is reported with
-the kept parameters it duplicates.
+Both are deliberately redundant; :func:`torchcal.identifiability.identifiable_parameters`
+reduces them. ``tool=None`` builds the chain without a tool link, for a
+:class:`~torchcal.measurement_setup.MeasurementSetup` that holds the tool (a marker body, a 6D
+probe).
 """
 
 from __future__ import annotations
@@ -38,12 +33,9 @@ from pathlib import Path
 import torch
 
 from .errors import ShapeError, check_choice
-from .identifiability import random_joint_configurations
-from .jacobian import tcp_and_jacobian
 from .kinematics import Chain, Elementary, Link, _apply, _identity
 
-__all__ = ["dh_chain", "urdf_chain", "Reduction", "identifiable_parameters", "export_urdf", "load_robot",
-           "URDFError"]
+__all__ = ["dh_chain", "urdf_chain", "export_urdf", "load_robot", "URDFError"]
 
 
 class URDFError(ValueError):
@@ -111,7 +103,8 @@ def dh_chain(rows: Sequence[Sequence[float]], *, convention: str = "standard", j
         else:
             els = (E("rx", al, error=f"dalpha{j - 1}"), E("tx", a, error=f"da{j - 1}"), joint, slide)
         links.append(Link(f"link{j}", els))
-    links.append(Link("tool", tuple(_tool_elementaries(tool, tool_orientation))))
+    if tool is not None:
+        links.append(Link("tool", tuple(_tool_elementaries(tool, tool_orientation))))
     lim = tuple(tuple(map(float, l)) for l in limits) if limits is not None else \
         tuple((-math.pi, math.pi) if t == "R" else (-1.0, 1.0) for t in types)
     return Chain(tuple(links), lim, name=name, meta={"kind": "dh", "convention": convention})
@@ -221,78 +214,13 @@ def urdf_chain(urdf: str | Path, tip: str, *, base: str | None = None, tool: Seq
         links.append(Link(jname, tuple(els)))
     if not joint_names:
         raise URDFError(f"no movable joint between {root_link!r} and {tip!r}")
-    links.append(Link("tool", tuple(_tool_elementaries(tool, tool_orientation))))
+    if tool is not None:
+        links.append(Link("tool", tuple(_tool_elementaries(tool, tool_orientation))))
     return Chain(tuple(links), tuple(limits), name=name or f"urdf:{tip}",
                  meta={"kind": "urdf", "urdf": text, "tip": tip, "base": root_link, "joints": joint_names,
-                       "path": [j.get("name") for j in path], "tool": tuple(tool)})
-
-
-# ----------------------------------------------------------------------------------------------
-# Reduction to an identifiable set
-# ----------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Reduction:
-    """Outcome of :func:`identifiable_parameters`.
-
-    ``kept`` identifiable parameters (model order); ``removed`` with, for each, the kept
-    parameters it duplicates (``groups``); ``rank`` of the full model's Jacobian; ``cond``
-    the scaled condition number of the kept columns.
-    """
-
-    kept: tuple[str, ...]
-    removed: tuple[str, ...]
-    groups: tuple[tuple[str, ...], ...]
-    rank: int
-    cond: float
-    data: str
-
-    def to_dict(self):
-        return {"data": self.data, "n_identifiable": len(self.kept), "kept": list(self.kept),
-                "removed": list(self.removed), "groups": [list(g) for g in self.groups], "rank": self.rank,
-                "cond_scaled": self.cond}
-
-
-def identifiable_parameters(chain: Chain, data: str = "position", *, params: Sequence[str] | None = None,
-                            n_poses: int = 256, seed: int = 0, rtol: float | None = None,
-                            dtype=torch.float64) -> Reduction:
-    """Reduce a (redundant) error model to the parameters identifiable from ``data`` (module docstring).
-
-    Args:
-        data: ``"position"`` (3 equations a pose) or ``"pose"`` (6).
-        params: candidate parameters (default all of the chain's); tool orientation errors are
-            dropped for position data whatever the rule says (they never move the point).
-        rtol: relative residual below which a column counts as dependent; default
-            ``max(1e-6, 1000 eps(dtype))``.
-    """
-    check_choice("data", data, ("position", "pose"))
-    names = list(params) if params is not None else list(chain.error_names)
-    q = random_joint_configurations(chain, n_poses, torch.Generator().manual_seed(seed), dtype=dtype)
-    J = tcp_and_jacobian(chain, q, torch.zeros(chain.n_params, dtype=dtype), names, pose=data == "pose")[1]
-    J = J.reshape(-1, len(names))
-    norms = J.norm(dim=0)
-    rt = rtol if rtol is not None else max(1e-6, 1000 * torch.finfo(dtype).eps)
-    kept, removed, groups = [], [], []
-    Q = torch.zeros(J.shape[0], 0, dtype=dtype)
-    for i, n in enumerate(names):
-        col = J[:, i]
-        if float(norms[i]) == 0.0:
-            removed.append(n)
-            groups.append((n,))
-            continue
-        resid = col - Q @ (Q.T @ col)
-        resid = resid - Q @ (Q.T @ resid)  # re-orthogonalise (classical Gram-Schmidt twice)
-        if float(resid.norm()) > rt * float(norms[i]):
-            kept.append(i)
-            Q = torch.cat([Q, (resid / resid.norm())[:, None]], 1)
-        else:
-            coef = torch.linalg.lstsq(J[:, kept], col[:, None]).solution[:, 0] * norms[kept] / norms[i]
-            partners = [names[k] for k, c in zip(kept, coef.tolist()) if abs(c) > 1e-3]
-            removed.append(n)
-            groups.append(tuple([n] + partners))
-    Js = J[:, kept] / norms[kept]
-    s = torch.linalg.svdvals(Js)
-    return Reduction(kept=tuple(names[k] for k in kept), removed=tuple(removed), groups=tuple(groups),
-                     rank=len(kept), cond=float(s[0] / s[-1]), data=data)
+                       "path": [j.get("name") for j in path], "fixed": [j.get("name") for j in path
+                                                                        if j.get("type") == "fixed"],
+                       "tool": None if tool is None else tuple(tool)})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -310,35 +238,92 @@ def _origin_of(chain: Chain, link: Link, errors: torch.Tensor):
     return R, p
 
 
-def export_urdf(chain: Chain, errors: torch.Tensor) -> str:
-    """The original URDF with every joint origin of the chain corrected by ``errors`` (SI), the
-    structure unchanged. A joint offset error is folded into the origin as a rotation (or
-    translation) about (along) the joint axis; the tool point is not part of a URDF."""
+def _as4(R, p):
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3], T[:3, 3] = R, p
+    return T
+
+
+def tool_correction(chain: Chain, errors: torch.Tensor) -> torch.Tensor:
+    """How the identified tool errors move the tip frame: ``T_tool(errors) T_tool(0)^-1``, ``(4, 4)``
+    in the tip frame (identity when the chain has no ``tool`` link)."""
+    tool = [link for link in chain.links if link.name == "tool"]
+    if not tool:
+        return torch.eye(4, dtype=torch.float64)
+    T_cal = _as4(*_origin_of(chain, tool[0], errors))
+    T_nom = _as4(*_origin_of(chain, tool[0], torch.zeros_like(errors)))
+    return T_cal @ torch.linalg.inv(T_nom)
+
+
+def export_urdf(chain, errors: torch.Tensor) -> tuple[str, str]:
+    """The original URDF with every joint origin of the chain corrected by ``errors`` (SI).
+
+    ``chain`` is a chain built by :func:`urdf_chain`, or a
+    :class:`~torchcal.model.CalibrationModel` on one (then ``errors`` is its parameter vector and
+    the setup's tool is the tool). A joint offset error is folded into the origin as a rotation
+    (translation) about (along) the joint axis. The identified tool correction
+    (:func:`tool_correction`) goes into the fixed joint before the tip when the chain has one
+    there (the usual flange -> end-effector joint), so the tip link keeps its name and the tool
+    point keeps its nominal coordinates in it; otherwise a fixed joint ``<tip>_calibration`` and
+    a link ``<tip>_calibrated`` are added below the tip, and the calibrated tool point has its
+    nominal coordinates in that link. The instrument frame is not part of a robot's URDF.
+
+    Returns:
+        ``(urdf_text, tip_link)``: the URDF and the link in which the tool point now has its
+        nominal coordinates.
+    """
     from .urdf import matrix_to_xyz_rpy
 
+    if hasattr(chain, "wrapped"):  # a CalibrationModel: its wrapped chain carries the tool frame
+        errors = chain.chain_errors(errors.detach().to(torch.float64).reshape(-1))
+        if errors.ndim > 1:  # a marker body is the instrument's, not a tool of the robot
+            errors = errors[0]
+        chain = chain.wrapped
     if chain.meta.get("kind") != "urdf":
         raise ValueError("export_urdf needs a chain built by urdf_chain (it rewrites that URDF)")
     root = ET.fromstring(chain.meta["urdf"].encode())
     joints = {j.get("name"): j for j in root.findall("joint")}
     e = errors.detach().to(torch.float64).reshape(-1)
+    origins = {}
     for link in chain.links:
-        if link.name not in joints:
-            continue
-        R, p = _origin_of(chain, link, e)
-        xyz, rpy = matrix_to_xyz_rpy(R, p)
-        o = joints[link.name].find("origin")
+        if link.name in joints:
+            origins[link.name] = _as4(*_origin_of(chain, link, e))
+    C = tool_correction(chain, e)
+    tip = chain.meta["tip"]
+    path = chain.meta.get("path", [])
+    last = path[-1] if path else None
+    add_link = False
+    if not torch.allclose(C, torch.eye(4, dtype=torch.float64), rtol=0, atol=0):
+        if last is not None and last in chain.meta.get("fixed", ()) and last in origins:
+            origins[last] = origins[last] @ C
+        else:
+            add_link = True
+    for name, T in origins.items():
+        xyz, rpy = matrix_to_xyz_rpy(T[:3, :3], T[:3, 3])
+        o = joints[name].find("origin")
         if o is None:
-            o = ET.SubElement(joints[link.name], "origin")
+            o = ET.SubElement(joints[name], "origin")
         o.set("xyz", " ".join(f"{v:.17g}" for v in xyz))
         o.set("rpy", " ".join(f"{v:.17g}" for v in rpy))
-    return ET.tostring(root, encoding="unicode")
+    if add_link:
+        xyz, rpy = matrix_to_xyz_rpy(C[:3, :3], C[:3, 3])
+        new = f"{tip}_calibrated"
+        ET.SubElement(root, "link", {"name": new})
+        j = ET.SubElement(root, "joint", {"name": f"{tip}_calibration", "type": "fixed"})
+        ET.SubElement(j, "parent", {"link": tip})
+        ET.SubElement(j, "child", {"link": new})
+        ET.SubElement(j, "origin", {"xyz": " ".join(f"{v:.17g}" for v in xyz), "rpy": " ".join(f"{v:.17g}" for v in rpy)})
+        tip = new
+    return ET.tostring(root, encoding="unicode"), tip
 
 
-def load_robot(spec: str, *, tip: str | None = None, tool: Sequence[float] | None = None):
+def load_robot(spec: str, *, tip: str | None = None, tool: Sequence[float] | None = None, with_tool: bool = True):
     """A chain from a CLI-style spec: ``puma560``, ``dh:FILE.json`` or ``urdf:FILE.urdf`` (with ``tip``).
 
     A DH JSON holds ``{"convention": "standard", "rows": [[theta_offset, d, a, alpha], ...]}`` in
-    m and rad, optionally ``joint_types``, ``base``, ``tool``, ``limits``.
+    m and rad, optionally ``joint_types``, ``joint_names``, ``base``, ``tool``, ``limits``.
+    ``with_tool=False`` builds DH and URDF chains without a tool link (the measurement setup then
+    holds the tool).
     """
     import json
 
@@ -349,11 +334,15 @@ def load_robot(spec: str, *, tip: str | None = None, tool: Sequence[float] | Non
     kind, _, path = spec.partition(":")
     if kind == "dh":
         cfg = json.loads(Path(path).read_text())
-        return dh_chain(cfg["rows"], convention=cfg.get("convention", "standard"), joint_types=cfg.get("joint_types"),
-                        base=cfg.get("base", (0, 0, 0, 0, 0, 0)), tool=tool if tool is not None else cfg.get("tool", (0, 0, 0)),
-                        limits=cfg.get("limits"), name=Path(path).stem)
+        ch = dh_chain(cfg["rows"], convention=cfg.get("convention", "standard"), joint_types=cfg.get("joint_types"),
+                      base=cfg.get("base", (0, 0, 0, 0, 0, 0)),
+                      tool=None if not with_tool else (tool if tool is not None else cfg.get("tool", (0, 0, 0))),
+                      limits=cfg.get("limits"), name=Path(path).stem)
+        if cfg.get("joint_names"):
+            ch.meta["joints"] = list(cfg["joint_names"])
+        return ch
     if kind == "urdf":
         if not tip:
             raise ValueError("a URDF robot needs --tip LINK (the link the tool point is given in)")
-        return urdf_chain(path, tip, tool=tool if tool is not None else (0.0, 0.0, 0.0))
+        return urdf_chain(path, tip, tool=None if not with_tool else (tool if tool is not None else (0.0, 0.0, 0.0)))
     raise ValueError(f"robot must be 'puma560', 'dh:FILE.json' or 'urdf:FILE.urdf', got {spec!r}")

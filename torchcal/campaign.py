@@ -315,7 +315,7 @@ def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: 
     """
     import pandas as pd
 
-    from .builders import identifiable_parameters
+    from .identifiability import identifiable_parameters
     from .identifiability import random_joint_configurations
 
     red = identifiable_parameters(chain, data) if params is None else None

@@ -81,7 +81,8 @@ def _cmd_identifiability(args) -> int:
         chain = puma560(eq25=args.eq25, tool="flange" if args.data == "flange" else _marker(args))
         params = puma560_params(args.data)
     else:
-        from .builders import identifiable_parameters, load_robot
+        from .builders import load_robot
+        from .identifiability import identifiable_parameters
 
         if args.data == "flange":
             raise ValueError("--data flange is for the paper's PUMA; for other robots give --marker-mm 0,0,0")
@@ -185,7 +186,7 @@ def _cmd_reproduce(args) -> int:
 def _cmd_calibrate(args) -> int:
     import pandas as pd
 
-    from .builders import identifiable_parameters
+    from .identifiability import identifiable_parameters
     from .identifiability import identifiability
     from .identify import identify
     from .kinematics import tcp_position

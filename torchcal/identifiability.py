@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 import torch
 
 from .errors import IdentifiabilityError, check_choice, check_names
-from .jacobian import tcp_and_jacobian
-from .kinematics import Chain
+from .kinematics import Chain, random_configurations
+from .model import CalibrationModel, as_model
 from .solve import condition_number, numerical_rank, rank_rtol
 
 __all__ = [
@@ -54,42 +54,66 @@ __all__ = [
     "identifiability",
     "condition_numbers",
     "random_joint_configurations",
+    "column_scale",
+    "sample_jacobian",
+    "Reduction",
+    "identifiable_parameters",
+    "DEFAULT_REDUCTION_RTOL",
 ]
 
 SCALINGS = ("extreme", "jac", "none")
 _TIE = 1e-3
 
 
-def random_joint_configurations(chain: Chain, n: int, generator: torch.Generator | None = None,
+def random_joint_configurations(chain, n: int, generator: torch.Generator | None = None,
                                 dtype=torch.float64) -> torch.Tensor:
-    """``n`` configurations uniform inside the joint limits, rad, ``(n, n_joints)``."""
-    lim = chain.limits_tensor(dtype)
-    u = torch.rand(n, chain.n_joints, generator=generator, dtype=dtype)
-    return lim[:, 0] + (lim[:, 1] - lim[:, 0]) * u
+    """``n`` configurations uniform inside the joint limits, rad, ``(n, n_joints)`` (see
+    :func:`torchcal.kinematics.random_configurations`); ``chain`` may be a model."""
+    return random_configurations(getattr(chain, "chain", chain), n, generator, dtype)
 
 
-def extreme_scaling(chain: Chain, params: Sequence[str], *, q: torch.Tensor | None = None, n_poses: int = 20000,
+def sample_jacobian(model, q: torch.Tensor, params: Sequence[str] | None = None, *, x: torch.Tensor | None = None,
+                    data: str = "position") -> torch.Tensor:
+    """Identification Jacobian of one pose set, one block per sample: ``(N, rows, P)``, SI.
+
+    Args:
+        model: a :class:`~torchcal.model.CalibrationModel` or a chain (whose end point, or end frame
+            with ``data="pose"``, is measured).
+        q: poses, rad, ``(N, n_joints)``. params: columns (default all of the model's).
+        x: linearise at these parameters, SI ``(n_params,)`` of the model (default nominal).
+    """
+    m = as_model(model, data)
+    names = m.names if params is None else tuple(check_names("params", params, m.names))
+    x = m.zeros(q.dtype) if x is None else x.to(q.dtype)
+    qb, xb = q[None], x.reshape(1, -1)
+    measured = m.predict(qb, xb).detach()
+    _, J = m.residual_and_jacobian(qb, xb, measured, m.param_index(names))
+    return J.reshape(q.shape[0], -1, len(names))
+
+
+def extreme_scaling(model, params: Sequence[str], *, q: torch.Tensor | None = None, n_poses: int = 20000,
                     seed: int = 0, errors: torch.Tensor | None = None, deviation: float = 1e-3,
                     data: str = "position") -> torch.Tensor:
     """Model-based extreme-value scaling (eqs. 31-33), ``(P,)`` in SI per unit scaled parameter.
 
     Args:
-        chain, params: the model and the parameter columns.
+        model, params: the model (or a chain) and the parameter columns.
         q: the pose set, rad, ``(n, n_joints)``; default ``n_poses`` configurations uniform inside
             the joint limits drawn with ``seed``.
         errors: where to linearise (default the nominal model).
-        deviation: the TCP deviation of one scaled unit, m (the paper's 1 mm).
-        data: ``"position"`` (TCP position) or ``"pose"`` (position and orientation, 1 mrad
-            counting as 1 mm: the tool orientation parameters move only the orientation).
+        deviation: the measurement deviation of one scaled unit, m (the paper's 1 mm).
+        data: for a bare chain: ``"position"`` or ``"pose"`` (position and orientation, 1 mrad
+            counting as 1 mm); a model's own setup decides otherwise (its residual rows, with the
+            setup's rotation weight).
     """
     if q is None:
-        q = random_joint_configurations(chain, n_poses, torch.Generator().manual_seed(seed))
-    J = tcp_and_jacobian(chain, q, errors, params, pose=data == "pose")[1]  # (n, 3 or 6, P)
+        q = random_joint_configurations(model, n_poses, torch.Generator().manual_seed(seed))
+    J = sample_jacobian(model, q, params, x=errors, data=data)  # (n, rows, P)
     worst = J.norm(dim=-2).amax(0)
     dead = [p for p, w in zip(params, worst.tolist()) if w == 0.0]
     if dead:
-        raise IdentifiabilityError(f"parameter(s) {dead} do not move the TCP at any of the {q.shape[0]} poses; "
-                                   "remove them from the identification model")
+        raise IdentifiabilityError(f"parameter(s) {dead} do not move the measurement at any of the {q.shape[0]} "
+                                   "poses; remove them from the identification model")
     return deviation / worst
 
 
@@ -99,31 +123,45 @@ def jacobian_scaling(J: torch.Tensor) -> torch.Tensor:
     return torch.where(n > 0, 1.0 / n.clamp_min(torch.finfo(J.dtype).tiny), torch.ones_like(n))
 
 
-def scaled_jacobian(chain: Chain, q: torch.Tensor, params: Sequence[str], *, errors=None, scaling="extreme",
+def column_scale(model, params: Sequence[str], scaling: str, *, J: torch.Tensor | None = None, data: str = "position",
+                 seed: int = 0, n_poses: int = 20000, dtype=torch.float64) -> torch.Tensor:
+    """The one scaling dispatch of torchcal (identify, identifiability, campaigns and the CLI use it).
+
+    Args:
+        scaling: ``"extreme"`` (eqs. 31-33 over ``n_poses`` random configurations drawn with
+            ``seed``), ``"jac"`` (inverse column norms of the data's Jacobian ``J (..., M, P)``) or
+            ``"none"``.
+
+    Returns:
+        ``(P,)`` (or ``J``'s batch + ``(P,)`` for ``"jac"``), SI per scaled unit.
+    """
+    check_choice("scaling", scaling, SCALINGS)
+    if scaling == "extreme":
+        return extreme_scaling(model, params, seed=seed, n_poses=n_poses, data=data).to(dtype)
+    if scaling == "jac":
+        if J is None:
+            raise ValueError("scaling='jac' needs the Jacobian of the data")
+        return jacobian_scaling(J)
+    return torch.ones(len(params), dtype=dtype)
+
+
+def scaled_jacobian(model, q: torch.Tensor, params: Sequence[str], *, errors=None, scaling="extreme",
                     scale: torch.Tensor | None = None, data: str = "position", scaling_seed: int = 0):
     """Stacked identification Jacobian of a pose set and its column scale.
 
     Args:
-        q: poses, rad, ``(..., N, n_joints)``; ``errors`` broadcast as ``(..., 1, n_params)``.
+        model: a model or a chain. q: poses, rad, ``(N, n_joints)``; ``errors`` ``(n_params,)``.
         scaling: one of :data:`SCALINGS`; ignored when ``scale`` is given.
-        data: ``"position"`` (3 rows a pose) or ``"pose"`` (6 rows: position m, rotation rad).
+        data: for a bare chain, ``"position"`` (3 rows a pose) or ``"pose"`` (6 rows).
 
     Returns:
-        ``(J, Js, scale)``: unscaled ``(..., f N, P)`` (SI), scaled ``J diag(scale)``, and
-        ``scale (..., P)``.
+        ``(J, Js, scale)``: unscaled ``(rows N, P)`` (SI), scaled ``J diag(scale)``, and ``scale (P,)``.
     """
     check_choice("data", data, ("position", "pose"))
-    e = None if errors is None else errors.unsqueeze(-2)
-    J = tcp_and_jacobian(chain, q, e, params, pose=data == "pose")[1]
-    J = J.reshape(J.shape[:-3] + (-1, J.shape[-1]))
+    J = sample_jacobian(model, q, params, x=errors, data=data)
+    J = J.reshape(-1, J.shape[-1])
     if scale is None:
-        check_choice("scaling", scaling, SCALINGS)
-        if scaling == "extreme":
-            scale = extreme_scaling(chain, params, seed=scaling_seed, data=data).to(J.dtype)
-        elif scaling == "jac":
-            scale = jacobian_scaling(J)
-        else:
-            scale = torch.ones(J.shape[-1], dtype=J.dtype)
+        scale = column_scale(model, params, scaling, J=J, data=data, seed=scaling_seed, dtype=J.dtype)
     return J, J * scale.unsqueeze(-2), scale
 
 
@@ -167,6 +205,8 @@ class Identifiability:
     kept: tuple[str, ...] = ()
     threshold: float = 100.0
     scale: tuple[float, ...] = field(default=(), repr=False)
+    scaling: str = "extreme"
+    cond_scaled_rank: float | None = None
 
     @property
     def n_params(self) -> int:
@@ -185,7 +225,9 @@ class Identifiability:
             "rank": self.rank,
             "rank_rtol": self.rtol,
             "cond_unscaled": self.cond_unscaled,
-            "cond_scaled": self.cond_scaled,
+            "cond_scaled": self.cond_scaled if math.isfinite(self.cond_scaled) else None,
+            "cond_scaled_over_rank": self.cond_scaled_rank,
+            "scaling": self.scaling,
             "singular_values": list(self.singular_values),
             "weakest": [{"name": n, "weight": w} for n, w in self.weakest],
             "dependencies": [list(g) for g in self.dependencies],
@@ -244,16 +286,30 @@ def _indices(s: torch.Tensor, n_poses: int) -> dict:
             "L": L}
 
 
+def check_threshold(threshold) -> float:
+    """A pruning threshold must be a finite condition number > 1 (a negative or NaN one would
+    prune the model down to a single parameter)."""
+    try:
+        t = float(threshold)
+    except (TypeError, ValueError):
+        raise TypeError(f"threshold must be a number (a condition number > 1, e.g. 100), got {threshold!r}") from None
+    if not (math.isfinite(t) and t > 1):
+        raise ValueError(f"threshold must be a finite condition number > 1 (e.g. 100), got {threshold!r}")
+    return t
+
+
 def prune(Js: torch.Tensor, params: Sequence[str], *, threshold: float = 100.0, rtol: float | None = None,
-          min_params: int = 1) -> tuple[list[PruneStep], tuple[str, ...]]:
+          min_params: int = 1, max_steps: int | None = None) -> tuple[list[PruneStep], tuple[str, ...]]:
     """The paper's model optimisation on a scaled Jacobian ``(M, P)``.
 
-    Returns the steps and the kept parameter names (module docstring for the rule).
+    Returns the steps and the kept parameter names (module docstring for the rule); at most
+    ``max_steps`` removals (``max_steps=1`` is the paper's single step from 27 to 26 parameters).
     """
+    threshold = check_threshold(threshold)
     names = list(params)
     cols = list(range(len(names)))
     steps = []
-    while len(cols) > min_params:
+    while len(cols) > min_params and (max_steps is None or len(steps) < max_steps):
         s, V, rank, _ = _svd(Js[:, cols], rtol)
         cond = float(s[0] / s[rank - 1])
         if rank == len(cols) and cond < threshold:
@@ -267,8 +323,11 @@ def prune(Js: torch.Tensor, params: Sequence[str], *, threshold: float = 100.0, 
 
 
 def analyze(Js: torch.Tensor, params: Sequence[str], *, n_poses: int, J_unscaled: torch.Tensor | None = None,
-            rtol: float | None = None, threshold: float = 100.0, scale: torch.Tensor | None = None) -> Identifiability:
-    """SVD analysis of a scaled Jacobian ``Js (M, P)`` (module docstring)."""
+            rtol: float | None = None, threshold: float = 100.0, scale: torch.Tensor | None = None,
+            scaling: str = "given") -> Identifiability:
+    """SVD analysis of a scaled Jacobian ``Js (M, P)`` (module docstring). A rank-deficient
+    Jacobian reports ``cond_scaled = inf`` (``cond_scaled_rank`` holds ``S_1 / S_r`` over its rank)."""
+    threshold = check_threshold(threshold)
     if Js.ndim != 2 or Js.shape[1] != len(params):
         raise ValueError(f"Js must have shape (M, {len(params)}), got {tuple(Js.shape)}")
     if Js.shape[0] < Js.shape[1]:
@@ -277,7 +336,8 @@ def analyze(Js: torch.Tensor, params: Sequence[str], *, n_poses: int, J_unscaled
     if not bool(torch.isfinite(Js).all()):
         raise IdentifiabilityError("the Jacobian holds NaN/Inf; check the poses and errors")
     s, V, rank, rt = _svd(Js, rtol)
-    cond = float(s[0] / s[rank - 1])
+    cond_r = float(s[0] / s[rank - 1])
+    cond = cond_r if rank == len(params) else math.inf
     order = sorted(range(len(params)), key=lambda i: (-round(abs(float(V[i, -1])), 12), i))
     weakest = tuple((params[i], abs(float(V[i, -1]))) for i in order)
     deps = _groups(_null_projector(V, rank), params) if rank < len(params) else []
@@ -291,29 +351,123 @@ def analyze(Js: torch.Tensor, params: Sequence[str], *, n_poses: int, J_unscaled
         params=tuple(params), n_equations=Js.shape[0], n_poses=n_poses, singular_values=tuple(s.tolist()),
         rank=rank, rtol=rt, cond_scaled=cond, cond_unscaled=cond_u, weakest=weakest,
         dependencies=tuple(deps), indices=_indices(s, n_poses), pruning=tuple(steps), kept=kept,
-        threshold=threshold, scale=tuple(scale.tolist()) if scale is not None else (),
+        threshold=threshold, scale=tuple(scale.tolist()) if scale is not None else (), scaling=scaling,
+        cond_scaled_rank=cond_r,
     )
 
 
-def identifiability(chain: Chain, q: torch.Tensor, params: Sequence[str] | None = None, *,
+def identifiability(model, q: torch.Tensor, params: Sequence[str] | None = None, *,
                     errors: torch.Tensor | None = None, scaling: str = "extreme", scale: torch.Tensor | None = None,
                     data: str = "position", threshold: float = 100.0, rtol: float | None = None,
                     scaling_seed: int = 0) -> Identifiability:
     """Is this pose set good? SVD analysis of its identification Jacobian.
 
     Args:
-        chain: the model. q: the pose set, rad, ``(N, n_joints)``.
-        params: columns (default all of the chain's error parameters).
-        errors: linearise at this robot, SI ``(n_params,)`` (default nominal).
-        scaling, scale, data: as in :func:`scaled_jacobian`.
+        model: a :class:`~torchcal.model.CalibrationModel` or a chain. q: the pose set, rad,
+            ``(N, n_joints)``.
+        params: columns (default all of the model's parameters).
+        errors: linearise at these parameters, SI ``(n_params,)`` (default nominal).
+        scaling, scale, data: as in :func:`scaled_jacobian`; the report names the scaling used.
         threshold: condition number the pruning aims below. rtol: rank tolerance.
 
     Returns:
         :class:`Identifiability`.
     """
-    params = tuple(check_names("params", params, chain.error_names)) if params is not None else chain.error_names
+    m = as_model(model, data)
+    params = tuple(check_names("params", params, m.names)) if params is not None else m.names
     if q.ndim != 2:
-        raise ValueError(f"q must be one pose set of shape (N, {chain.n_joints}), got {tuple(q.shape)}")
-    J, Js, sc = scaled_jacobian(chain, q, params, errors=errors, scaling=scaling, scale=scale, data=data,
+        raise ValueError(f"q must be one pose set of shape (N, {m.n_joints}), got {tuple(q.shape)}")
+    check_threshold(threshold)
+    J, Js, sc = scaled_jacobian(m, q, params, errors=errors, scaling=scaling, scale=scale, data=data,
                                 scaling_seed=scaling_seed)
-    return analyze(Js, params, n_poses=q.shape[0], J_unscaled=J, rtol=rtol, threshold=threshold, scale=sc)
+    return analyze(Js, params, n_poses=q.shape[0], J_unscaled=J, rtol=rtol, threshold=threshold, scale=sc,
+                   scaling="given" if scale is not None else scaling)
+
+
+# ----------------------------------------------------------------------------------------------
+# Reduction of a complete (redundant) model to an identifiable set
+# ----------------------------------------------------------------------------------------------
+DEFAULT_REDUCTION_RTOL = 1e-6  # float64; float32 uses 1000 eps (1.2e-4)
+
+
+@dataclass(frozen=True)
+class Reduction:
+    """Outcome of :func:`identifiable_parameters`.
+
+    ``kept`` identifiable parameters (model order); ``removed`` with, for each, the kept
+    parameters it duplicates (``groups``); ``rank`` of the kept columns (always ``len(kept)``),
+    ``cond`` their condition number (column-normalised Jacobian) and ``rtol`` the tolerance used.
+    """
+
+    kept: tuple[str, ...]
+    removed: tuple[str, ...]
+    groups: tuple[tuple[str, ...], ...]
+    rank: int
+    cond: float
+    data: str
+    rtol: float = DEFAULT_REDUCTION_RTOL
+
+    def to_dict(self):
+        return {"data": self.data, "n_identifiable": len(self.kept), "kept": list(self.kept),
+                "removed": list(self.removed), "groups": [list(g) for g in self.groups], "rank": self.rank,
+                "cond_scaled": self.cond, "rtol": self.rtol}
+
+
+def identifiable_parameters(model, data: str = "position", *, params: Sequence[str] | None = None,
+                            n_poses: int = 256, seed: int = 0, rtol: float | None = None,
+                            dtype=torch.float64) -> Reduction:
+    """Reduce a (redundant) error model to the parameters identifiable from its data.
+
+    Rule (deterministic): over ``n_poses`` configurations uniform inside the joint limits, the
+    columns of the column-normalised identification Jacobian are taken in model order (base to
+    tool) and a parameter is kept unless its column lies within ``rtol`` of the span of the
+    columns already kept (distance by a least-squares fit, not Gram-Schmidt, which loses
+    orthogonality on near-dependent columns). Then the kept set itself is checked: while its
+    smallest singular value is below ``rtol`` times its largest, the parameter with the largest
+    weight in the null direction (the last in model order among ties) is removed too. So the
+    kept set's own rank always equals its size. ``rtol`` defaults to
+    ``max(1e-6, 1000 eps(dtype))``.
+
+    Args:
+        model: a :class:`~torchcal.model.CalibrationModel` or a chain.
+        data: for a bare chain, ``"position"`` (3 equations a pose) or ``"pose"`` (6).
+        params: candidate parameters (default all of the model's).
+    """
+    check_choice("data", data, ("position", "pose"))
+    m = as_model(model, data)
+    names = list(params) if params is not None else list(m.names)
+    q = random_joint_configurations(m, n_poses, torch.Generator().manual_seed(seed), dtype=dtype)
+    J = sample_jacobian(m, q, names, x=m.zeros(dtype), data=data).reshape(-1, len(names))
+    norms = J.norm(dim=0)
+    rt = rtol if rtol is not None else max(DEFAULT_REDUCTION_RTOL, 1000 * torch.finfo(dtype).eps)
+    Jn = J / norms.clamp_min(torch.finfo(dtype).tiny)
+    kept, removed, groups = [], [], []
+    for i, n in enumerate(names):
+        if float(norms[i]) == 0.0:
+            removed.append(n)
+            groups.append((n,))
+            continue
+        col = Jn[:, i:i + 1]
+        if kept:
+            coef = torch.linalg.lstsq(Jn[:, kept].double(), col.double()).solution
+            dist = float((col.double() - Jn[:, kept].double() @ coef).norm())
+        else:
+            coef, dist = None, 1.0
+        if dist > rt:
+            kept.append(i)
+        else:
+            partners = [names[k] for k, c in zip(kept, coef[:, 0].tolist()) if abs(c) > 1e-3]
+            removed.append(n)
+            groups.append(tuple([n] + partners))
+    while True:  # the kept set's own rank, from its singular values
+        U, s, Vh = torch.linalg.svd(Jn[:, kept].double(), full_matrices=False)
+        if float(s[-1]) > rt * float(s[0]) or len(kept) <= 1:
+            break
+        w = Vh[-1].abs()
+        k = int(torch.nonzero(w >= w.max() * (1 - _TIE))[-1])
+        partners = [names[kept[j]] for j in range(len(kept)) if j != k and float(w[j]) > 1e-3]
+        removed.append(names[kept[k]])
+        groups.append(tuple([names[kept[k]]] + partners))
+        del kept[k]
+    return Reduction(kept=tuple(names[k] for k in kept), removed=tuple(removed), groups=tuple(groups),
+                     rank=len(kept), cond=float(s[0] / s[-1]), data=data, rtol=rt)

@@ -1,42 +1,49 @@
-"""Identification of error parameters from measured TCP positions (or poses), batched.
+"""Identification of model parameters from measurements, batched.
 
-``identify`` builds the residuals ``model(q, e) - measured`` of ``B`` calibration problems and
-solves them together with :func:`torchcal.solve.least_squares`, Jacobians by autograd. Inside,
-residuals are in mm and parameters in scaled units (eq. 33: one unit moves the TCP by at most
-1 mm), which is the scale Marquardt's ``mu_0 = 1e-3`` is meant for; results are in SI.
+``identify`` builds the residuals ``model(q, x) - measured`` of ``B`` calibration problems on one
+:class:`~torchcal.model.CalibrationModel` (or a bare chain, whose end point or frame is measured)
+and solves them together with :func:`torchcal.solve.least_squares`, Jacobians by autograd. The
+solver works in scaled parameters (eq. 33: one unit moves the measurement by at most 1 mm) and,
+internally, residuals in mm -- the scale Marquardt's ``mu_0 = 1e-3`` is meant for; everything it
+returns is SI: parameters in m and rad, costs ``0.5 |r|^2`` in m^2, residuals in m.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
 from .errors import NonFiniteError, ShapeError, check_choice, check_floating, check_names
-from .identifiability import SCALINGS, extreme_scaling, jacobian_scaling
+from .identifiability import column_scale
 from .jacobian import METHODS, _tcp_and_jacobian, orientation_error
-from .kinematics import Chain, _check_inputs, _compose, _tcp
+from .kinematics import _check_inputs
+from .model import CalibrationModel, as_model
 from .solve import SolverResult, condition_number, least_squares
 
-__all__ = ["IdentificationResult", "identify", "residuals"]
+__all__ = ["IdentificationResult", "identify", "residuals", "measurement_shape"]
 
-MM = 1e3  # internal residual unit: mm (and mrad for orientations)
+MM = 1e3  # internal residual unit of the solver: mm
 
 
 @dataclass(frozen=True)
 class IdentificationResult:
-    """Outcome of :func:`identify` for ``B`` problems.
+    """Outcome of :func:`identify` for ``B`` problems, SI throughout.
 
     Attributes:
         params: the identified columns (names).
         x: identified values of ``params``, SI, ``(B, P)``.
-        errors: full error vectors (identified + fixed), SI, ``(B, n_params)``.
+        errors: full parameter vectors of the model (identified + fixed), SI, ``(B, n_params)``.
         mask: ``(B, P)`` bool, which of ``params`` were free in each problem.
         scale: column scale used, SI per scaled unit, ``(B, P)``.
         rms_residual: RMS of the position residual at the solution, m, ``(B,)``.
-        cond_scaled: scaled condition number of the free columns at the solution, ``(B,)``.
-        solver: the :class:`~torchcal.solve.SolverResult` (costs there are in mm^2).
+        cost: ``0.5 |r|^2`` at the solution, m^2 (rotation rows weighted as the setup says), ``(B,)``.
+        cond_scaled: scaled condition number of the free columns at the solution, ``(B,)``:
+            ``S_1 / S_P``, infinite where the free columns are rank deficient.
+        rank: numerical rank of the free columns, ``(B,)``.
+        solver: the :class:`~torchcal.solve.SolverResult`, costs in m^2 and its Jacobian in SI.
+        model: the :class:`~torchcal.model.CalibrationModel` identified.
     """
 
     params: tuple[str, ...]
@@ -45,8 +52,11 @@ class IdentificationResult:
     mask: torch.Tensor
     scale: torch.Tensor
     rms_residual: torch.Tensor
+    cost: torch.Tensor
     cond_scaled: torch.Tensor
+    rank: torch.Tensor
     solver: SolverResult
+    model: CalibrationModel | None = None
 
     @property
     def status(self) -> torch.Tensor:
@@ -62,18 +72,27 @@ def _full_errors(errors0: torch.Tensor, idx: torch.Tensor, x: torch.Tensor) -> t
         errors0.expand(x.shape[:-1] + errors0.shape[-1:]).index_copy(-1, idx, x)
 
 
-def residuals(chain: Chain, q: torch.Tensor, measured: torch.Tensor, errors: torch.Tensor, *,
+def measurement_shape(model: CalibrationModel) -> tuple[int, ...]:
+    """Trailing shape of one sample's measurement: ``(3,)`` for a point, ``(K, 3)`` for a marker body,
+    ``(4, 4)`` for a pose."""
+    return {"point": (3,), "markers": (model.setup.n_markers, 3), "pose": (4, 4)}[model.kind]
+
+
+def residuals(model, q: torch.Tensor, measured: torch.Tensor, errors: torch.Tensor, *,
               data: str = "position") -> torch.Tensor:
-    """Model minus measurement, m (and rad), ``(B, f N)``: q ``(B, N, n)``, errors ``(B, n_params)``."""
-    e = errors.unsqueeze(-2)
-    if data == "position":
-        return (_tcp(chain, q, e) - measured).flatten(-2)
-    R, p = _compose(chain, q, e)
-    return torch.cat([p - measured[..., :3, 3], orientation_error(R, measured[..., :3, :3])], -1).flatten(-2)
+    """Model minus measurement, m (rotation rows weighted by the setup), ``(B, rows N)``:
+    ``q (B, N, n)``, ``errors (B, n_params)``, ``measured`` as :func:`identify` takes it."""
+    m = as_model(model, data)
+    return m.residual(q, errors, _as_samples(m, measured))
+
+
+def _as_samples(m: CalibrationModel, measured: torch.Tensor) -> torch.Tensor:
+    """``measured`` with a per-sample point axis: ``(B, N, K, 3)`` for points, ``(B, N, 4, 4)`` poses."""
+    return measured.unsqueeze(-2) if m.kind == "point" else measured
 
 
 def identify(
-    chain: Chain,
+    model,
     q: torch.Tensor,
     measured: torch.Tensor,
     params: Sequence[str] | None = None,
@@ -89,47 +108,56 @@ def identify(
     scaling_seed: int = 0,
     **solver_options,
 ) -> IdentificationResult:
-    """Identify error parameters of ``B`` robots from measured TCP positions (or poses).
+    """Identify the parameters of ``B`` calibration problems from measurements.
 
     Args:
-        chain: the identification model (EPM).
-        q: joint readings, rad, ``(B, N, n_joints)`` or ``(N, n_joints)`` shared by all problems.
-        measured: TCP positions, m, ``(B, N, 3)`` (``data="position"``) or frames ``(B, N, 4, 4)``
-            (``data="pose"``); ``(N, 3)`` means one problem.
-        params: names of the parameters to identify (default all of ``chain.error_names``).
+        model: a :class:`~torchcal.model.CalibrationModel`, or a chain whose end point
+            (``data="position"``) or end frame (``data="pose"``) is measured in its base frame.
+        q: joint readings, rad (m prismatic), ``(B, N, n_joints)`` or ``(N, n_joints)`` shared.
+        measured: per sample what the instrument saw, SI: points ``(B, N, 3)``, marker bodies
+            ``(B, N, K, 3)`` or frames ``(B, N, 4, 4)``; without the leading ``B``: one problem.
+        params: names of the parameters to identify (default all of the model's).
         mask: ``(B, P)`` bool, True where a parameter of ``params`` is free in that problem
             (different identification models in one batch); fixed ones keep ``errors0``.
-        errors0: initial (and fixed) error values, SI, ``(n_params,)`` or ``(B, n_params)``;
+        errors0: initial (and fixed) parameter values, SI, ``(n_params,)`` or ``(B, n_params)``;
             default zero (the nominal model, as in the paper).
-        scaling: ``"extreme"`` (eqs. 31-33), ``"jac"`` or ``"none"``; or pass ``scale (P,)``.
-        method: ``"lm"`` or ``"gn"``. jacobian: a method of :func:`torchcal.jacobian.tcp_and_jacobian`.
+        scaling: ``"extreme"`` (eqs. 31-33), ``"jac"`` or ``"none"`` (see
+            :func:`torchcal.identifiability.column_scale`); or pass ``scale (P,)``.
+        method: ``"lm"`` or ``"gn"``. jacobian: ``"autograd"``; for a bare chain also the other
+            methods of :func:`torchcal.jacobian.tcp_and_jacobian` (references).
         on_nonfinite: ``"raise"`` on NaN/Inf in ``q`` or ``measured``; ``"mark"`` solves the other
             problems and marks those with ``Status.NONFINITE``.
         **solver_options: passed to :func:`torchcal.solve.least_squares` (ftol, xtol, gtol,
             max_iter, damping, factor, history, ...).
 
     Returns:
-        :class:`IdentificationResult`.
+        :class:`IdentificationResult` (SI).
     """
     check_choice("data", data, ("position", "pose"))
     check_choice("on_nonfinite", on_nonfinite, ("raise", "mark"))
+    check_choice("jacobian", jacobian, METHODS)
+    bare = not isinstance(model, CalibrationModel)
+    m = as_model(model, data)
     check_floating("q", q)
     check_floating("measured", measured)
-    params = tuple(check_names("params", params, chain.error_names)) if params is not None else chain.error_names
+    if q.dtype != measured.dtype:
+        raise TypeError(f"q ({q.dtype}) and measured ({measured.dtype}) must have one dtype; convert both "
+                        "with .to(torch.float64)")
+    params = tuple(check_names("params", params, m.names)) if params is not None else m.names
     P = len(params)
-    tail = (3,) if data == "position" else (4, 4)
+    tail = measurement_shape(m)
     if measured.shape[-len(tail):] != tail or measured.ndim < len(tail) + 1:
-        raise ShapeError(f"measured must have shape (B, N, {', '.join(map(str, tail))}) for {data} data, "
+        raise ShapeError(f"measured must have shape (B, N, {', '.join(map(str, tail))}) for {m.kind} data, "
                          f"got {tuple(measured.shape)}")
     if measured.ndim == len(tail) + 1:
         measured = measured.unsqueeze(0)
     B, N = measured.shape[:2]
     if q.ndim == 2:
         q = q.expand(B, *q.shape)
-    if q.shape[:2] != (B, N) or q.shape[-1] != chain.n_joints or q.ndim != 3:
-        raise ShapeError(f"q must have shape (B={B}, N={N}, {chain.n_joints}) to match measured "
+    if q.ndim != 3 or q.shape[:2] != (B, N) or q.shape[-1] != m.n_joints:
+        raise ShapeError(f"q must have shape (B={B}, N={N}, {m.n_joints}) to match measured "
                          f"{tuple(measured.shape)}, got {tuple(q.shape)}")
-    f = 3 if data == "position" else 6
+    f = m.setup.rows_per_sample
     n_eq = f * N
     free = torch.ones(B, P, dtype=torch.bool) if mask is None else mask
     if free.shape != (B, P):
@@ -140,53 +168,62 @@ def identify(
                          f"at least {-(-n_free // f)} poses are needed")
     bad = ~(torch.isfinite(q).flatten(1).all(-1) & torch.isfinite(measured).flatten(1).all(-1))
     if bool(bad.any()) and on_nonfinite == "raise":
-        raise NonFiniteError(f"q or measured hold NaN/Inf in problem(s) {bad.nonzero()[:, 0].tolist()[:10]}; "
-                             "fix the data or pass on_nonfinite='mark' to solve the others")
+        rows = sorted({int(r) for r in (~torch.isfinite(measured).flatten(2).all(-1) |
+                                        ~torch.isfinite(q).all(-1)).nonzero()[:, 1].tolist()})
+        raise NonFiniteError(f"q or measured hold NaN/Inf in problem(s) {bad.nonzero()[:, 0].tolist()[:10]}, "
+                             f"sample(s) {rows[:10]} (0-based); remove those samples or pass on_nonfinite='mark' "
+                             "to solve the other problems")
     dtype = q.dtype
-    e0 = torch.zeros(chain.n_params, dtype=dtype) if errors0 is None else errors0.to(dtype)
-    _check_inputs(chain, q[~bad] if bool(bad.any()) else q, e0, False)
-    e0 = e0.expand(B, chain.n_params)
-    col_list = chain.param_index(params)
+    e0 = torch.zeros(m.n_params, dtype=dtype) if errors0 is None else errors0.to(dtype)
+    if e0.shape[-1] != m.n_params:
+        raise ShapeError(f"errors0 must have shape (..., {m.n_params}) (one value per model parameter), "
+                         f"got {tuple(e0.shape)}")
+    _check_inputs(m.chain, q[~bad] if bool(bad.any()) else q, None, False)
+    e0 = e0.expand(B, m.n_params)
+    col_list = m.param_index(params)
     cols = torch.tensor(col_list, dtype=torch.long)
-    check_choice("jacobian", jacobian, METHODS)
+    if jacobian != "autograd" and not (bare and not m.terms):
+        raise ValueError(f"jacobian={jacobian!r} is a reference method for a bare chain; models use 'autograd'")
 
-    q_, meas_ = q.contiguous(), measured  # an expanded (shared) q is slow to index in the model
+    q_, meas_ = q.contiguous(), _as_samples(m, measured)  # an expanded (shared) q is slow to index in the model
     if bool(bad.any()):  # marked problems: finite readings (no NaN in the batched model), NaN data
         q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
-        meas_ = torch.where(bad.reshape((B,) + (1,) * (measured.ndim - 1)), torch.full_like(measured, float("nan")),
-                            measured)
+        meas_ = torch.where(bad.reshape((B,) + (1,) * (meas_.ndim - 1)), torch.full_like(meas_, float("nan")), meas_)
 
     def fun(x, idx=None):  # idx: the problems x belongs to (the solver computes active ones only)
         sel = slice(None) if idx is None else idx
-        return MM * residuals(chain, q_[sel], meas_[sel], _full_errors(e0[sel], cols, x), data=data)
+        return MM * m.residual(q_[sel], _full_errors(e0[sel], cols, x), meas_[sel])
 
     def jac(x, idx=None):
         sel = slice(None) if idx is None else idx
-        q_s, m_s = q_[sel], meas_[sel]
-        out, J = _tcp_and_jacobian(chain, q_s, _full_errors(e0[sel], cols, x).unsqueeze(-2), col_list, jacobian,
-                                   data == "pose", out_scale=MM)
-        if data == "position":
-            r = out - m_s
-        else:
+        q_s, m_s, e_s = q_[sel], meas_[sel], _full_errors(e0[sel], cols, x)
+        if jacobian == "autograd":
+            return m.residual_and_jacobian(q_s, e_s, m_s, col_list, out_scale=MM)
+        out, J = _tcp_and_jacobian(m.chain, q_s, e_s.unsqueeze(-2), col_list, jacobian, m.kind == "pose",
+                                   out_scale=MM)
+        if m.kind == "pose":
             R, p = out
             r = torch.cat([p - m_s[..., :3, 3], orientation_error(R, m_s[..., :3, :3])], -1)
-        return MM * r.flatten(-2), J.reshape(x.shape[0], n_eq, P)
+        else:
+            r = out - m_s[..., 0, :]
+        return MM * r.flatten(1), J.reshape(x.shape[0], n_eq, P)
 
     x0 = e0[:, cols].clone()
     if scale is None:
-        check_choice("scaling", scaling, SCALINGS)
-        if scaling == "extreme":
-            scale = extreme_scaling(chain, params, seed=scaling_seed).to(dtype)
-        elif scaling == "jac":
-            scale = jacobian_scaling(jac(x0)[1])
-        else:
-            scale = torch.ones(P, dtype=dtype)
+        J0 = jac(x0)[1] / MM if scaling == "jac" else None
+        scale = column_scale(m, params, scaling, J=J0, data=data, seed=scaling_seed, dtype=dtype)
     scale = scale.to(dtype).expand(B, P)
     res = least_squares(fun, x0, jac, method=method, scale=scale, mask=free, **solver_options)
     errors = _full_errors(e0, cols, res.x)
     r = fun(res.x) / MM
-    rms = r.reshape(B, N, f)[..., :3].pow(2).mean((-1, -2)).sqrt()
-    sv = res.singular_values  # of the scaled free columns: S_1 / S_r over the numerical rank
-    cond = condition_number(sv, res.rank)
+    rows = r.reshape(B, N, f)
+    pos = rows[..., :3] if m.kind == "pose" else rows
+    rms = pos.pow(2).mean((-1, -2)).sqrt()
+    sv = res.singular_values  # of the scaled free columns
+    cond = torch.where(res.rank < res.n_free, torch.full_like(sv[:, 0], float("inf")),
+                       condition_number(sv, res.rank))
+    solver = replace(res, cost=res.cost / MM**2,
+                     cost_history=None if res.cost_history is None else res.cost_history / MM**2,
+                     jac=None if res.jac is None else res.jac / MM)
     return IdentificationResult(params=params, x=res.x, errors=errors, mask=free, scale=scale, rms_residual=rms,
-                                cond_scaled=cond, solver=res)
+                                cost=solver.cost, cond_scaled=cond, rank=res.rank, solver=solver, model=m)

@@ -303,3 +303,26 @@ def position_jacobian(chain: Chain, q, errors=None, params=None, *, method: str 
 def pose_jacobian(chain: Chain, q, errors=None, params=None, *, method: str = "autograd") -> torch.Tensor:
     """Jacobian of the TCP pose (position m, small rotation rad about world axes), ``batch + (6, P)``."""
     return tcp_and_jacobian(chain, q, errors, params, method=method, pose=True)[1]
+
+
+def joint_jacobian(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None = None, *, pose: bool = False) -> torch.Tensor:
+    """Geometric Jacobian of the end point (or pose) w.r.t. the joint variables, ``batch + (f, n_joints)``
+    (f = 3, or 6 with ``pose``: position m and rotation rad about world axes, per rad or m of joint).
+
+    A revolute joint contributes ``axis x (p_end - p_joint)`` (and its axis), a prismatic one its axis,
+    with the sign of the joint's direction; ``q (..., n_joints)``, ``errors (..., n_params)``."""
+    Rs, ps, (_, p) = _elementary_frames(chain, q, errors)
+    cols = [None] * chain.n_joints
+    for k, e in enumerate(chain.elementaries):
+        if e.joint is None:
+            continue
+        axis = Rs[k][..., :, e.axis] * e.direction
+        if e.is_rotation:
+            lin, ang = torch.linalg.cross(axis, p - ps[k]), axis
+        else:
+            lin, ang = axis, torch.zeros_like(axis)
+        cols[e.joint] = torch.cat([lin, ang], -1) if pose else lin
+    return torch.stack(cols, -1)
+
+
+__all__.append("joint_jacobian")

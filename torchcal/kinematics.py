@@ -513,3 +513,14 @@ def link_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None = Non
     bottom = torch.zeros(M.shape[:-2] + (1, 4), dtype=M.dtype, device=M.device)
     bottom[..., 0, 3] = 1.0
     return torch.cat([M, bottom], dim=-2)
+
+
+def random_configurations(chain: Chain, n: int, generator: torch.Generator | None = None,
+                          dtype=torch.float64) -> torch.Tensor:
+    """``n`` joint configurations uniform inside the chain's joint limits, rad (m), ``(n, n_joints)``."""
+    lim = chain.limits_tensor(dtype)
+    u = torch.rand(n, chain.n_joints, generator=generator, dtype=dtype)
+    return lim[:, 0] + (lim[:, 1] - lim[:, 0]) * u
+
+
+__all__.append("random_configurations")

@@ -1,0 +1,121 @@
+"""The measurement type every reader produces and every calibration step consumes.
+
+A :class:`Measurements` is one data set: per sample the joint readings (by joint name, SI: rad for
+revolute, m for prismatic joints) and what the instrument saw, in the instrument's own frame:
+
+* ``kind="point"``: one point on the tool, ``points (N, 1, 3)`` m;
+* ``kind="markers"``: ``K`` points of one rigid marker body, ``points (N, K, 3)`` m;
+* ``kind="pose"``: the 6D pose of a probe, ``poses (N, 4, 4)`` (rotation and m).
+
+Per-sample noise is kept where the file has it (``point_std (N, K, 3)`` m, ``rotation_std (N, 3)``
+rad); ``rows`` are the samples' row numbers in the source file (for messages that name a row), and
+``source`` says where the data came from. Nothing downstream knows which instrument or file format
+produced the numbers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import torch
+
+from .errors import ShapeError, check_choice
+
+__all__ = ["KINDS", "Measurements"]
+
+KINDS = ("point", "markers", "pose")
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """Joint readings and instrument measurements of ``N`` samples (module docstring).
+
+    Attributes:
+        joint_names: names of the joint columns of ``q``.
+        q: joint readings, rad (m for prismatic joints), ``(N, n_joints)``.
+        kind: ``"point" | "markers" | "pose"``.
+        points: measured points in the instrument frame, m, ``(N, K, 3)`` (None for pose data).
+        poses: measured probe frames in the instrument frame, ``(N, 4, 4)``, m (None otherwise).
+        point_std: per-sample, per-axis standard deviation of ``points`` (or of the pose's
+            position), m, ``(N, K, 3)``; None when the file does not carry it.
+        rotation_std: per-sample standard deviation of the pose's rotation, rad, ``(N, 3)``.
+        temperature: a measured scalar per sample (deg C), ``(N,)``, or None.
+        rows: row number of each sample in the source file (1 = first data row).
+        source: where the data came from (a path, or ``"simulated"``).
+        tool_nominal: a nominal tip-to-tool (probe) transform the data set provides, ``(4, 4)``
+            m, or None.
+        meta: anything else the reader wants to keep (column names, units found, ...).
+    """
+
+    joint_names: tuple[str, ...]
+    q: torch.Tensor
+    kind: str
+    points: torch.Tensor | None = None
+    poses: torch.Tensor | None = None
+    point_std: torch.Tensor | None = None
+    rotation_std: torch.Tensor | None = None
+    temperature: torch.Tensor | None = None
+    rows: tuple[int, ...] = ()
+    source: str = ""
+    tool_nominal: torch.Tensor | None = None
+    meta: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self):
+        check_choice("Measurements.kind", self.kind, KINDS)
+        if self.q.ndim != 2 or self.q.shape[1] != len(self.joint_names):
+            raise ShapeError(f"Measurements.q must have shape (N, {len(self.joint_names)}) for joints "
+                             f"{list(self.joint_names)}, got {tuple(self.q.shape)}")
+        N = self.q.shape[0]
+        if self.kind == "pose":
+            if self.poses is None or self.poses.shape != (N, 4, 4):
+                raise ShapeError(f"pose Measurements need poses of shape ({N}, 4, 4), got "
+                                 f"{None if self.poses is None else tuple(self.poses.shape)}")
+        else:
+            if self.points is None or self.points.ndim != 3 or self.points.shape[0] != N or self.points.shape[2] != 3:
+                raise ShapeError(f"{self.kind} Measurements need points of shape ({N}, K, 3), got "
+                                 f"{None if self.points is None else tuple(self.points.shape)}")
+            if self.kind == "point" and self.points.shape[1] != 1:
+                raise ShapeError(f"point Measurements hold one point per sample, got {self.points.shape[1]}; "
+                                 "use kind='markers' for a marker body")
+        if not self.rows:
+            object.__setattr__(self, "rows", tuple(range(1, N + 1)))
+        if len(self.rows) != N:
+            raise ShapeError(f"Measurements.rows has {len(self.rows)} entries for {N} samples")
+
+    def __len__(self) -> int:
+        return self.q.shape[0]
+
+    @property
+    def n_markers(self) -> int:
+        """Points per sample (1 for a point, K for a marker body, 1 -- the probe origin -- for poses)."""
+        return 1 if self.points is None else self.points.shape[1]
+
+    @property
+    def positions(self) -> torch.Tensor:
+        """Measured positions, m, ``(N, K, 3)``: the points, or the probe origins of pose data."""
+        return self.points if self.points is not None else self.poses[:, None, :3, 3]
+
+    def subset(self, index: Sequence[int] | torch.Tensor) -> Measurements:
+        """The samples ``index`` (positions 0..N-1, in the given order), rows and source kept."""
+        idx = torch.as_tensor(index, dtype=torch.long)
+        if idx.ndim != 1 or (idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= len(self))):
+            raise IndexError(f"subset: indices must lie in 0..{len(self) - 1}, got {idx.tolist()[:10]}")
+
+        def pick(t):
+            return None if t is None else t[idx]
+
+        return replace(self, q=self.q[idx], points=pick(self.points), poses=pick(self.poses),
+                       point_std=pick(self.point_std), rotation_std=pick(self.rotation_std),
+                       temperature=pick(self.temperature), rows=tuple(self.rows[i] for i in idx.tolist()))
+
+    def joints_for(self, names: Sequence[str]) -> torch.Tensor:
+        """Joint readings in the order of ``names`` (a robot's joint names), ``(N, len(names))``.
+
+        Raises ValueError naming the joints the data lack.
+        """
+        missing = [n for n in names if n not in self.joint_names]
+        if missing:
+            raise ValueError(f"{self.source or 'measurements'}: no readings for joint(s) {missing}; the data hold "
+                             f"{list(self.joint_names)}")
+        return self.q[:, [self.joint_names.index(n) for n in names]]

@@ -1,0 +1,268 @@
+"""One calibration model: a chain, a measurement setup and error terms.
+
+``CalibrationModel(chain, setup, terms)`` predicts what the instrument measures at joint readings
+``q`` for a parameter vector ``x`` over :attr:`CalibrationModel.names`:
+
+1. the chain's geometric errors (``chain.error_names``), the instrument and tool frames'
+   errors (:class:`~torchcal.measurement_setup.MeasurementSetup`), marker points, and the
+   parameters of every error term, in that order;
+2. joint-space error terms (:mod:`torchcal.nongeometric`: compliance, gear harmonics, ...) turn
+   the readings into the actual joint values, ``q_actual = q + sum_t B_t(q) theta_t`` -- each term
+   is linear in its parameters, with a *basis* ``B_t(q) (..., n_joints, P_t)``;
+3. the chain wrapped by the setup (instrument -> chain -> tool) gives the measured point(s) or
+   pose in the instrument frame.
+
+The residual of a sample is ``prediction - measurement``: ``3 K`` rows of m for points, or
+``(p - p_meas, w * rot(R R_meas^T))`` for poses (``w = setup.rotation_weight`` m/rad). Jacobians
+come from the batched autograd kernels of :mod:`torchcal.jacobian`; joint-space terms add their
+columns through the joint Jacobian, ``J_theta = J_q B(q)``.
+
+Shapes: ``q (B, N, n_joints)``; ``x (B, P)``; residuals ``(B, N * rows_per_sample)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import torch
+
+from .errors import check_last_dim, check_names
+from .jacobian import _autograd_pose_jacobian, _autograd_position_jacobian, joint_jacobian, orientation_error
+from .kinematics import Chain, _compose, _tcp
+from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup
+
+__all__ = ["CalibrationModel", "as_model"]
+
+
+@dataclass(frozen=True)
+class CalibrationModel:
+    """A chain + a measurement setup + error terms (module docstring).
+
+    Attributes:
+        chain: the robot's kinematic chain with its geometric error parameters.
+        setup: what the instrument sees and the instrument / tool frames.
+        terms: joint-space error terms, each with ``names`` and ``basis(q) -> (..., n, P_t)``.
+    """
+
+    chain: Chain
+    setup: MeasurementSetup = field(default_factory=MeasurementSetup)
+    terms: tuple = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "terms", tuple(self.terms))
+        names = self.names
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"CalibrationModel: parameter name(s) {dup} appear in more than one part of the model")
+
+    # ---- parameters ------------------------------------------------------------------------
+    @cached_property
+    def wrapped(self) -> Chain:
+        """The chain the instrument sees: instrument link -> chain -> tool link."""
+        return self.setup.wrap(self.chain)
+
+    @cached_property
+    def _frame_names(self) -> tuple[str, ...]:
+        return tuple(n for n in self.wrapped.error_names if n not in MARKER_PLACEHOLDER)
+
+    @cached_property
+    def term_names(self) -> tuple[str, ...]:
+        return tuple(n for t in self.terms for n in t.names)
+
+    @cached_property
+    def names(self) -> tuple[str, ...]:
+        """Every parameter: geometric and frame errors, marker points, term parameters."""
+        return self._frame_names + self.setup.marker_names() + self.term_names
+
+    @property
+    def n_params(self) -> int:
+        return len(self.names)
+
+    @property
+    def n_joints(self) -> int:
+        return self.chain.n_joints
+
+    @property
+    def kind(self) -> str:
+        return self.setup.kind
+
+    @cached_property
+    def param_is_rotation(self) -> tuple[bool, ...]:
+        """Per parameter: True for an angle (rad) -- and for term parameters, which are joint
+        corrections per unit of their regressor -- False for a length (m)."""
+        w = self.wrapped
+        rot = dict(zip(w.error_names, w.param_is_rotation))
+        return tuple(rot.get(n, False) if n in rot else not n.startswith("marker") for n in self.names)
+
+    def param_index(self, names: Sequence[str]) -> list[int]:
+        names = check_names("params", names, self.names)
+        return [self.names.index(n) for n in names]
+
+    def zeros(self, dtype=torch.float64) -> torch.Tensor:
+        return torch.zeros(self.n_params, dtype=dtype)
+
+    def vector(self, values: Mapping[str, float], dtype=torch.float64) -> torch.Tensor:
+        """Parameter vector ``(P,)`` from ``{name: value}`` (SI); missing names are 0."""
+        self.param_index(list(values))
+        x = self.zeros(dtype)
+        for k, v in values.items():
+            x[self.names.index(k)] = float(v)
+        return x
+
+    def as_dict(self, x: torch.Tensor) -> dict[str, float]:
+        check_last_dim("x", x, self.n_params, "one value per model parameter")
+        return {n: float(v) for n, v in zip(self.names, x.tolist())}
+
+    def with_terms(self, *terms) -> CalibrationModel:
+        return CalibrationModel(self.chain, self.setup, self.terms + tuple(terms))
+
+    # ---- the pieces of x ---------------------------------------------------------------------
+    @cached_property
+    def _layout(self):
+        wn = self.wrapped.error_names
+        frame_idx = [self.names.index(n) for n in wn if n not in MARKER_PLACEHOLDER]  # x -> wrapped columns
+        frame_pos = [i for i, n in enumerate(wn) if n not in MARKER_PLACEHOLDER]
+        marker_pos = [wn.index(n) for n in MARKER_PLACEHOLDER] if self.kind == "markers" else []
+        n0 = len(self._frame_names)
+        K = self.setup.n_markers
+        marker_idx = list(range(n0, n0 + 3 * K)) if self.setup.marker_names() else []
+        term_idx = list(range(n0 + len(marker_idx), self.n_params))
+        return frame_idx, frame_pos, marker_pos, marker_idx, term_idx
+
+    def chain_errors(self, x: torch.Tensor) -> torch.Tensor:
+        """Error vector of :attr:`wrapped` ``(..., [K,] P_wrapped)`` from ``x (..., P)``; for a marker
+        body one vector per marker ``(..., K, P_wrapped)`` (the placeholder holds marker k)."""
+        frame_idx, frame_pos, marker_pos, marker_idx, _ = self._layout
+        Pw = self.wrapped.n_params
+        e = x.new_zeros(x.shape[:-1] + (Pw,))
+        e[..., frame_pos] = x[..., frame_idx]
+        if self.kind != "markers":
+            return e
+        K = self.setup.n_markers
+        m = self.setup.marker_nominal(x.dtype).expand(x.shape[:-1] + (K, 3))
+        if marker_idx:
+            m = m + x[..., marker_idx].reshape(x.shape[:-1] + (K, 3))
+        e = e.unsqueeze(-2).expand(x.shape[:-1] + (K, Pw)).clone()
+        e[..., marker_pos] = m
+        return e
+
+    def actual_joints(self, q: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Readings plus the joint-space terms' corrections, ``(B, N, n)``; ``x (B, P)``."""
+        if not self.terms:
+            return q
+        th = x[..., self._layout[4]]
+        return q + (self.term_basis(q) @ th[:, None, :, None])[..., 0]
+
+    def term_basis(self, q: torch.Tensor) -> torch.Tensor:
+        """``(..., n_joints, P_terms)``: joint correction per unit term parameter."""
+        return torch.cat([t.basis(q) for t in self.terms], -1)
+
+    # ---- prediction ---------------------------------------------------------------------------
+    def predict(self, q: torch.Tensor, x: torch.Tensor | None = None):
+        """What the instrument would measure.
+
+        Args:
+            q: joint readings, rad (m prismatic), ``(B, N, n)`` or ``(N, n)``.
+            x: parameters ``(B, P)`` or ``(P,)``; None = nominal.
+
+        Returns:
+            points ``(B, N, K, 3)`` m (point: K = 1), or frames ``(B, N, 4, 4)`` for pose data
+            (leading B dropped when neither input has it).
+        """
+        squeeze = q.ndim == 2 and (x is None or x.ndim == 1)
+        x = self.zeros(q.dtype) if x is None else x
+        qb, xb = (q if q.ndim == 3 else q[None]), (x if x.ndim == 2 else x[None])
+        B = max(qb.shape[0], xb.shape[0])
+        qb, xb = qb.expand(B, *qb.shape[1:]), xb.expand(B, xb.shape[-1])
+        qa = self.actual_joints(qb, xb)
+        e = self.chain_errors(xb)
+        if self.kind == "pose":
+            R, p = _compose(self.wrapped, qa, e[:, None])
+            out = torch.cat([torch.cat([R, p[..., None]], -1),
+                             torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype).expand(R.shape[:-2] + (1, 4))], -2)
+        elif self.kind == "markers":
+            out = _tcp(self.wrapped, qa[:, :, None, :], e[:, None])
+        else:
+            out = _tcp(self.wrapped, qa, e[:, None])[:, :, None, :]
+        return out[0] if squeeze else out
+
+    def residual(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor) -> torch.Tensor:
+        """Prediction minus measurement, ``(B, N * rows_per_sample)`` m (module docstring)."""
+        if self.kind == "pose":
+            T = self.predict(q, x)
+            return _pose_residual(T[..., :3, :3], T[..., :3, 3], measured, self.setup.rotation_weight)
+        return (self.predict(q, x) - measured).flatten(1)
+
+    def residual_and_jacobian(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor,
+                              cols: Sequence[int] | None = None, out_scale: float = 1.0):
+        """Residual ``(B, M)`` and its Jacobian ``(B, M, len(cols))`` w.r.t. ``x[:, cols]``, both
+        multiplied by ``out_scale``; ``q (B, N, n)``, ``x (B, P)``, ``measured`` as :meth:`predict`."""
+        cols = list(range(self.n_params)) if cols is None else list(cols)
+        B, N = q.shape[:2]
+        frame_idx, frame_pos, marker_pos, marker_idx, term_idx = self._layout
+        qa = self.actual_joints(q, x).detach()
+        e = self.chain_errors(x).detach()
+        Pw = self.wrapped.n_params
+        want_frames = [c for c in cols if c in frame_idx]
+        wcols = sorted({frame_pos[frame_idx.index(c)] for c in want_frames} |
+                       (set(marker_pos) if any(c in marker_idx for c in cols) else set()))
+        with_joints = any(c in term_idx for c in cols)
+        if self.kind == "pose":
+            (R, p), Jw = _autograd_pose_jacobian(self.wrapped, qa, e[:, None], (B, N))
+            w = self.setup.rotation_weight
+            Jw = torch.cat([Jw[..., :3, :], w * Jw[..., 3:, :]], -2) * out_scale  # (B, N, 6, Pw)
+            r = out_scale * _pose_residual(R, p, measured, w)
+            Jq = None
+            if with_joints:
+                Jq = joint_jacobian(self.wrapped, qa, e[:, None], pose=True)
+                Jq = torch.cat([Jq[..., :3, :], w * Jq[..., 3:, :]], -2) * out_scale
+            Jw_full = Jw
+        else:
+            K = self.setup.n_markers
+            qk = qa[:, :, None, :]
+            ek = e[:, None] if self.kind == "markers" else e[:, None, None, :]
+            outs = _autograd_position_jacobian(self.wrapped, qk, ek, (B, N, K), wcols or None, with_joints=with_joints,
+                                               out_scale=out_scale)
+            y, Jsub = outs[0], outs[1]
+            Jq = outs[2] if with_joints else None  # (B, N, K, 3, n)
+            r = out_scale * (y - measured).flatten(1)
+            Jw_full = Jsub.new_zeros(Jsub.shape[:-1] + (Pw,))
+            if wcols:
+                Jw_full[..., wcols] = Jsub
+        # assemble the requested columns
+        blocks = []
+        for c in cols:
+            if c in frame_idx:
+                blocks.append(Jw_full[..., frame_pos[frame_idx.index(c)]])
+            elif c in marker_idx:
+                k, a = divmod(marker_idx.index(c), 3)
+                col = Jw_full[..., marker_pos[a]]  # (B, N, K, 3): marker k moves only its own point
+                onehot = torch.zeros(self.setup.n_markers, dtype=col.dtype)
+                onehot[k] = 1.0
+                blocks.append(col * onehot[:, None])
+            else:
+                blocks.append(None)
+        if with_joints:
+            Bt = self.term_basis(q)  # (B, N, n, Pt)
+            Jt = Jq @ (Bt if self.kind == "pose" else Bt[:, :, None])
+            for i, c in enumerate(cols):
+                if blocks[i] is None:
+                    blocks[i] = Jt[..., term_idx.index(c)]
+        J = torch.stack(blocks, -1).reshape(B, -1, len(cols))
+        return r, J
+
+
+def _pose_residual(R, p, measured, w):
+    return torch.cat([p - measured[..., :3, 3], w * orientation_error(R, measured[..., :3, :3])], -1).flatten(1)
+
+
+def as_model(model, data: str = "position") -> CalibrationModel:
+    """A :class:`CalibrationModel` from a model, or from a bare chain whose end point (``data="position"``)
+    or end frame (``"pose"``) is what is measured, in the chain's base frame."""
+    if isinstance(model, CalibrationModel):
+        return model
+    if isinstance(model, Chain):
+        return CalibrationModel(model, MeasurementSetup(kind="pose" if data == "pose" else "point", rotation_weight=1.0))
+    raise TypeError(f"model must be a CalibrationModel or a Chain, got {type(model).__name__}")
