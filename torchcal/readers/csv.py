@@ -1,0 +1,339 @@
+"""torchcal's own CSV format, and the table helpers every reader shares.
+
+One row per sample, ``,``-separated, decimal points, units in the column names:
+
+* joints: ``<joint>_deg`` (revolute, degrees) or ``<joint>_mm`` (prismatic, mm); joint names are free
+  (``q1_deg ... q6_deg``, ``arm_1_joint_deg``, ``torso_lift_joint_mm``);
+* one point: ``x_mm, y_mm, z_mm``;
+* a marker body of ``K`` points: ``x1_mm, y1_mm, z1_mm, x2_mm, ... zK_mm``;
+* a 6D pose: ``x_mm, y_mm, z_mm, rx_deg, ry_deg, rz_deg`` (intrinsic XYZ Euler angles,
+  ``R = Rx(rx) Ry(ry) Rz(rz)``, as the IPA laser-tracker files);
+* optional: ``row`` (the sample's row in its source file), the noise ``x_std_mm, y_std_mm, z_std_mm``
+  (``x1_std_mm ...`` for markers), ``rx_std_deg, ry_std_deg, rz_std_deg``, and ``temperature_degC``.
+
+Other columns are ignored (their names are kept in ``meta["ignored_columns"]``). Inside, everything is
+SI (m, rad). :func:`write_csv` writes every field a :class:`Measurements` carries, so write -> read
+round-trips.
+
+The helpers (:func:`load_table`, :func:`require_columns`, :func:`numeric_columns`, the Euler-angle
+conversions) are shared with the instrument readers in this package.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from ..errors import ShapeError
+from ..measurements import Measurements
+
+__all__ = ["read_csv", "write_csv"]
+
+_MM = 1e-3
+_DEG = math.pi / 180.0
+_AXES = ("x", "y", "z")
+_MARKER_RE = re.compile(r"^([xyz])(\d+)(_std)?_mm$")
+_POINT_COLS = [f"{a}_mm" for a in _AXES]
+_ANGLE_COLS = [f"r{a}_deg" for a in _AXES]
+_POINT_STD_COLS = [f"{a}_std_mm" for a in _AXES]
+_ANGLE_STD_COLS = [f"r{a}_std_deg" for a in _AXES]
+_TEMPERATURE_COL = "temperature_degC"
+_ROW_COL = "row"
+
+
+# ---------------------------------------------------------------------------------------------------
+# table helpers shared by the readers
+# ---------------------------------------------------------------------------------------------------
+
+def load_table(path: str | Path, sep: str = ",") -> pd.DataFrame:
+    """The file's cells as stripped strings (no type guessing), header names stripped.
+
+    Raises FileNotFoundError for a missing file and ValueError (naming the file) for an unreadable
+    or empty table.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        df = pd.read_csv(path, sep=sep, dtype=str, keep_default_na=False)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: cannot read the table: {e}") from e
+    df.columns = [str(c).strip() for c in df.columns]
+    if len(df) == 0:
+        raise ValueError(f"{path}: the file holds a header but no data rows")
+    return df.fillna("")
+
+
+def require_columns(df: pd.DataFrame, columns: Sequence[str], path: str | Path) -> None:
+    """Raise ValueError naming the file and the columns of ``columns`` it lacks."""
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing}; the file has columns {list(df.columns)}")
+
+
+def numeric_columns(df: pd.DataFrame, columns: Sequence[str], path: str | Path,
+                    decimal: str = ".") -> torch.Tensor:
+    """The columns ``columns`` as float64, ``(N, len(columns))``.
+
+    ``decimal=","`` reads decimal commas. Raises ValueError naming the file, row (1 = first data row,
+    with its line number) and column of the first cell that is not a finite number.
+    """
+    require_columns(df, columns, path)
+    out = np.empty((len(df), len(columns)), dtype=np.float64)
+    for j, col in enumerate(columns):
+        text = df[col].astype(str).str.strip()
+        if decimal != ".":
+            text = text.str.replace(decimal, ".", regex=False)
+        values = pd.to_numeric(text, errors="coerce").to_numpy(dtype=np.float64)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"{path}, row {i + 1} (line {i + 2}), column {col!r}: {df[col].iloc[i]!r} is not "
+                             f"a finite number")
+        out[:, j] = values
+    return torch.from_numpy(out)
+
+
+def integer_column(df: pd.DataFrame, column: str, path: str | Path) -> tuple[int, ...]:
+    """The column ``column`` as integers; ValueError naming file, row and column otherwise."""
+    values = numeric_columns(df, [column], path)[:, 0]
+    frac = values != torch.round(values)
+    if bool(frac.any()):
+        i = int(frac.nonzero()[0])
+        raise ValueError(f"{path}, row {i + 1} (line {i + 2}), column {column!r}: {df[column].iloc[i]!r} is not "
+                         f"an integer")
+    return tuple(int(v) for v in values.tolist())
+
+
+def format_number(x: float, decimal: str = ".") -> str:
+    """``x`` with the shortest digits that read back exactly (``repr``), in the given decimal mark."""
+    text = repr(float(x))
+    return text.replace(".", decimal) if decimal != "." else text
+
+
+def write_table(path: str | Path, columns: Sequence[str], values: torch.Tensor, sep: str = ",",
+                decimal: str = ".", line_end: str = "\n", integer: Sequence[str] = ()) -> Path:
+    """Write ``values (N, len(columns))`` under the header ``columns``; returns the path.
+
+    Columns named in ``integer`` are written as integers, the others with :func:`format_number`.
+    """
+    path = Path(path)
+    arr = values.detach().to(torch.float64).cpu().numpy()
+    fmt = [(lambda v: str(int(v))) if c in integer else (lambda v: format_number(v, decimal)) for c in columns]
+    lines = [sep.join(columns)]
+    lines += [sep.join(f(v) for f, v in zip(fmt, row)) for row in arr]
+    path.write_text(line_end.join(lines) + line_end, newline="")
+    return path
+
+
+# ---------------------------------------------------------------------------------------------------
+# rotations: intrinsic XYZ Euler angles, R = Rx(rx) Ry(ry) Rz(rz)
+# ---------------------------------------------------------------------------------------------------
+
+def euler_xyz_to_matrix(angles: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices ``(..., 3, 3)`` of intrinsic XYZ angles ``(..., 3)`` rad: ``Rx(a) Ry(b) Rz(c)``."""
+    a, b, c = angles.unbind(-1)
+    ca, sa, cb, sb, cc, sc = a.cos(), a.sin(), b.cos(), b.sin(), c.cos(), c.sin()
+    rows = [
+        [cb * cc, -cb * sc, sb],
+        [ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb],
+        [sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb],
+    ]
+    return torch.stack([torch.stack(r, -1) for r in rows], -2)
+
+
+def matrix_to_euler_xyz(R: torch.Tensor) -> torch.Tensor:
+    """Intrinsic XYZ angles ``(..., 3)`` rad of rotations ``(..., 3, 3)``; rx, rz in (-pi, pi], ry in [-pi/2, pi/2]."""
+    b = torch.atan2(R[..., 0, 2], torch.hypot(R[..., 0, 0], R[..., 0, 1]))
+    a = torch.atan2(-R[..., 1, 2], R[..., 2, 2])
+    c = torch.atan2(-R[..., 0, 1], R[..., 0, 0])
+    return torch.stack([a, b, c], -1)
+
+
+def poses_from_xyz_euler(xyz: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
+    """Homogeneous frames ``(N, 4, 4)`` from origins ``(N, 3)`` m and intrinsic XYZ angles ``(N, 3)`` rad."""
+    T = torch.zeros(xyz.shape[0], 4, 4, dtype=torch.float64)
+    T[:, :3, :3] = euler_xyz_to_matrix(angles)
+    T[:, :3, 3] = xyz
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def check_kind(meas: Measurements, kind: str, path: str | Path, fmt: str) -> None:
+    """Raise ValueError unless ``meas.kind == kind`` (the format ``fmt`` holds only that kind)."""
+    if meas.kind != kind:
+        raise ValueError(f"{path}: the {fmt} format holds {kind} measurements, got kind={meas.kind!r}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# torchcal CSV
+# ---------------------------------------------------------------------------------------------------
+
+def _marker_columns(columns: Sequence[str], path) -> int:
+    """Number of markers ``K`` of ``x1_mm ... zK_mm`` (0 when none); ValueError for an incomplete set."""
+    ks = {int(m.group(2)) for c in columns if (m := _MARKER_RE.match(c)) and not m.group(3)}
+    if not ks:
+        return 0
+    K = max(ks)
+    need = [f"{a}{k}_mm" for k in range(1, K + 1) for a in _AXES]
+    missing = [c for c in need if c not in columns]
+    if missing:
+        raise ValueError(f"{path}: marker columns x1_mm..z{K}_mm incomplete, missing {missing}")
+    return K
+
+
+def _measurement_layout(columns: Sequence[str], path) -> tuple[str, int, list[str]]:
+    """``(kind, K, measurement and noise column names)`` the header holds."""
+    K = _marker_columns(columns, path)
+    has_point = any(c in columns for c in _POINT_COLS)
+    if K and has_point:
+        raise ValueError(f"{path}: both point columns x_mm,y_mm,z_mm and marker columns x1_mm.. are present; "
+                         "a file holds one kind of measurement")
+    if K:
+        cols = [f"{a}{k}{s}_mm" for k in range(1, K + 1) for a in _AXES for s in ("", "_std")]
+        return "markers", K, cols
+    if not has_point:
+        raise ValueError(f"{path}: no measurement columns: expected x_mm,y_mm,z_mm (point), "
+                         f"x_mm..rz_deg (pose) or x1_mm,y1_mm,z1_mm,x2_mm.. (markers); the file has columns "
+                         f"{list(columns)}")
+    kind = "pose" if any(c in columns for c in _ANGLE_COLS) else "point"
+    return kind, 1, _POINT_COLS + _ANGLE_COLS + _POINT_STD_COLS + _ANGLE_STD_COLS
+
+
+def _joint_columns(columns: Sequence[str], taken: set[str], joint_names, path) -> list[tuple[str, str, bool]]:
+    """``(joint name, column, prismatic)`` of the joints to read, in order."""
+    if joint_names is None:
+        found = []
+        for c in columns:
+            if c in taken:
+                continue
+            for suffix, prismatic in (("_deg", False), ("_mm", True)):
+                if c.endswith(suffix) and len(c) > len(suffix):
+                    found.append((c[: -len(suffix)], c, prismatic))
+        names = [f[0] for f in found]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"{path}: joint(s) {dup} have both a _deg and a _mm column")
+        if not found:
+            raise ValueError(f"{path}: no joint columns (<joint>_deg or <joint>_mm); the file has columns "
+                             f"{list(columns)}")
+        return found
+    joint_names = [joint_names] if isinstance(joint_names, str) else list(joint_names)
+    out = []
+    for name in joint_names:
+        options = [(f"{name}_deg", False), (f"{name}_mm", True)]
+        present = [o for o in options if o[0] in columns]
+        if not present:
+            raise ValueError(f"{path}: missing column {name + '_deg'!r} (or {name + '_mm'!r}) for joint {name!r}; "
+                             f"the file has columns {list(columns)}")
+        if len(present) > 1:
+            raise ValueError(f"{path}: joint {name!r} has both a _deg and a _mm column")
+        out.append((name, *present[0]))
+    return out
+
+
+def read_csv(path: str | Path, joint_names: Sequence[str] | None = None) -> Measurements:
+    """Read torchcal's own CSV (module docstring) into SI :class:`Measurements`.
+
+    Args:
+        path: the CSV file.
+        joint_names: read only these joints, in this order (each needs a ``<name>_deg`` or ``<name>_mm``
+            column); None reads every ``*_deg`` / ``*_mm`` column that is not a measurement column, in
+            file order.
+
+    Returns:
+        Measurements of kind ``"point"`` (``points (N, 1, 3)``), ``"markers"`` (``(N, K, 3)``) or
+        ``"pose"`` (``poses (N, 4, 4)``), m and rad; ``meta["prismatic"]`` names the ``_mm`` joints.
+    """
+    df = load_table(path)
+    cols = list(df.columns)
+    kind, K, meas_cols = _measurement_layout(cols, path)
+    taken = set(meas_cols) | {_TEMPERATURE_COL, _ROW_COL}
+    joints = _joint_columns(cols, taken, joint_names, path)
+    q = numeric_columns(df, [c for _, c, _ in joints], path)
+    scale = torch.tensor([_MM if p else _DEG for _, _, p in joints], dtype=torch.float64)
+    q = q * scale
+
+    def block(names):
+        return numeric_columns(df, names, path) if any(n in cols for n in names) else None
+
+    points = poses = point_std = rotation_std = None
+    if kind == "markers":
+        points = numeric_columns(df, [f"{a}{k}_mm" for k in range(1, K + 1) for a in _AXES], path)
+        points = points.reshape(-1, K, 3) * _MM
+        std = block([f"{a}{k}_std_mm" for k in range(1, K + 1) for a in _AXES])
+        point_std = None if std is None else std.reshape(-1, K, 3) * _MM
+    else:
+        xyz = numeric_columns(df, _POINT_COLS, path) * _MM
+        std = block(_POINT_STD_COLS)
+        point_std = None if std is None else std[:, None, :] * _MM
+        if kind == "pose":
+            poses = poses_from_xyz_euler(xyz, numeric_columns(df, _ANGLE_COLS, path) * _DEG)
+            rstd = block(_ANGLE_STD_COLS)
+            rotation_std = None if rstd is None else rstd * _DEG
+        else:
+            points = xyz[:, None, :]
+    temperature = numeric_columns(df, [_TEMPERATURE_COL], path)[:, 0] if _TEMPERATURE_COL in cols else None
+    rows = integer_column(df, _ROW_COL, path) if _ROW_COL in cols else ()
+    used = taken | {c for _, c, _ in joints}
+    meta = {"prismatic": tuple(n for n, _, p in joints if p), "columns": cols,
+            "ignored_columns": [c for c in cols if c not in used]}
+    return Measurements(joint_names=tuple(n for n, _, _ in joints), q=q, kind=kind, points=points, poses=poses,
+                        point_std=point_std, rotation_std=rotation_std, temperature=temperature, rows=rows,
+                        source=str(path), meta=meta)
+
+
+def write_csv(meas: Measurements, path: str | Path, prismatic: Sequence[str] | None = None) -> Path:
+    """Write ``meas`` in torchcal's CSV format (module docstring); returns the path.
+
+    Args:
+        meas: any kind of measurements.
+        path: the file to write (overwritten).
+        prismatic: names of the prismatic joints (written as ``<joint>_mm``); None takes
+            ``meas.meta["prismatic"]`` (set by every reader of this package), else none.
+
+    Every field is written (rows, noise, temperature when present), so :func:`read_csv` gives the data
+    back; ``tool_nominal`` and ``meta`` are not part of the format.
+    """
+    prismatic = tuple(meas.meta.get("prismatic", ())) if prismatic is None else tuple(prismatic)
+    unknown = [p for p in prismatic if p not in meas.joint_names]
+    if unknown:
+        raise ValueError(f"write_csv: prismatic joint(s) {unknown} are not among the joints {list(meas.joint_names)}")
+    N = len(meas)
+    cols = [_ROW_COL]
+    blocks = [torch.tensor(meas.rows, dtype=torch.float64)[:, None]]
+    cols += [f"{n}_mm" if n in prismatic else f"{n}_deg" for n in meas.joint_names]
+    scale = torch.tensor([1 / _MM if n in prismatic else 1 / _DEG for n in meas.joint_names], dtype=torch.float64)
+    blocks.append(meas.q.to(torch.float64) * scale)
+    if meas.kind == "markers":
+        K = meas.points.shape[1]
+        cols += [f"{a}{k}_mm" for k in range(1, K + 1) for a in _AXES]
+        blocks.append(meas.points.reshape(N, 3 * K) / _MM)
+        if meas.point_std is not None:
+            cols += [f"{a}{k}_std_mm" for k in range(1, K + 1) for a in _AXES]
+            blocks.append(meas.point_std.reshape(N, 3 * K) / _MM)
+    else:
+        cols += _POINT_COLS
+        blocks.append(meas.positions[:, 0, :] / _MM)
+        if meas.kind == "pose":
+            cols += _ANGLE_COLS
+            blocks.append(matrix_to_euler_xyz(meas.poses[:, :3, :3]) / _DEG)
+        if meas.point_std is not None:
+            if meas.point_std.shape != (N, 1, 3):
+                raise ShapeError(f"write_csv: point_std must have shape ({N}, 1, 3), got {tuple(meas.point_std.shape)}")
+            cols += _POINT_STD_COLS
+            blocks.append(meas.point_std[:, 0, :] / _MM)
+        if meas.kind == "pose" and meas.rotation_std is not None:
+            cols += _ANGLE_STD_COLS
+            blocks.append(meas.rotation_std / _DEG)
+    if meas.temperature is not None:
+        cols.append(_TEMPERATURE_COL)
+        blocks.append(meas.temperature.reshape(N, 1))
+    values = torch.cat([b.detach().to(torch.float64).reshape(N, -1) for b in blocks], dim=1)
+    return write_table(path, cols, values, integer=(_ROW_COL,))
