@@ -81,3 +81,14 @@ def test_trend_check():
 def test_notebook_is_stored_without_outputs():
     nb = json.loads((Path(__file__).resolve().parents[1] / "notebooks" / "quickstart.ipynb").read_text())
     assert all(not c.get("outputs") for c in nb["cells"] if c["cell_type"] == "code")
+
+
+def test_results_csv_is_byte_identical_across_forced_runs(tmp_path):
+    exps = load_experiments(EXP_DIR, ["fig11_eval_volumes"])
+    run_experiments(exps, tmp_path, mode=Mode(trials=1), force=True, progress=False)
+    first = (tmp_path / "fig11_eval_volumes" / "results.csv").read_bytes()
+    res = run_experiments(exps, tmp_path, mode=Mode(trials=1), force=True, progress=False)
+    assert (tmp_path / "fig11_eval_volumes" / "results.csv").read_bytes() == first
+    assert "wall_time_s" in res["fig11_eval_volumes"]["frame"]  # still in the table returned
+    timings = pd.read_csv(tmp_path / "fig11_eval_volumes" / "timings.csv")
+    assert len(timings) == 1 and timings.wall_time_s[0] > 0

@@ -9,12 +9,22 @@ and a PNG per experiment, and assembles ``REPORT.md``.
 Seeds come from each condition's configuration, never from the order of execution, so any
 ``n_jobs`` and any backend give the same tables. Results are written to a temporary folder and
 renamed into place, so an interrupted run never leaves a half-written result behind.
+
+The cache key covers the experiment's name, its conditions, torchcal's version and a code
+fingerprint (:func:`code_fingerprint`: the source of the library, its data files and the
+experiment's script), so an edit to any of them recomputes. Timing columns (``wall_time_s``,
+``fit_s``, ``seconds``, any name ending in ``_s``) are kept out of ``results.csv``, which then
+depends on the code and the conditions only, and go to ``timings.csv`` (one row per condition).
+``REPORT.md`` is rebuilt from what the output folder holds -- every experiment folder with a
+valid ``config.json`` and ``results.csv`` -- and written atomically; it is removed before a result
+folder is replaced, so an interrupted run never leaves a report of results no longer there.
 """
 
 from __future__ import annotations
 
 import hashlib
 import importlib.util
+import inspect
 import json
 import os
 import shutil
@@ -30,7 +40,22 @@ from .errors import check_choice
 __all__ = ["Mode", "CampaignCondition", "RobotCampaignCondition", "NonGeometricCondition",
            "IdentifiabilityCondition", "Claim", "Experiment", "run_experiments",
            "load_experiments", "default_experiments_dir", "standard_scenario", "mean_of",
-           "increasing"]
+           "increasing", "code_fingerprint", "write_report", "OutputFolderError", "OutputNotAFolderError",
+           "OutputNotWritableError"]
+
+TIMING_COLUMNS = ("wall_time_s", "fit_s", "seconds")  # and any column whose name ends in "_s"
+
+
+class OutputFolderError(ValueError):
+    """The output folder (``out``, ``--out``) cannot hold the results."""
+
+
+class OutputNotAFolderError(OutputFolderError, NotADirectoryError):
+    """``out`` (or a folder above it) is a file."""
+
+
+class OutputNotWritableError(OutputFolderError, PermissionError):
+    """``out`` cannot be created or written to."""
 
 
 @dataclass(frozen=True)
@@ -198,6 +223,90 @@ def _hash(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+@lru_cache(maxsize=None)
+def _library_fingerprint() -> str:
+    """sha256 over the source of every ``torchcal/*.py`` and every file of ``torchcal/data/``
+    (names and bytes, in sorted order); computed once per process."""
+    pkg = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    files = sorted(pkg.glob("*.py")) + sorted(f for f in (pkg / "data").glob("*") if f.is_file())
+    for f in files:
+        h.update(f.relative_to(pkg).as_posix().encode() + b"\0")
+        h.update(f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+@lru_cache(maxsize=256)
+def _digest(path: str, stamp: tuple) -> str:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return "missing"
+
+
+def _file_digest(path: str) -> str:
+    """sha256 of one source file, read again only when its size or mtime changes (an edited
+    script in a long session recomputes); ``"missing"`` if it cannot be read."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return "missing"
+    return _digest(path, (st.st_size, st.st_mtime_ns))
+
+
+def _source_file(f) -> str | None:
+    """Absolute path of the file defining function ``f``, or None (a builtin, no source)."""
+    try:
+        src = inspect.getsourcefile(f) if f is not None else None
+    except TypeError:
+        src = None
+    return str(Path(src).resolve()) if src else None
+
+
+def _experiment_sources(experiment: Experiment) -> list[str]:
+    """The source files defining ``experiment``'s conditions, figure and claims (its script)."""
+    files = {_source_file(f) for f in (experiment.conditions, experiment.figure, experiment.claims)}
+    return sorted(f for f in files if f)
+
+
+def code_fingerprint(experiment: Experiment) -> str:
+    """sha256 (hex) over torchcal's sources and data files and ``experiment``'s script: part of the
+    cache key, so an edit to the library, the scenario file or the script recomputes."""
+    h = hashlib.sha256(_library_fingerprint().encode())
+    for f in _experiment_sources(experiment):
+        h.update(f.encode() + b"\0" + _file_digest(f).encode())
+    return h.hexdigest()
+
+
+def _timing_columns(frame) -> list[str]:
+    """Columns of ``frame`` that hold run times (differ on every run)."""
+    return [c for c in frame.columns if isinstance(c, str) and (c in TIMING_COLUMNS or c.endswith("_s"))]
+
+
+def _check_out(out) -> Path:
+    """``out`` as a Path, created if missing; :class:`OutputFolderError` (a ValueError) unless it
+    is a folder this process can write to."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputNotAFolderError(f"out (--out) {str(out)!r}: is a file; give a folder for the results")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as err:
+        raise OutputNotAFolderError(f"out (--out) {str(out)!r}: a part of the path is a file, not a folder "
+                                    f"({err.filename}); give a folder for the results") from err
+    except OSError as err:
+        raise OutputNotWritableError(f"out (--out) {str(out)!r}: cannot create the folder ({err.strerror}); "
+                                     "give a folder you can write to") from err
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise OutputNotWritableError(f"out (--out) {str(out)!r}: the folder is not writable ({err.strerror}); "
+                                     "give a folder you can write to") from err
+    return out
+
+
 def default_experiments_dir() -> Path:
     """``experiments/`` of the repository checkout (next to the ``torchcal`` package), or of the cwd."""
     here = Path(__file__).resolve().parents[1] / "experiments"
@@ -228,7 +337,10 @@ def load_experiments(directory: str | Path | None = None, only: Sequence[str] | 
 
 
 def _run_condition(cond):
-    return cond.run()
+    """``(frame, prediction or None, seconds)`` of one condition."""
+    t0 = time.perf_counter()
+    frame, pred = cond.run()
+    return frame, pred, time.perf_counter() - t0
 
 
 @lru_cache(maxsize=4)
@@ -293,12 +405,85 @@ def _map(conditions, n_jobs, backend, scheduler, callback):
     return out
 
 
+def _read_results(path: Path):
+    """``results.csv`` as written by :func:`run_experiments`."""
+    import pandas as pd
+
+    return pd.read_csv(path, dtype={"model": str, "meas_volume": str}, keep_default_na=False, na_values=[""])
+
+
+def _timings_table(conds, outs, timing_cols):
+    """``timings.csv``: one row per condition -- index, labels, result rows, run time (s) and the
+    sum of each timing column over the condition's rows."""
+    import pandas as pd
+
+    rows = []
+    for i, (c, (f, _, sec)) in enumerate(zip(conds, outs)):
+        row = {"condition": i, "labels": json.dumps(getattr(c, "labels", {}), sort_keys=True, default=str),
+               "rows": len(f), "condition_s": sec}
+        for col in timing_cols:
+            row[col] = float(f[col].sum()) if col in f.columns else float("nan")
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _with_timings(frame, folder: Path, columns):
+    """A cached ``results.csv`` frame with its timing columns restored from ``timings.csv``: per
+    condition, the column's sum over the condition's rows divided by their number (exact for a
+    per-condition value such as ``wall_time_s``, the mean for per-row ones such as ``fit_s``).
+    Unchanged where ``timings.csv`` is missing or does not match."""
+    import numpy as np
+    import pandas as pd
+
+    try:
+        t = pd.read_csv(folder / "timings.csv")
+    except (OSError, ValueError):
+        return frame
+    cols = [c for c in t.columns if c not in ("condition", "labels", "rows", "condition_s")]
+    if "rows" not in t.columns or int(t.rows.sum()) != len(frame) or not cols:
+        return frame
+    frame = frame.copy()
+    n = t.rows.to_numpy()
+    for c in cols:
+        frame[c] = np.repeat(t[c].to_numpy() / np.maximum(n, 1), n)
+    if columns and set(columns) == set(frame.columns):
+        frame = frame[list(columns)]
+    return frame
+
+
+def _replace_folder(tmp: Path, final: Path, report: Path) -> None:
+    """Move the finished ``tmp`` folder to ``final``; ``REPORT.md`` goes first, so no report of
+    the old results outlives them."""
+    report.unlink(missing_ok=True)
+    old = None
+    if final.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{final.name}-old-", dir=final.parent))
+        os.replace(final, old / final.name)
+    try:
+        os.replace(tmp, final)
+    except BaseException:
+        if old is not None and not final.exists():  # put the old results back
+            os.replace(old / final.name, final)
+        raise
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
 def run_experiments(experiments: Sequence[Experiment], out: str | Path = "results", *, mode: Mode = Mode(),
                     n_jobs: int = 1, backend: str = "loky", scheduler: str | None = None, force: bool = False,
                     progress: bool | None = None) -> dict:
     """Run (or load from cache) every experiment; write results, figures and ``REPORT.md``.
 
-    Returns ``{name: {"frame": DataFrame, "claims": [Claim], "seconds": float, "cached": bool}}``.
+    ``out`` must be a folder (created if missing) this process can write to; otherwise
+    :class:`OutputFolderError` (a ValueError) is raised before anything is computed. Each
+    experiment's folder holds ``results.csv`` (without timing columns), ``timings.csv``,
+    ``config.json`` and, where it has one, ``figure.png``; ``REPORT.md`` covers every experiment
+    folder in ``out``, not only those of this call.
+
+    Returns ``{name: {"frame": DataFrame, "claims": [Claim], "seconds": float, "cached": bool}}``;
+    ``frame`` keeps the timing columns (on a cache hit restored from ``timings.csv``, see
+    :func:`_with_timings`).
     """
     import sys
 
@@ -308,14 +493,19 @@ def run_experiments(experiments: Sequence[Experiment], out: str | Path = "result
     from . import __version__
 
     check_choice("backend", backend, ("loky", "dask"))
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _check_out(out)
+    report = out / "REPORT.md"
     plans = []
     for e in experiments:
         conds = list(e.conditions(mode))
-        key = _hash({"experiment": e.name, "version": __version__, "conditions": [c.to_dict() for c in conds]})
-        cached = (out / e.name / "config.json").is_file() and (out / e.name / "results.csv").is_file() and \
-            json.loads((out / e.name / "config.json").read_text()).get("hash") == key
+        key = _hash({"experiment": e.name, "version": __version__, "code": code_fingerprint(e),
+                     "conditions": [c.to_dict() for c in conds]})
+        cached = False
+        if (out / e.name / "config.json").is_file() and (out / e.name / "results.csv").is_file():
+            try:
+                cached = json.loads((out / e.name / "config.json").read_text()).get("hash") == key
+            except (OSError, ValueError, AttributeError):
+                cached = False
         plans.append((e, conds, key, cached and not force))
     todo = sum(len(c) for _, c, _, skip in plans if not skip)
     bar = tqdm(total=todo, desc="reproduce", disable=(not sys.stderr.isatty()) if progress is None else not progress)
@@ -323,55 +513,149 @@ def run_experiments(experiments: Sequence[Experiment], out: str | Path = "result
     for e, conds, key, skip in plans:
         t0 = time.perf_counter()
         if skip:
-            frame = pd.read_csv(out / e.name / "results.csv", dtype={"model": str, "meas_volume": str},
-                                keep_default_na=False, na_values=[""])
+            cfg = json.loads((out / e.name / "config.json").read_text())
+            frame = _with_timings(_read_results(out / e.name / "results.csv"), out / e.name, cfg.get("columns"))
             pred_path = out / e.name / "prediction.csv"
             pred = pd.read_csv(pred_path) if pred_path.is_file() else None
         else:
             outs = _map(conds, n_jobs, backend, scheduler, lambda: bar.update(1))
-            frame = pd.concat([f for f, _ in outs], ignore_index=True)
-            preds = [p for _, p in outs if p is not None]
+            frame = pd.concat([f for f, _, _ in outs], ignore_index=True)
+            preds = [p for _, p, _ in outs if p is not None]
             pred = pd.concat(preds, ignore_index=True) if preds else None
+            timing = _timing_columns(frame)
             tmp = Path(tempfile.mkdtemp(prefix=f".{e.name}-", dir=out))
-            frame.to_csv(tmp / "results.csv", index=False)
-            if pred is not None:
-                pred.to_csv(tmp / "prediction.csv", index=False)
-            if e.figure is not None:
-                fig = e.figure(frame)
-                fig.savefig(tmp / "figure.png", dpi=130)
-                import matplotlib.pyplot as plt
+            try:
+                frame.drop(columns=timing).to_csv(tmp / "results.csv", index=False)
+                _timings_table(conds, outs, timing).to_csv(tmp / "timings.csv", index=False)
+                if pred is not None:
+                    pred.drop(columns=_timing_columns(pred)).to_csv(tmp / "prediction.csv", index=False)
+                if e.figure is not None:
+                    fig = e.figure(frame)
+                    fig.savefig(tmp / "figure.png", dpi=130)
+                    import matplotlib.pyplot as plt
 
-                plt.close(fig)
-            (tmp / "config.json").write_text(json.dumps(
-                {"hash": key, "experiment": e.name, "title": e.title, "mode": {"quick": mode.quick, "trials": mode.n_trials},
-                 "torchcal": __version__, "conditions": [c.to_dict() for c in conds],
-                 "seconds": time.perf_counter() - t0}, indent=1, default=str))
-            final = out / e.name
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(tmp, final)
+                    plt.close(fig)
+                (tmp / "config.json").write_text(json.dumps(
+                    {"hash": key, "experiment": e.name, "title": e.title,
+                     "mode": {"quick": mode.quick, "trials": mode.n_trials}, "torchcal": __version__,
+                     "code": code_fingerprint(e), "script": _source_file(e.conditions),
+                     "columns": list(frame.columns), "conditions": [c.to_dict() for c in conds],
+                     "seconds": time.perf_counter() - t0}, indent=1, default=str))
+                _replace_folder(tmp, out / e.name, report)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
         claims = list(e.claims(frame)) if e.claims is not None else []
         results[e.name] = {"frame": frame, "prediction": pred, "claims": claims,
                            "seconds": time.perf_counter() - t0, "cached": skip, "title": e.title, "notes": e.notes}
     bar.close()
-    write_report(results, out / "REPORT.md", mode)
+    write_report(out, experiments, results)
     return results
 
 
-def write_report(results: dict, path: Path, mode: Mode) -> None:
-    """``REPORT.md``: every claim of the paper against torchcal's figure, then each experiment."""
+def _load_experiment(script, name: str) -> tuple[Experiment | None, str]:
+    """The ``EXPERIMENT`` named ``name`` of the script at path ``script``, or None and why not."""
+    if not script or not Path(script).is_file():
+        return None, f"its script {script!r} is not there"
+    try:
+        spec = importlib.util.spec_from_file_location(f"torchcal_experiment_{Path(script).stem}", script)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    except Exception as err:  # any error of a foreign script: report it, keep the other experiments
+        return None, f"its script {script} failed to load ({type(err).__name__}: {err})"
+    exp = getattr(mod, "EXPERIMENT", None)
+    if not isinstance(exp, Experiment) or exp.name != name:
+        return None, f"its script {script} defines no EXPERIMENT named {name!r}"
+    return exp, ""
+
+
+def _scan(out: Path, known: dict, ran: dict) -> list[dict]:
+    """The experiment folders of ``out`` with a valid ``config.json`` and ``results.csv``, sorted
+    by name, each with its claims (from this run, or recomputed from ``results.csv``)."""
+    entries = []
+    for d in sorted(p for p in out.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        try:
+            cfg = json.loads((d / "config.json").read_text())
+            frame = _read_results(d / "results.csv")
+        except (OSError, ValueError):  # missing or unreadable: not a result folder
+            continue
+        if not isinstance(cfg, dict) or cfg.get("experiment") != d.name or not isinstance(cfg.get("mode"), dict):
+            continue
+        entry = {"name": d.name, "title": cfg.get("title", d.name), "mode": cfg["mode"], "rows": len(frame),
+                 "seconds": cfg.get("seconds"), "claims": [], "why_no_claims": "", "notes": ""}
+        if d.name in ran:
+            r = ran[d.name]
+            entry.update(claims=r["claims"], notes=r["notes"], cached=r["cached"], seconds=r["seconds"])
+        else:
+            exp = known.get(d.name)
+            why = ""
+            if exp is None:
+                exp, why = _load_experiment(cfg.get("script"), d.name)
+            if exp is not None:
+                entry["notes"] = exp.notes
+                if exp.claims is not None:
+                    try:
+                        entry["claims"] = list(exp.claims(frame))
+                    except Exception as err:  # a claims function of a foreign or older folder
+                        why = f"its claims could not be computed from results.csv ({type(err).__name__}: {err})"
+            entry["why_no_claims"] = why
+        entries.append(entry)
+    return entries
+
+
+def _mode_text(m: dict) -> str:
+    return f"{'quick' if m.get('quick', True) else 'full'}, {m.get('trials', '?')} Monte Carlo trials per condition"
+
+
+def write_report(out: str | Path, experiments: Sequence[Experiment] = (), ran: dict | None = None) -> Path:
+    """Write ``out/REPORT.md`` atomically from what ``out`` holds: every claim of the paper against
+    torchcal's figure, then each experiment with its own mode and trial count.
+
+    Args:
+        out: the output folder of :func:`run_experiments`.
+        experiments: experiments whose claims functions recompute the claims of their folders
+            (others are loaded from the script recorded in their ``config.json``).
+        ran: the result dict of :func:`run_experiments` for the experiments of this run (their
+            claims and run times are taken from it).
+
+    Returns:
+        The path of ``REPORT.md``.
+    """
+    out = Path(out)
+    ran = ran or {}
+    entries = _scan(out, {e.name: e for e in experiments}, ran)
+    modes = {json.dumps(e["mode"], sort_keys=True) for e in entries}
+    mode_line = (f"Mode: {_mode_text(entries[0]['mode'])}." if len(modes) == 1
+                 else "Mode: differs between experiments (see each).")
     lines = ["# torchcal reproduction of Motta & McMaster", "",
-             f"Mode: {'quick' if mode.quick else 'full'}, {mode.n_trials} Monte Carlo trials per condition. "
-             "Accuracy is the mean TCP position error over the evaluation points (mm), averaged over trials.", "",
+             f"{mode_line} Accuracy is the mean TCP position error over the evaluation points (mm), "
+             "averaged over trials.", "",
              "| claim | paper | torchcal | verdict | why |", "|---|---|---|---|---|"]
-    for name, r in results.items():
-        for c in r["claims"]:
+    for en in entries:
+        for c in en["claims"]:
             verdict = "agrees" if c.agrees else ("differs" if c.agrees is not None else "n/a")
             lines.append(f"| {c.claim} | {c.paper} | {c.torchcal} | {verdict} | {c.reason} |")
     lines += [""]
-    for name, r in results.items():
-        ran = "from cache" if r["cached"] else f"ran in {r['seconds']:.1f} s"
-        figure = f"![{name}]({name}/figure.png)" if (path.parent / name / "figure.png").is_file() else ""
-        lines += [f"## {r['title']} (`{name}`)", "", figure, "", r["notes"], "",
-                  f"Results: `{name}/results.csv` ({len(r['frame'])} rows), {ran}.", ""]
-    path.write_text("\n".join(lines) + "\n")
+    for en in entries:
+        name = en["name"]
+        if name in ran:
+            how = "from cache" if en["cached"] else f"ran in {en['seconds']:.1f} s"
+        else:
+            sec = en["seconds"]
+            how = "from an earlier run" + (f" ({sec:.1f} s)" if isinstance(sec, (int, float)) else "")
+        figure = f"![{name}]({name}/figure.png)" if (out / name / "figure.png").is_file() else ""
+        lines += [f"## {en['title']} (`{name}`)", "", f"Mode: {_mode_text(en['mode'])}.", "", figure, "",
+                  en["notes"], ""]
+        if en["why_no_claims"]:
+            lines += [f"Claims not recomputed: {en['why_no_claims']}.", ""]
+        lines += [f"Results: `{name}/results.csv` ({en['rows']} rows), {how}.", ""]
+    path = out / "REPORT.md"
+    fd, tmp = tempfile.mkstemp(prefix=".REPORT-", suffix=".md", dir=out)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write("\n".join(lines) + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

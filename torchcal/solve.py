@@ -14,9 +14,19 @@ works in scaled variables ``z = x / scale`` (column scaling ``J_z = J diag(scale
 in the caller's units. Gauss-Newton takes the minimum-norm least-squares step
 (``torch.linalg.lstsq``, gelsd), so rank-deficient problems give no NaN.
 
+Gauss-Newton never takes a step that raises the cost: where the full step does not lower it, a
+backtracking line search halves the step (up to ``GN_HALVINGS`` times) until the cost falls; a
+problem where no halved step lowers it stops with ``NO_PROGRESS`` (``NONFINITE`` if the shortest
+trial still gave NaN/Inf residuals). In both methods a trial step with non-finite residuals is a
+rejected step (a step that is just too long recovers with more damping or a shorter step); a
+problem ends ``NONFINITE`` when the residuals or the Jacobian at an accepted point are non-finite,
+or when its last, most damped (or most halved) trial step still gave non-finite residuals.
+
 Stopping tests follow SciPy/MINPACK names: ``ftol`` (relative reduction of the cost on an
-accepted step), ``xtol`` (``||dz|| <= xtol (xtol + ||z||)``), ``gtol`` (the largest cosine
-between the residual and a Jacobian column) and ``max_iter``.
+accepted step, ``0 <= cost_old - cost_new <= ftol cost_old``; for Gauss-Newton only on a full,
+not a halved, step: a halved step means the linear model did not fit), ``xtol``
+(``||dz|| <= xtol (xtol + ||z||)``), ``gtol`` (the largest cosine between the residual and a
+Jacobian column) and ``max_iter``.
 """
 
 from __future__ import annotations
@@ -35,6 +45,12 @@ __all__ = ["Status", "SolverResult", "least_squares", "autograd_jacobian", "sing
            "condition_number", "rank_rtol"]
 
 log = logging.getLogger("torchcal")
+
+GN_HALVINGS = 30  # step halvings of the Gauss-Newton line search before NO_PROGRESS
+
+_NONFINITE_TRIAL = ("the residuals became NaN/Inf near the current parameters: every trial step, down to the "
+                    "shortest (most damped or halved), gave non-finite residuals; x is the last finite point. "
+                    "Check the model's domain and the data of this problem")
 
 
 class Status(IntEnum):
@@ -63,7 +79,8 @@ _MESSAGES = {
     Status.FTOL_XTOL: "ftol and xtol are both satisfied",
     Status.NONFINITE: "residuals or Jacobian became NaN/Inf; check the data of this problem",
     Status.SINGULAR: "the normal equations could not be solved",
-    Status.NO_PROGRESS: "the damping grew past mu_max without an accepted step",
+    Status.NO_PROGRESS: "no step lowered the cost: the damping grew past mu_max (LM) or the halved "
+    "Gauss-Newton step never lowered it (GN); the Jacobian may be wrong or the problem at its rounding floor",
     Status.RANK_DEFICIENT: "converged, but the Jacobian of the free parameters is rank deficient: "
     "some parameters are not identifiable from these data (see torchcal.identifiability)",
 }
@@ -89,6 +106,7 @@ class SolverResult:
         jac: Jacobian at the last linearisation point, ``(B, M, P)`` in the caller's units, or None.
             A problem that stops on ftol/xtol keeps the Jacobian from before its final (converged)
             step rather than paying one more evaluation; rank and singular values refer to it.
+        details: ``B`` strings refining the status's message ("" where the status says it all), or None.
     """
 
     x: torch.Tensor
@@ -103,6 +121,7 @@ class SolverResult:
     singular_values: torch.Tensor | None = None
     cost_history: torch.Tensor | None = None
     jac: torch.Tensor | None = None
+    details: tuple[str, ...] | None = None
 
     @property
     def success(self) -> torch.Tensor:
@@ -111,7 +130,10 @@ class SolverResult:
 
     @property
     def messages(self) -> list[str]:
-        return [Status(int(s)).message for s in self.status]
+        """One message per problem: the status's, or a more specific one where the solver has it
+        (``details``, e.g. residuals that became NaN/Inf near the current parameters)."""
+        d = self.details or ("",) * len(self.status)
+        return [d[b] or Status(int(s)).message for b, s in enumerate(self.status)]
 
 
 def autograd_jacobian(fun: Callable[[torch.Tensor], torch.Tensor]):
@@ -199,7 +221,8 @@ def least_squares(
             once most problems have stopped); otherwise on the whole batch.
         x0: initial parameters, ``(B, P)``.
         jac: ``x -> (r, J)`` with ``J (B, M, P)``; default :func:`autograd_jacobian` of ``fun``.
-        method: ``"lm"`` (Levenberg-Marquardt) or ``"gn"`` (Gauss-Newton).
+        method: ``"lm"`` (Levenberg-Marquardt) or ``"gn"`` (Gauss-Newton with a step-halving line
+            search: a step that would raise the cost is never taken).
         scale: column scale, ``(P,)`` or ``(B, P)``: the solver works in ``z = x / scale``.
         mask: ``(B, P)`` bool, True where a parameter is free; fixed ones stay at ``x0``.
         damping: ``"identity"`` or ``"marquardt"`` (``mu diag(J^T J)``), LM only.
@@ -260,6 +283,7 @@ def least_squares(
         hist[:, 0] = cost
 
     subset = _takes_idx(fun) and _takes_idx(jac)
+    details = [""] * B
 
     def f_at(xa, a):  # residuals of problems ``a`` at ``xa``
         if subset:
@@ -326,19 +350,47 @@ def least_squares(
         nfev[a] += 1
         n_iter[a] += 1
         cost_a = cost[a]
-        finite = torch.isfinite(cost_try)
-        accept = (ok & finite & (cost_try < cost_a)) if method == "lm" else finite
-        ftol_ok = accept & (cost_a - cost_try <= ftol * cost_a)
+        finite = torch.isfinite(cost_try)  # of the last trial of each problem
+        if method == "lm":
+            accept = ok & finite & (cost_try < cost_a)
+            full = accept
+        else:
+            # the full GN step, if it does not raise the cost; else halve it until the cost falls
+            accept = finite & (cost_try <= cost_a)
+            full = accept.clone()
+            search = ~accept & ~small  # a small step ends the problem anyway (xtol below)
+            t = 1.0
+            for _ in range(GN_HALVINGS):
+                k = search.nonzero()[:, 0]
+                if k.numel() == 0:
+                    break
+                t *= 0.5
+                x_k = x[a[k]] + sa[k] * (t * dz[k])
+                r_k = f_at(x_k, a[k])
+                c_k = 0.5 * (r_k * r_k).sum(-1)
+                nfev[a[k]] += 1
+                f_k = torch.isfinite(c_k)
+                lower = f_k & (c_k < cost_a[k])  # strictly: a vanishing step leaves the cost equal
+                x_try[k], r_try[k], cost_try[k], finite[k] = x_k, r_k, c_k, f_k
+                accept[k[lower]] = True
+                search[k[lower]] = False
+        # ftol needs a decrease, on a step the linear model predicted (not a halved GN step)
+        decrease = cost_a - cost_try
+        ftol_ok = full & (decrease >= 0) & (decrease <= ftol * cost_a)
         acc = a[accept]
         x[acc] = x_try[accept]
         cost[acc] = cost_try[accept]
         if method == "lm":
             mu[a] = torch.where(accept, mu[a] / factor, mu[a] * factor)
             failed = mu[a] > mu_max
-            status[a[failed]] = int(Status.NO_PROGRESS)
         else:
-            failed = ~finite
-            status[a[failed]] = int(Status.NONFINITE)
+            failed = search
+        # no step lowered the cost: NaN/Inf residuals even on the shortest trial step, or none
+        nan_near = failed & ~finite
+        status[a[failed & finite]] = int(Status.NO_PROGRESS)
+        status[a[nan_near]] = int(Status.NONFINITE)
+        for b in a[nan_near].tolist():
+            details[b] = _NONFINITE_TRIAL
         # a small step ends the problem whether or not it was accepted (at the rounding floor no
         # step is accepted any more); it was taken if it reduced the cost
         xtol_ok = small & ~failed
@@ -359,7 +411,8 @@ def least_squares(
             J[acc] = J_new
             JtJr[0][acc] = J_new.transpose(1, 2) @ J_new
             JtJr[1][acc] = (J_new.transpose(1, 2) @ r_new[..., None])[..., 0]
-            bad = acc[~torch.isfinite(J_new.sum((1, 2)))]  # any NaN/Inf makes the sum non-finite
+            # any NaN/Inf makes the sum non-finite
+            bad = acc[~(torch.isfinite(J_new.sum((1, 2))) & torch.isfinite(r_new.sum(-1)))]
             status[bad] = int(Status.NONFINITE)
             active[bad] = False
         if hist is not None:
@@ -374,4 +427,5 @@ def least_squares(
     deficient = converged & (rank < n_free)
     status[deficient] = int(Status.RANK_DEFICIENT)
     return SolverResult(x=x, cost=cost, status=status, n_iter=n_iter, nfev=nfev, njev=njev, rank=rank,
-                        n_free=n_free, mu=mu, singular_values=sv, cost_history=hist, jac=J if return_jac else None)
+                        n_free=n_free, mu=mu, singular_values=sv, cost_history=hist, jac=J if return_jac else None,
+                        details=tuple(details))
