@@ -183,57 +183,169 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def check_output_path(option: str, path: str | None) -> None:
+    """Refuse, before any computation, an output path that cannot be written: its folder must
+    exist and be writable, and the path must not be a folder (exit 2 naming the option)."""
+    import os
+    from pathlib import Path
+
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{option} {path}: is a folder; give a file name")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"{option} {path}: the folder {parent} does not exist; create it first")
+    if not os.access(parent, os.W_OK):
+        raise ValueError(f"{option} {path}: the folder {parent} is not writable")
+
+
+def _write_outputs(outputs) -> list[str]:
+    """Write every ``(option, path, text)``; one failure does not stop the others. Returns the
+    failures as messages."""
+    import os
+
+    failed = []
+    for option, path, text in outputs:
+        try:
+            tmp = f"{path}.tmp-{os.getpid()}"
+            with open(tmp, "w") as f:
+                f.write(text)
+            os.replace(tmp, path)
+        except OSError as exc:
+            failed.append(f"{option} {path}: {exc}")
+    return failed
+
+
+def _data_spec(spec: str) -> str:
+    """``FORMAT:PATH``; a bare path is torchcal's CSV."""
+    from .readers import FORMATS
+
+    fmt, sep, _ = spec.partition(":")
+    return spec if sep and fmt in FORMATS else f"csv:{spec}"
+
+
 def _cmd_calibrate(args) -> int:
-    import pandas as pd
+    import io
 
-    from .identifiability import identifiable_parameters
+    from .calibrate import calibrate
+    from .evaluate import evaluate
     from .identifiability import identifiability
-    from .identify import identify
-    from .kinematics import tcp_position
-    from .robots import puma560_params
+    from .readers import read_measurements
 
-    chain = _robot(args)
-    df = pd.read_csv(args.data)
-    cols = [f"q{j + 1}_deg" for j in range(chain.n_joints)] + ["x_mm", "y_mm", "z_mm"]
-    missing = [c for c in cols if c not in df.columns]
-    if missing:
-        raise ValueError(f"{args.data}: missing column(s) {missing}; expected {','.join(cols)} (extra columns are ignored)")
-    q = torch.deg2rad(torch.tensor(df[cols[:-3]].to_numpy(dtype=float), dtype=torch.float64))
-    meas = torch.tensor(df[cols[-3:]].to_numpy(dtype=float), dtype=torch.float64) * 1e-3
-    params = puma560_params("position") if _is_puma(args) else identifiable_parameters(chain, "position").kept
-    res = identify(chain, q, meas, params, scaling="jac")
-    rep = identifiability(chain, q, params, errors=res.errors[0], scaling="jac")
-    M, P = 3 * q.shape[0], len(params)
-    sigma2 = float((2 * res.solver.cost[0] / 1e6) / max(M - P, 1))  # residual variance, m^2
-    from .jacobian import position_jacobian
+    for option, path in (("--out", args.out), ("--predict-out", args.predict_out if args.predict else None),
+                         ("--urdf-out", args.urdf_out)):
+        check_output_path(option, path)
+    marker = _marker(args)
+    chain = _chain_for_data(args)
+    data = read_measurements(_data_spec(args.data))
+    validation = read_measurements(_data_spec(args.validate)) if args.validate else None
+    evals = []
+    for item in args.evaluate or []:
+        spec, _, flag = item.rpartition("@") if item.endswith("@register") else (item, "", "")
+        evals.append((read_measurements(_data_spec(spec)), flag == "register"))
+    setup = None
+    if marker is not None and data.kind == "point":
+        from .calibrate import joint_readings
+        from .kinematics import forward_kinematics
+        from .measurement_setup import MeasurementSetup
+        from .registration import register_points
 
-    J = position_jacobian(chain, q, res.errors[0], params).reshape(M, P)
-    cov = sigma2 * torch.linalg.pinv(J.T @ J)
+        T_ib, pts = register_points(forward_kinematics(chain, joint_readings(chain, data)), data.points,
+                                    torch.tensor([marker], dtype=torch.float64))
+        setup = MeasurementSetup("point", T_ib, pts)
+    reg = args.regularization if args.regularization is not None else ("cv" if validation is not None else "0")
+    if reg != "cv":
+        try:
+            reg = float(reg)
+        except ValueError:
+            raise ValueError(f"--regularization must be a weight >= 0 or cv, got {reg!r}") from None
+    cal = calibrate(chain, data, args.model, regularization=reg, validation=validation, robust=args.robust, setup=setup)
+    from .calibrate import joint_readings, measured_tensor
+
+    q = joint_readings(chain, data)
+    rep = identifiability(cal.model, q, cal.params, errors=cal.x, scaling="jac")
+    m = cal.model
+    M = len(data) * m.setup.rows_per_sample
+    warnings = []
+    if cal.dof <= 0:
+        warnings.append(f"{M} equations for {len(cal.params)} parameters: no degrees of freedom left, the "
+                        "standard deviations are meaningless; measure more poses")
+    elif cal.dof < max(10, len(cal.params)):
+        warnings.append(f"only {cal.dof} residual degrees of freedom ({M} equations, {len(cal.params)} parameters): "
+                        "standard deviations are rough; measure more poses")
+    if cal.outliers:
+        warnings.append(f"{len(cal.outliers)} sample(s) with residuals far above the fit's (median + 5 MAD): "
+                        f"rows {list(cal.outliers)[:20]} of {data.source}")
+    big = [n for n, v in zip(cal.params, cal.fit.x[0].tolist())
+           if not m.param_is_rotation[m.names.index(n)] and not n.startswith(("instrument.", "tool.", "marker"))
+           and abs(v) > 0.02]
+    if big:
+        warnings.append(f"identified length error(s) above 20 mm: {big}; check the robot model and the units of the data")
+    frames = {k: v.tolist() for k, v in cal.frames().items()}
     result = {
-        "robot": args.robot, "n_points": int(q.shape[0]), "n_params": P,
-        "status": str(res.solver.messages[0]), "success": bool(res.success[0]),
-        "rms_residual_mm": float(res.rms_residual[0]) * 1e3,
-        "params": [{"name": n, "value": float(v), "sd": float(cov[i, i].clamp_min(0).sqrt()),
-                    "unit": "rad" if chain.param_is_rotation[chain.error_names.index(n)] else "m"}
-                   for i, (n, v) in enumerate(zip(params, res.x[0].tolist()))],
-        "errors": chain.errors_to_dict(res.errors[0]),
+        "robot": args.robot, "model": args.model, "data": args.data, "n_points": len(data), "n_params": len(cal.params),
+        "status": str(cal.fit.solver.messages[0]), "success": bool(cal.success),
+        "rms_residual_mm": float(cal.fit.rms_residual[0]) * 1e3, "dof": cal.dof,
+        "regularization": cal.regularization, "cross_validation": [{"weight": w, "mean_error_mm": e * 1e3} for w, e in cal.cv],
+        "params": [{"name": n, "value": v, "sd": None if sd != sd else sd,
+                    "unit": "rad" if m.param_is_rotation[m.names.index(n)] else "m"}
+                   for n, v, sd in zip(cal.params, cal.fit.x[0].tolist(), cal.sd.tolist())],
+        "errors": m.as_dict(cal.x),
+        "frames": {"instrument_from_base": frames.get("instrument"), "tool": frames.get("tool")},
+        "terms": [type(t).__name__ for t in m.terms],
+        "dependencies": [list(g) for g in cal.reduction.groups] if cal.reduction is not None else [],
+        "outliers": {"rows": list(cal.outliers), "rule": "residual > median + 5 x 1.4826 MAD"},
+        "warnings": warnings,
         "identifiability": rep.to_dict(),
+        "evaluations": [],
     }
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1)
+    for ev_data, rereg in evals:
+        result["evaluations"].append(evaluate(cal, ev_data, reregister=rereg).summary())
+    outputs = []
     if args.predict:
+        from .readers import read_csv
+
         qp = _read_poses(args.predict, chain.n_joints)
-        pred = tcp_position(chain, qp, res.errors[0]) * 1e3
-        pd.DataFrame(pred.numpy(), columns=["x_mm", "y_mm", "z_mm"]).to_csv(args.predict_out, index=False,
-                                                                          float_format="%.6f")
+        pred = m.predict(qp, cal.x)
+        pts = pred[..., :3, 3] if m.kind == "pose" else pred[:, 0]
+        buf = io.StringIO()
+        buf.write("x_mm,y_mm,z_mm\n")
+        for row in (pts * 1e3).tolist():
+            buf.write(",".join(f"{v:.6f}" for v in row) + "\n")
+        outputs.append(("--predict-out", args.predict_out, buf.getvalue()))
     if args.urdf_out:
         from .builders import export_urdf
 
-        with open(args.urdf_out, "w") as f:
-            f.write(export_urdf(chain, res.errors[0]))
-    print(f"{P} parameters from {q.shape[0]} points: rms residual {result['rms_residual_mm']:.4f} mm, "
-          f"cond {rep.cond_scaled:.3g}; {result['status']}; wrote {args.out}")
+        text, tip = export_urdf(m, cal.x)
+        result["urdf"] = {"path": args.urdf_out, "tool_link": tip}
+        outputs.append(("--urdf-out", args.urdf_out, text))
+    outputs.insert(0, ("--out", args.out, json.dumps(result, indent=1)))
+    failed = _write_outputs(outputs)
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"{args.model}: {len(cal.params)} parameters from {len(data)} samples: rms residual "
+          f"{result['rms_residual_mm']:.4f} mm, cond {rep.cond_scaled:.3g}; {result['status']}; wrote {args.out}")
+    for e in result["evaluations"]:
+        print(f"  {e['path']}{' (re-registered)' if e['reregistered'] else ''}: mean {e['position_mean_mm']:.3f} mm, "
+              f"rms {e['position_rms_mm']:.3f}, max {e['position_max_mm']:.3f}" +
+              (f", rotation mean {e['rotation_mean_deg']:.4f} deg" if "rotation_mean_deg" in e else ""))
+    if failed:
+        for f in failed:
+            print(f"torchcal calibrate: error: could not write {f}", file=sys.stderr)
+        return 2
     return 0 if result["success"] else 1
+
+
+def _chain_for_data(args):
+    """The robot chain ending at the tip / flange (no tool link: the measurement setup holds it)."""
+    from .builders import load_robot
+    from .robots import puma560
+
+    if _is_puma(args):
+        return puma560(eq25=args.eq25, tool="flange")
+    return load_robot(args.robot, tip=args.tip, with_tool=False)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -281,8 +393,17 @@ def _parser() -> argparse.ArgumentParser:
     robot_args(p)
     p.set_defaults(func=_cmd_campaign)
 
-    p = sub.add_parser("calibrate", help="identify the parameters of your robot from measured marker positions")
-    p.add_argument("--data", required=True, help="CSV: q1_deg..qn_deg,x_mm,y_mm,z_mm (marker in the base frame)")
+    p = sub.add_parser("calibrate", help="calibrate your robot from measured data (points, marker bodies, 6D poses)")
+    p.add_argument("--data", required=True, help="FORMAT:PATH with FORMAT csv, ipa (UR10 laser tracker) or mocap "
+                   "(TIAGo motion capture); a bare path is torchcal's CSV (q1_deg..qn_deg,x_mm,y_mm,z_mm)")
+    p.add_argument("--model", default="geometric", choices=("registration", "offsets", "geometric", "physical"),
+                   help="registration | offsets | geometric (default) | physical")
+    p.add_argument("--validate", help="FORMAT:PATH of data to choose the regularisation on (with --regularization cv)")
+    p.add_argument("--evaluate", action="append", help="FORMAT:PATH[@register] to evaluate on (repeatable); "
+                   "@register re-registers the instrument frame only")
+    p.add_argument("--regularization", default=None, help="prior weight toward the nominal, or cv (default 0; "
+                   "cv on the --validate data when given)")
+    p.add_argument("--robust", choices=("huber", "cauchy"), help="robust loss (iteratively reweighted)")
     p.add_argument("--out", required=True, help="result JSON")
     p.add_argument("--predict", help="CSV of joint readings q1_deg..qn_deg to predict the marker at")
     p.add_argument("--predict-out", dest="predict_out", default="predicted.csv")

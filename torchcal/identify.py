@@ -106,6 +106,8 @@ def identify(
     jacobian: str = "autograd",
     on_nonfinite: str = "raise",
     scaling_seed: int = 0,
+    sample_weights: torch.Tensor | None = None,
+    prior_weight: float | torch.Tensor = 0.0,
     **solver_options,
 ) -> IdentificationResult:
     """Identify the parameters of ``B`` calibration problems from measurements.
@@ -127,6 +129,11 @@ def identify(
             methods of :func:`torchcal.jacobian.tcp_and_jacobian` (references).
         on_nonfinite: ``"raise"`` on NaN/Inf in ``q`` or ``measured``; ``"mark"`` solves the other
             problems and marks those with ``Status.NONFINITE``.
+        sample_weights: ``(B, N)`` or ``(N,)`` weights >= 0 of the samples' squared residuals
+            (robust reweighting, cross-validation folds); default 1.
+        prior_weight: Tikhonov / MAP regularisation toward ``errors0``: adds
+            ``prior_weight * |(x - x0) / scale|^2`` (mm^2: one scaled unit moves the measurement by
+            at most 1 mm) to the cost; a float or one value per problem ``(B,)``.
         **solver_options: passed to :func:`torchcal.solve.least_squares` (ftol, xtol, gtol,
             max_iter, damping, factor, history, ...).
 
@@ -190,12 +197,10 @@ def identify(
         q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
         meas_ = torch.where(bad.reshape((B,) + (1,) * (meas_.ndim - 1)), torch.full_like(meas_, float("nan")), meas_)
 
-    def fun(x, idx=None):  # idx: the problems x belongs to (the solver computes active ones only)
-        sel = slice(None) if idx is None else idx
+    def data_rows(x, sel):
         return MM * m.residual(q_[sel], _full_errors(e0[sel], cols, x), meas_[sel])
 
-    def jac(x, idx=None):
-        sel = slice(None) if idx is None else idx
+    def data_jac(x, sel):
         q_s, m_s, e_s = q_[sel], meas_[sel], _full_errors(e0[sel], cols, x)
         if jacobian == "autograd":
             return m.residual_and_jacobian(q_s, e_s, m_s, col_list, out_scale=MM)
@@ -210,12 +215,42 @@ def identify(
 
     x0 = e0[:, cols].clone()
     if scale is None:
-        J0 = jac(x0)[1] / MM if scaling == "jac" else None
+        J0 = data_jac(x0, slice(None))[1] / MM if scaling == "jac" else None
         scale = column_scale(m, params, scaling, J=J0, data=data, seed=scaling_seed, dtype=dtype)
     scale = scale.to(dtype).expand(B, P)
+    row_w = None
+    if sample_weights is not None:
+        w = torch.as_tensor(sample_weights, dtype=dtype).expand(B, N)
+        if not bool((w >= 0).all() & torch.isfinite(w).all()):
+            raise ValueError("sample_weights must be finite and >= 0")
+        row_w = w.sqrt().repeat_interleave(f, -1)  # (B, rows)
+    pw = torch.as_tensor(prior_weight, dtype=dtype).expand(B)
+    if not bool((pw >= 0).all() & torch.isfinite(pw).all()):
+        raise ValueError(f"prior_weight must be finite and >= 0, got {prior_weight}")
+    prior = bool((pw > 0).any())
+    sq = pw.sqrt()
+
+    def fun(x, idx=None):  # idx: the problems x belongs to (the solver computes active ones only)
+        sel = slice(None) if idx is None else idx
+        r = data_rows(x, sel)
+        if row_w is not None:
+            r = r * row_w[sel]
+        if prior:
+            r = torch.cat([r, sq[sel, None] * (x - x0[sel]) / scale[sel]], -1)
+        return r
+
+    def jac(x, idx=None):
+        sel = slice(None) if idx is None else idx
+        r, J = data_jac(x, sel)
+        if row_w is not None:
+            r, J = r * row_w[sel], J * row_w[sel][..., None]
+        if prior:
+            r = torch.cat([r, sq[sel, None] * (x - x0[sel]) / scale[sel]], -1)
+            J = torch.cat([J, torch.diag_embed(sq[sel, None] / scale[sel])], -2)
+        return r, J
     res = least_squares(fun, x0, jac, method=method, scale=scale, mask=free, **solver_options)
     errors = _full_errors(e0, cols, res.x)
-    r = fun(res.x) / MM
+    r = data_rows(res.x, slice(None)) / MM
     rows = r.reshape(B, N, f)
     pos = rows[..., :3] if m.kind == "pose" else rows
     rms = pos.pow(2).mean((-1, -2)).sqrt()

@@ -352,3 +352,68 @@ def term_identifiability(model: TermModel, q: torch.Tensor, params: Sequence[str
 
 
 __all__ += ["term_identifiability"]
+
+
+class GravityCompliance:
+    """Gravity-driven joint deflections for any serial chain: ``dq_j = sum_c k_jc tau_jc(q)``.
+
+    ``tau_jc = ((c(q) - p_j(q)) x g) . a_j(q)`` is the torque about joint j's axis ``a_j`` of a
+    unit weight at a point ``c`` downstream of it (the origins of the later joints and the chain's
+    end point), computed on the nominal chain; ``k_jc`` (rad per N m of a 1 kg weight, i.e. the
+    product of the joint's compliance and a lumped mass) are the parameters ``grav.<joint>@<point>``.
+    Link masses and centres are unknown; their gravity torques are combinations of these
+    regressors, and the identifiability analysis removes the ones the data cannot separate.
+
+    Args:
+        chain: the robot chain (nominal geometry; gravity along ``gravity`` in its base frame).
+        joints: 0-based joints that deflect (default every revolute joint whose axis is not
+            parallel to gravity at every pose, decided on the chain's zero configuration: axes
+            along gravity carry no gravity torque).
+        gravity: unit direction of gravity in the base frame (default ``-z``), m/s^2 folded into k.
+        points: ``"joints+tip"`` (default) or ``"tip"`` (a unit weight at the end point only).
+    """
+
+    def __init__(self, chain: Chain, joints: Sequence[int] | None = None, gravity=(0.0, 0.0, -1.0),
+                 points: str = "joints+tip", joint_names: Sequence[str] | None = None):
+        from .errors import check_choice
+
+        check_choice("points", points, ("joints+tip", "tip"))
+        self.chain = chain
+        self.gravity = tuple(float(v) for v in gravity)
+        els = chain.elementaries
+        self._joint_el = {e.joint: k for k, e in enumerate(els) if e.joint is not None}
+        names = list(joint_names or chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)])
+        if joints is None:
+            q0 = torch.zeros(1, chain.n_joints, dtype=torch.float64)
+            Rs, _, _ = _elementary_frames(chain, q0, None)
+            g = torch.tensor(self.gravity, dtype=torch.float64)
+            joints = [j for j in range(chain.n_joints) if els[self._joint_el[j]].is_rotation and
+                      float(torch.linalg.cross(Rs[self._joint_el[j]][0, :, els[self._joint_el[j]].axis], g).norm()) > 1e-6]
+        self.joints = tuple(joints)
+        self.points = points
+        self._pairs = []
+        for j in self.joints:
+            later = [] if points == "tip" else [c for c in range(j + 1, chain.n_joints)]
+            for c in later:
+                self._pairs.append((j, c))
+            self._pairs.append((j, None))
+        self.names = tuple(f"grav.{names[j]}@{'tip' if c is None else names[c]}" for j, c in self._pairs)
+
+    def basis(self, q: torch.Tensor) -> torch.Tensor:
+        """``(..., n_joints, P)``: joint deflection per unit parameter, rad."""
+        Rs, ps, (_, p_end) = _elementary_frames(self.chain, q, None)
+        g = torch.tensor(self.gravity, dtype=q.dtype)
+        els = self.chain.elementaries
+        out = torch.zeros(q.shape + (len(self._pairs),), dtype=q.dtype)
+        for i, (j, c) in enumerate(self._pairs):
+            k = self._joint_el[j]
+            axis = Rs[k][..., :, els[k].axis] * els[k].direction
+            point = p_end if c is None else ps[self._joint_el[c]]
+            out[..., j, i] = (torch.linalg.cross(point - ps[k], g.expand_as(point)) * axis).sum(-1)
+        return out
+
+    def __repr__(self) -> str:
+        return f"GravityCompliance(joints={self.joints}, points={self.points!r}, {len(self.names)} parameters)"
+
+
+__all__ += ["GravityCompliance"]

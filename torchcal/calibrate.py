@@ -1,0 +1,293 @@
+"""Calibrating a robot from measured data: registration, model choice, regularisation, robust fit.
+
+``calibrate(chain, data, model="geometric")`` runs the whole procedure on one
+:class:`~torchcal.measurements.Measurements`:
+
+1. joint readings in the chain's order (by joint name where both have names, else by position);
+2. closed-form registration (:mod:`torchcal.registration`) of the instrument frame and the tool
+   (probe frame or marker points) on the nominal chain -- large rotations are fine, the solver
+   later refines small increments about it;
+3. the model picked by name (:data:`MODELS`): ``registration`` (instrument and tool frames only),
+   ``offsets`` (+ joint offsets), ``geometric`` (the complete model reduced to its identifiable
+   set, dependency groups named), ``physical`` (geometric + gravity-driven joint deflections,
+   :class:`~torchcal.nongeometric.GravityCompliance`, reduced likewise);
+4. optional Tikhonov/MAP regularisation toward the nominal (``regularization`` a weight, or
+   ``"cv"``: chosen by 5-fold cross-validation on the training data, or on ``validation`` data
+   when given -- all candidate fits run as one batch);
+5. optional robust loss (``robust="huber" | "cauchy"``: iteratively reweighted least squares with a
+   MAD scale), and a per-sample residual report that flags outliers by row.
+
+Everything is SI; reports convert to mm and degrees.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import torch
+
+from .errors import check_choice
+from .identifiability import Reduction, identifiable_parameters
+from .identify import IdentificationResult, identify
+from .kinematics import Chain, forward_kinematics
+from .measurement_setup import MeasurementSetup
+from .measurements import Measurements
+from .model import CalibrationModel
+from .nongeometric import GravityCompliance
+from .registration import register_points, register_pose
+
+__all__ = ["MODELS", "Calibration", "calibrate", "joint_readings", "model_parameters", "build_model",
+           "residual_report", "REGULARIZATION_GRID"]
+
+MODELS = ("registration", "offsets", "geometric", "physical")
+REGULARIZATION_GRID = (0.0, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
+OUTLIER_MAD = 5.0  # a sample is flagged when its residual exceeds median + 5 MAD-sigmas
+
+
+def joint_readings(chain: Chain, data: Measurements) -> torch.Tensor:
+    """The data's joint readings in the chain's joint order, ``(N, n_joints)``.
+
+    Matched by name when the chain knows its joint names and the data hold all of them;
+    otherwise by position when the counts agree; otherwise a ValueError naming both lists.
+    """
+    names = chain.meta.get("joints")
+    if names and all(n in data.joint_names for n in names):
+        return data.joints_for(names)
+    if data.q.shape[1] == chain.n_joints:
+        return data.q
+    raise ValueError(f"{data.source or 'data'}: joints {list(data.joint_names)} do not match the robot's "
+                     f"{list(names) if names else chain.n_joints} joints")
+
+
+def register(chain: Chain, data: Measurements, q: torch.Tensor | None = None) -> MeasurementSetup:
+    """The measurement setup of ``data`` with instrument and tool frames from the closed-form
+    registration on the nominal ``chain`` (whose end frame is the flange / tip)."""
+    q = joint_readings(chain, data) if q is None else q
+    flange = forward_kinematics(chain, q)
+    if data.kind == "pose":
+        T_ib, tool = register_pose(flange, data.poses, data.tool_nominal)
+        rot = data.meta.get("rotation_weight")
+        if rot is None and data.point_std is not None and data.rotation_std is not None:
+            rot = float(data.point_std.median() / data.rotation_std.median().clamp_min(1e-12))
+        return MeasurementSetup("pose", T_ib, tool, rotation_weight=0.1 if rot is None else min(max(rot, 0.01), 1.0))
+    T_ib, markers = register_points(flange, data.points, None)
+    return MeasurementSetup(data.kind, T_ib, markers)
+
+
+def model_parameters(model: CalibrationModel, name: str, *, reduction: Reduction | None = None) -> tuple[str, ...]:
+    """The parameters a named model identifies (:data:`MODELS`); ``geometric`` and ``physical``
+    take the kept set of ``reduction`` (computed when not given)."""
+    check_choice("model", name, MODELS)
+    frames = [n for n in model.names if n.startswith(("instrument.", "tool.", "marker"))]
+    if name == "registration":
+        return tuple(frames)
+    if name == "offsets":
+        offsets = [e.error for e in model.chain.elementaries if e.joint is not None and e.error is not None]
+        red = identifiable_parameters(model, params=frames + offsets)
+        return red.kept
+    red = reduction or identifiable_parameters(model)
+    return red.kept
+
+
+def build_model(chain: Chain, setup: MeasurementSetup, name: str) -> CalibrationModel:
+    """The calibration model for a named model: ``physical`` adds gravity-driven deflections."""
+    check_choice("model", name, MODELS)
+    terms = (GravityCompliance(chain),) if name == "physical" else ()
+    return CalibrationModel(chain, setup, terms)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A calibrated model and how it was obtained.
+
+    Attributes:
+        model: the :class:`~torchcal.model.CalibrationModel` (nominal frames from registration).
+        name: the model name (:data:`MODELS`).
+        params: identified parameters. x: every model parameter at the solution, SI, ``(n_params,)``.
+        sd: standard deviations of ``params`` (residual variance x ``(J^T J)^-1``), SI; NaN where
+            the data do not determine a direction.
+        reduction: the identifiable-set reduction (dependency groups), or None.
+        fit: the :class:`~torchcal.identify.IdentificationResult` of the final fit.
+        regularization: the prior weight used; ``cv`` the cross-validation table (weight, error m).
+        residuals: per-sample residual norm at the solution, m, ``(N,)`` (position part).
+        outliers: rows (of the source file) flagged as outliers.
+        weights: final robust weights per sample ``(N,)`` (ones without a robust loss).
+        data: the training data.
+    """
+
+    model: CalibrationModel
+    name: str
+    params: tuple[str, ...]
+    x: torch.Tensor
+    sd: torch.Tensor
+    reduction: Reduction | None
+    fit: IdentificationResult
+    regularization: float
+    cv: tuple = ()
+    residuals: torch.Tensor = field(default=None, repr=False)
+    outliers: tuple[int, ...] = ()
+    weights: torch.Tensor = field(default=None, repr=False)
+    data: Measurements = field(default=None, repr=False)
+
+    @property
+    def success(self) -> bool:
+        return bool(self.fit.success[0])
+
+    @property
+    def dof(self) -> int:
+        """Residual degrees of freedom: equations minus identified parameters."""
+        return len(self.data) * self.model.setup.rows_per_sample - len(self.params)
+
+    def frames(self) -> dict[str, torch.Tensor]:
+        """Calibrated instrument-from-base and tip-to-tool transforms, ``(4, 4)`` m."""
+        from .kinematics import forward_kinematics as fk
+
+        w = self.model.wrapped
+        e = self.model.chain_errors(self.x)
+        e = e[0] if e.ndim > 1 else e
+        names = w.error_names
+        out = {}
+        for link in ("instrument", "tool"):
+            ls = [L for L in w.links if L.name == link]
+            if not ls:
+                continue
+            sub = Chain((ls[0],), None, name=link)
+            idx = [names.index(n) for n in sub.error_names]
+            out[link] = fk(sub, torch.zeros(0, dtype=e.dtype), e[idx] if idx else None)
+        return out
+
+
+def residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor):
+    """Per-sample position residual norm, m, ``(N,)`` (the probe origin for pose data, the RMS
+    over markers for a marker body)."""
+    r = model.residual(q[None], x[None], _samples(model, measured)[None]).reshape(q.shape[0], -1)
+    if model.kind == "pose":
+        return r[:, :3].norm(dim=-1)
+    return r.reshape(q.shape[0], -1, 3).norm(dim=-1).pow(2).mean(-1).sqrt()
+
+
+def _samples(model, measured):
+    return measured.unsqueeze(-2) if model.kind == "point" and measured.ndim == 2 else measured
+
+
+def measured_tensor(data: Measurements) -> torch.Tensor:
+    """What :func:`~torchcal.identify.identify` takes: ``(N, 4, 4)`` poses or ``(N, K, 3)`` points."""
+    if data.kind == "pose":
+        return data.poses
+    return data.points[:, 0] if data.kind == "point" else data.points
+
+
+def _flag_outliers(res: torch.Tensor) -> torch.Tensor:
+    med = res.median()
+    mad = (res - med).abs().median() * 1.4826
+    return res > med + OUTLIER_MAD * mad.clamp_min(1e-12)
+
+
+def _robust_weights(res: torch.Tensor, loss: str) -> torch.Tensor:
+    s = ((res - res.median()).abs().median() * 1.4826).clamp_min(1e-12) + 1e-12
+    u = res / (s * (1.345 if loss == "huber" else 2.385))
+    return torch.where(u <= 1, torch.ones_like(u), 1.0 / u) if loss == "huber" else 1.0 / (1.0 + u * u)
+
+
+def _parameter_sd(fit: IdentificationResult, dof: int) -> torch.Tensor:
+    J = fit.solver.jac[0] if fit.solver.jac is not None else None
+    if J is None or dof <= 0:
+        return torch.full((len(fit.params),), float("nan"), dtype=fit.x.dtype)
+    sigma2 = 2 * float(fit.cost[0]) / dof
+    A = J.T @ J
+    evals, evecs = torch.linalg.eigh(A)
+    tol = evals.max() * A.shape[0] * torch.finfo(A.dtype).eps * 10
+    inv = torch.where(evals > tol, 1.0 / evals.clamp_min(1e-300), torch.zeros_like(evals))
+    cov = sigma2 * (evecs * inv) @ evecs.T
+    sd = torch.diagonal(cov).clamp_min(0).sqrt()
+    # a parameter with weight in a direction the data cannot see gets no number
+    unseen = (evecs[:, evals <= tol].abs() > 1e-6).any(-1)
+    return torch.where(unseen, torch.full_like(sd, float("nan")), sd)
+
+
+def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, regularization: float | str = 0.0,
+              validation: Measurements | None = None, robust: str | None = None, robust_rounds: int = 5,
+              setup: MeasurementSetup | None = None, max_iter: int = 100, folds: int = 5, seed: int = 0) -> Calibration:
+    """Calibrate ``chain`` from measured ``data`` (module docstring).
+
+    Args:
+        chain: the robot chain ending at the flange / tip (built without a tool link).
+        data: the training measurements.
+        model: one of :data:`MODELS`.
+        regularization: prior weight toward the nominal (``identify(prior_weight=...)``), or ``"cv"``.
+        validation: data to choose the regularisation on (instead of cross-validation).
+        robust: None, ``"huber"`` or ``"cauchy"``.
+        setup: the measurement setup (default: from the closed-form registration).
+        max_iter: LM iterations. folds, seed: cross-validation folds and their seed.
+
+    Returns:
+        :class:`Calibration`.
+    """
+    check_choice("model", model, MODELS)
+    if robust is not None:
+        check_choice("robust", robust, ("huber", "cauchy"))
+    if isinstance(regularization, str):
+        check_choice("regularization", regularization, ("cv",))
+    elif not (regularization >= 0 and math.isfinite(regularization)):
+        raise ValueError(f"regularization must be a weight >= 0 or 'cv', got {regularization!r}")
+    q = joint_readings(chain, data)
+    setup = setup if setup is not None else register(chain, data, q)
+    m = build_model(chain, setup, model)
+    reduction = identifiable_parameters(m) if model in ("geometric", "physical") else None
+    params = model_parameters(m, model, reduction=reduction)
+    meas = measured_tensor(data)
+    cv_table = ()
+    if regularization == "cv":
+        regularization, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter)
+    weights = torch.ones(len(data), dtype=q.dtype)
+    fit = None
+    for _ in range(robust_rounds if robust else 1):
+        fit = identify(m, q, meas, params, scaling="jac", prior_weight=regularization, sample_weights=weights,
+                       max_iter=max_iter, return_jac=True,
+                       errors0=None if fit is None else fit.errors[0])
+        if robust is None:
+            break
+        res = residual_report(m, q, fit.errors[0], meas)
+        weights = _robust_weights(res, robust)
+    x = fit.errors[0]
+    res = residual_report(m, q, x, meas)
+    dof = len(data) * setup.rows_per_sample - len(params)
+    sd = _parameter_sd(fit, dof)
+    flagged = _flag_outliers(res)
+    outliers = tuple(data.rows[i] for i in flagged.nonzero()[:, 0].tolist())
+    return Calibration(model=m, name=model, params=params, x=x, sd=sd, reduction=reduction, fit=fit,
+                       regularization=float(regularization), cv=cv_table, residuals=res, outliers=outliers,
+                       weights=weights, data=data)
+
+
+def _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter):
+    """The prior weight of :data:`REGULARIZATION_GRID` with the lowest held-out mean position error:
+    on ``validation`` (every weight fitted on all of ``data``) or by ``folds``-fold cross-validation
+    (equal fold sizes, the remainder always in training); all fits in one batch."""
+    grid = REGULARIZATION_GRID
+    G = len(grid)
+    if validation is not None:
+        qv = joint_readings(m.chain, validation)
+        fit = identify(m, q.expand(G, *q.shape), meas.expand((G,) + meas.shape), params, scaling="jac",
+                       prior_weight=torch.tensor(grid, dtype=q.dtype), max_iter=max_iter)
+        err = [float(residual_report(m, qv, fit.errors[g], measured_tensor(validation)).mean()) for g in range(G)]
+    else:
+        N = q.shape[0]
+        g = torch.Generator().manual_seed(seed)
+        perm = torch.randperm(N, generator=g)
+        size = N // folds
+        test = [perm[k * size:(k + 1) * size] for k in range(folds)]
+        train = [torch.cat([perm[:k * size], perm[(k + 1) * size:]]) for k in range(folds)]
+        qs = torch.stack([q[t] for t in train]).repeat_interleave(G, 0)
+        ms = torch.stack([meas[t] for t in train]).repeat_interleave(G, 0)
+        pw = torch.tensor(grid, dtype=q.dtype).repeat(folds)
+        fit = identify(m, qs, ms, params, scaling="jac", prior_weight=pw, max_iter=max_iter)
+        errs = torch.zeros(folds, G, dtype=q.dtype)
+        for k in range(folds):
+            for j in range(G):
+                errs[k, j] = residual_report(m, q[test[k]], fit.errors[k * G + j], meas[test[k]]).mean()
+        err = errs.mean(0).tolist()
+    best = min(range(G), key=lambda j: (round(err[j], 12), -grid[j]))
+    return grid[best], tuple(zip(grid, err))

@@ -1,0 +1,102 @@
+"""Held-out evaluation of a calibrated model on other measurements.
+
+``evaluate(calibration, data)`` predicts every sample of ``data`` with the calibrated model and
+compares with what the instrument measured: position errors (the probe origin for pose data,
+each marker for a marker body), and for pose data the rotation angle between predicted and
+measured frames. By default nothing is refitted (same instrument placement). With
+``reregister=True`` only the instrument-to-base transform is identified again on ``data`` (an
+instrument that was moved); the robot and the tool stay as calibrated.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from .identify import identify
+from .measurements import Measurements
+
+__all__ = ["Evaluation", "evaluate", "position_errors"]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Errors of a calibrated model on one data set (SI inside, mm / deg in :meth:`summary`).
+
+    Attributes:
+        source: the data's source. n: samples. reregistered: whether the instrument frame was refitted.
+        position_error: per sample and point, m, ``(N, K)``.
+        rotation_error: per sample, rad, ``(N,)`` (pose data), else None.
+    """
+
+    source: str
+    n: int
+    reregistered: bool
+    position_error: torch.Tensor = field(repr=False)
+    rotation_error: torch.Tensor | None = field(default=None, repr=False)
+
+    def summary(self, point: int | None = None) -> dict:
+        """``position_mean_mm, position_rms_mm, position_max_mm`` (over samples and points, or for
+        one ``point`` of a marker body) and, for pose data, ``rotation_mean_deg, rotation_max_deg``."""
+        e = self.position_error if point is None else self.position_error[:, point:point + 1]
+        out = {"path": self.source, "n": self.n, "reregistered": self.reregistered,
+               "position_mean_mm": float(e.mean()) * 1e3, "position_rms_mm": float(e.pow(2).mean().sqrt()) * 1e3,
+               "position_max_mm": float(e.max()) * 1e3}
+        if self.rotation_error is not None:
+            out["rotation_mean_deg"] = math.degrees(float(self.rotation_error.mean()))
+            out["rotation_max_deg"] = math.degrees(float(self.rotation_error.max()))
+        return out
+
+
+def position_errors(model, q: torch.Tensor, x: torch.Tensor, data: Measurements):
+    """``(position (N, K) m, rotation (N,) rad or None)`` of ``model`` at ``x`` on ``data``."""
+    pred = model.predict(q, x)
+    if model.kind == "pose":
+        Rp, pp = pred[..., :3, :3], pred[..., :3, 3]
+        pos = (pp - data.poses[:, :3, 3]).norm(dim=-1)[:, None]
+        D = Rp.transpose(-1, -2) @ data.poses[:, :3, :3]
+        cos = ((torch.diagonal(D, dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+        return pos, torch.arccos(cos)
+    return (pred - data.points).norm(dim=-1), None
+
+
+def evaluate(calibration, data: Measurements, *, reregister: bool = False) -> Evaluation:
+    """Errors of ``calibration`` (a :class:`~torchcal.calibrate.Calibration`) on ``data`` (module docstring)."""
+    from .calibrate import joint_readings, measured_tensor
+
+    m = calibration.model
+    q = joint_readings(m.chain, data)
+    if data.kind != m.kind or (m.kind == "markers" and data.n_markers != m.setup.n_markers):
+        raise ValueError(f"{data.source}: {data.kind} data ({data.n_markers} point(s) a sample) cannot evaluate a "
+                         f"model calibrated on {m.kind} data ({m.setup.n_markers})")
+    x = calibration.x
+    if reregister:
+        inst = [n for n in m.names if n.startswith("instrument.")]
+        if not inst:
+            raise ValueError("reregister needs a model with an instrument frame")
+        from .registration import kabsch
+
+        # closed-form start for a moved instrument: rigid fit of predicted (old frame) to measured positions
+        pred = m.predict(q, x)
+        P = pred[:, :3, 3] if m.kind == "pose" else pred.reshape(-1, 3)
+        Mx = data.poses[:, :3, 3] if m.kind == "pose" else data.points.reshape(-1, 3)
+        R, t = kabsch(P, Mx)
+        T = torch.eye(4, dtype=x.dtype)
+        T[:3, :3], T[:3, 3] = R, t
+        from .model import CalibrationModel
+        from .measurement_setup import MeasurementSetup
+
+        s = m.setup
+        inst_now = calibration.frames()["instrument"]
+        setup = MeasurementSetup(s.kind, T @ inst_now, s.tool, s.identify_instrument, s.identify_tool,
+                                 s.rotation_weight)
+        # the tool keeps its calibrated values: carry x over, instrument increments restart at zero
+        m2 = CalibrationModel(m.chain, setup, m.terms)
+        x0 = x.clone()
+        x0[[m.names.index(n) for n in inst]] = 0.0
+        fit = identify(m2, q, measured_tensor(data), inst, errors0=x0, scaling="jac", max_iter=100)
+        m, x = m2, fit.errors[0]
+    pos, rot = position_errors(m, q, x, data)
+    return Evaluation(source=data.source, n=len(data), reregistered=reregister, position_error=pos, rotation_error=rot)
