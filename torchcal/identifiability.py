@@ -447,15 +447,17 @@ def identifiable_parameters(model, data: str = "position", *, params: Sequence[s
             removed.append(n)
             groups.append((n,))
             continue
-        col = Jn[:, i:i + 1]
+        col = Jn[:, i:i + 1].double()
         if kept:
-            coef = torch.linalg.lstsq(Jn[:, kept].double(), col.double()).solution
-            dist = float((col.double() - Jn[:, kept].double() @ coef).norm())
+            Q = torch.linalg.qr(Jn[:, kept].double())[0]  # Householder: orthogonal to rounding
+            resid = col - Q @ (Q.T @ col)
+            dist = float((resid - Q @ (Q.T @ resid)).norm())
         else:
-            coef, dist = None, 1.0
+            dist = 1.0
         if dist > rt:
             kept.append(i)
         else:
+            coef = torch.linalg.lstsq(Jn[:, kept].double(), col).solution
             partners = [names[k] for k, c in zip(kept, coef[:, 0].tolist()) if abs(c) > 1e-3]
             removed.append(n)
             groups.append(tuple([n] + partners))

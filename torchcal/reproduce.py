@@ -37,7 +37,7 @@ from pathlib import Path
 
 from .errors import check_choice
 
-__all__ = ["Mode", "CampaignCondition", "RobotCampaignCondition", "NonGeometricCondition",
+__all__ = ["Mode", "RealCalibrationCondition", "repository_root", "CampaignCondition", "RobotCampaignCondition", "NonGeometricCondition",
            "IdentifiabilityCondition", "Claim", "Experiment", "run_experiments",
            "load_experiments", "default_experiments_dir", "standard_scenario", "mean_of",
            "increasing", "code_fingerprint", "write_report", "OutputFolderError", "OutputNotAFolderError",
@@ -194,6 +194,97 @@ class IdentifiabilityCondition:
                "pruning": " ".join(f"-{s['removed']}({s['cond_scaled_after']:.3g})" for s in d["pruning"]),
                "kept": len(d["kept"]), **{k: v for k, v in d["indices"].items() if k != "L"}}
         return pd.DataFrame([row]), None
+
+
+@dataclass(frozen=True)
+class RealCalibrationCondition:
+    """Calibrations of a real robot from a data file of the repository (``data/real``), each named
+    model of :data:`torchcal.calibrate.MODELS`, scored on held-out data only.
+
+    ``train`` is ``FORMAT:PATH`` relative to the repository root. With ``split`` a seeded random
+    fraction of it trains (``n_train`` of those samples when given) and the rest is held out;
+    ``evaluate`` names other files (``(spec, reregister)``), judged with no refit (or with the
+    instrument frame re-registered). ``points`` keeps only those marker points of a marker body.
+    Rows: ``model, n_params, n_train, seed, eval, reregistered, metric, value`` (units in the metric
+    names) and ``fit_s``.
+    """
+
+    labels: dict
+    robot: str
+    train: str
+    models: tuple = ("registration", "offsets", "geometric", "physical")
+    tip: str | None = None
+    split: float | None = None
+    n_train: int | None = None
+    seed: int = 0
+    evaluate: tuple = ()
+    regularization: object = 0.0
+    validation: str | None = None
+    points: tuple | None = None
+
+    def to_dict(self):
+        return {"kind": "real_calibration", **{k: getattr(self, k) for k in (
+            "labels", "robot", "train", "models", "tip", "split", "n_train", "seed", "evaluate", "regularization",
+            "validation", "points")}}
+
+    def _read(self, spec):
+        from dataclasses import replace
+
+        from .readers import read_measurements
+
+        fmt, _, path = spec.partition(":")
+        data = read_measurements(f"{fmt}:{repository_root() / path}")
+        if self.points is not None:
+            pts = data.points[:, list(self.points)]
+            data = replace(data, points=pts, kind="point" if pts.shape[1] == 1 else "markers",
+                           point_std=None if data.point_std is None else data.point_std[:, list(self.points)])
+        return data
+
+    def run(self):
+        import pandas as pd
+        import torch
+
+        from .builders import load_robot
+        from .calibrate import calibrate
+        from .evaluate import evaluate
+
+        kind, _, path = self.robot.partition(":")
+        chain = load_robot(f"{kind}:{repository_root() / path}", tip=self.tip, with_tool=False)
+        data = self._read(self.train)
+        held = {}
+        if self.split is not None:
+            perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(self.seed))
+            cut = int(round(self.split * len(data)))
+            train_idx = perm[:cut] if self.n_train is None else perm[:cut][:self.n_train]
+            held["held-out"] = (data.subset(perm[cut:]), False)
+            train = data.subset(train_idx)
+        else:
+            train = data if self.n_train is None else data.subset(list(range(self.n_train)))
+        for spec, rereg in self.evaluate:
+            key = f"{Path(spec.partition(':')[2]).parent.name}/{Path(spec).name}{'@register' if rereg else ''}"
+            held[key] = (self._read(spec), rereg)
+        validation = self._read(self.validation) if self.validation else None
+        rows = []
+        for model in self.models:
+            t0 = time.perf_counter()
+            cal = calibrate(chain, train, model, regularization=self.regularization, validation=validation)
+            fit_s = time.perf_counter() - t0
+            base = {**self.labels, "model": model, "n_params": len(cal.params), "n_train": len(train),
+                    "seed": self.seed, "regularization_used": cal.regularization, "fit_s": fit_s,
+                    "success": bool(cal.success)}
+            for name, (d, rereg) in [("training", (train, False))] + list(held.items()):
+                ev = evaluate(cal, d, reregister=rereg)
+                summ = {k: v for k, v in ev.summary().items() if k.endswith(("_mm", "_deg"))}
+                if d.kind == "markers":
+                    summ["point1_rms_mm"] = float(ev.position_error[:, 0].pow(2).mean().sqrt()) * 1e3
+                for metric, value in summ.items():
+                    rows.append({**base, "eval": name, "reregistered": rereg, "metric": metric, "value": value})
+        return pd.DataFrame(rows), None
+
+
+def repository_root() -> Path:
+    """The repository checkout (the folder holding ``experiments/`` and ``data/``)."""
+    return default_experiments_dir().parent
 
 
 @dataclass(frozen=True)
