@@ -174,8 +174,8 @@ def test_ur10_campaign_approaches_the_noise_floor():
     s = res.summary().set_index("n_points")
     assert len(res.params) == 27 and bool((res.status > 0).all())
     for n in (32, 64):
-        assert s.floor_mean[n] < s.after_mean[n] < 2.5 * s.floor_mean[n] < s.before_mean[n]
-    assert s.after_mean[64] < s.after_mean[32]
+        assert s.floor_mm[n] < s.after_mean_mm[n] < 2.5 * s.floor_mm[n] < s.before_mm[n]
+    assert s.after_mean_mm[64] < s.after_mean_mm[32]
 
 
 def test_calibrate_cli_on_a_users_data_file(tmp_path, capsys):
@@ -233,4 +233,37 @@ def test_cli_on_real_urdfs(tmp_path, capsys, urdf, tip, n):
     assert out["reduction"]["n_identifiable"] == 4 * n + 3 and out["rank"] == 4 * n + 3
     assert main(["campaign", *robot, "--points", "32", "--trials", "4", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)["summary"][0]
-    assert summary["floor_mean"] < summary["after_mean"] < summary["before_mean"]
+    assert summary["floor_mm"] < summary["after_mean_mm"] < summary["before_mm"]
+
+
+def test_robot_campaign_trials_do_not_depend_on_the_number_of_trials(tmp_path):
+    # issue 11, bug 2: trials 0-1 moved by 0.17 mm when --trials went from 4 to 2
+    from torchcal.cli import main
+
+    path = _erd("ur5_robot.urdf")
+    args = ["campaign", "--robot", f"urdf:{path}", "--tip", "tool0", "--marker-mm", "60,0,50", "--points", "32",
+            "--seed", "5"]
+    assert main(args + ["--trials", "2", "--out", str(tmp_path / "a.csv")]) == 0
+    assert main(args + ["--trials", "4", "--out", str(tmp_path / "b.csv")]) == 0
+    a, b = pd.read_csv(tmp_path / "a.csv"), pd.read_csv(tmp_path / "b.csv")
+    b01 = b[b.trial < 2].reset_index(drop=True)
+    assert len(a) == len(b01) > 0
+    pd.testing.assert_frame_equal(a.drop(columns=["cond_scaled"]), b01.drop(columns=["cond_scaled"]), rtol=1e-9)
+
+
+def test_xarm7_with_rounded_angles_reduces_to_4n_plus_3(tmp_path, capsys):
+    # issue 11, bug 3: the xArm7 URDF writes rpy="1.5708 0 0"; the reduction kept 34 parameters of rank 31
+    from torchcal.cli import main
+
+    path = _erd("xarm7.urdf")
+    ch = urdf_chain(path, "link_eef", tool=(0.0, 0.06, 0.05))
+    q = _q(ch, 40, 3)
+    pd.DataFrame(torch.rad2deg(q).numpy(), columns=[f"q{j + 1}_deg" for j in range(7)]).to_csv(tmp_path / "P.csv",
+                                                                                                index=False)
+    capsys.readouterr()
+    rc = main(["identifiability", "--robot", f"urdf:{path}", "--tip", "link_eef", "--marker-mm=0,60,50",
+               "--poses", str(tmp_path / "P.csv"), "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["n_params"] == 31 and out["rank"] == 31
+    assert out["reduction"]["n_identifiable"] == 31 and out["cond_scaled"] < 1e4

@@ -185,3 +185,17 @@ def test_pruning_is_the_same_in_float32_and_float64():
     assert r32.removed == r64.removed
     assert [round(s.cond_scaled_after, 1) for s in r32.pruning] == pytest.approx(
         [round(s.cond_scaled_after, 1) for s in r64.pruning], rel=1e-3)
+
+
+def test_pose_data_identifies_the_tool_orientation(chain, true_errors):
+    # issue 11, bug 1: identify(..., puma560_params("pose"), data="pose") raised IdentifiabilityError, the
+    # extreme scaling using the position Jacobian, under which dgt, dbt, dat never move the tool
+    params = tc.puma560_params("pose")
+    e = true_errors.clone()
+    e[[chain.error_names.index(n) for n in ("dgt", "dbt", "dat")]] = torch.tensor([1e-3, -2e-3, 1.5e-3],
+                                                                                   dtype=torch.float64)
+    q = _poses(chain, 40, 11)
+    T = tc.forward_kinematics(chain, q, e)
+    res = identify(chain, q, T, params, data="pose")
+    assert bool(res.success[0])
+    assert float((res.errors[0] - e).abs().max()) < 1e-9  # noise-free pose data: exact recovery of all 30

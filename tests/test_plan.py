@@ -79,3 +79,19 @@ def test_bad_boxes():
         Box.from_mm([0, 1, 2], "short")
     with pytest.raises(ValueError, match="factor must be > 0"):
         Box((0, 0, 0), (1, 1, 1)).scaled(0.0)
+
+
+def test_plan_poses_works_for_a_seven_joint_chain():
+    # issue 11, bug 6: tc.plan_poses looked generic but raised IndexError on a 7-joint chain
+    import math
+
+    from torchcal.builders import dh_chain
+
+    d = math.radians
+    panda_like = dh_chain([(0, 0.333, 0, d(-90)), (0, 0, 0, d(90)), (0, 0.316, 0.0825, d(90)), (0, 0, -0.0825, d(-90)),
+                           (0, 0.384, 0, d(90)), (0, 0, 0.088, d(90)), (0, 0.107, 0, 0)], tool=(0.05, 0, 0.1),
+                          name="seven")
+    box = tc.Box.from_mm([300, 500, -150, 150, 300, 600], "front")
+    plan = tc.plan_poses(panda_like, box, 12, seed=3)
+    assert plan.q.shape == (12, 7)
+    assert float((tc.tcp_position(panda_like, plan.q) - plan.points).norm(dim=-1).max()) < 1e-9

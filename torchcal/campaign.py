@@ -78,19 +78,19 @@ class CampaignResult:
 
 
 def summarize(frame):
-    """Mean over trials per ``model, eval_region``: ``after_mean_mm`` (mean of the per-trial mean
-    error), ``after_sd_mm`` (its spread over trials), ``after_max_mm`` (mean of the per-trial
-    maximum), ``floor_mm``, ``before_mm``, ``cond_scaled`` (median) and ``failed`` (trials whose
-    solver did not succeed)."""
+    """One schema for every campaign: the mean over trials per ``model, n_points, eval_region``:
+    ``after_mean_mm`` (mean of the per-trial mean error), ``after_sd_mm`` (its spread over
+    trials), ``after_max_mm`` (mean of the per-trial maximum), ``floor_mm``, ``before_mm``,
+    ``cond_scaled`` (median) and ``failed`` (trials whose solver did not succeed)."""
     import pandas as pd
 
-    wide = frame.pivot_table(index=["model", "n_params", "eval_region", "trial"], columns="metric", values="value_mm")
-    wide = wide.join(frame.drop_duplicates(["model", "eval_region", "trial"]).set_index(
-        ["model", "n_params", "eval_region", "trial"])[["cond_scaled", "status"]])
+    keys = ["model", "n_params", "n_points", "eval_region"]
+    wide = frame.pivot_table(index=keys + ["trial"], columns="metric", values="value_mm")
+    wide = wide.join(frame.drop_duplicates(keys + ["trial"]).set_index(keys + ["trial"])[["cond_scaled", "status"]])
     rows = []
-    for (model, n_params, region), g in wide.groupby(level=["model", "n_params", "eval_region"], sort=False):
+    for (model, n_params, n_points, region), g in wide.groupby(level=keys, sort=False):
         rows.append({
-            "model": model, "eval_region": region, "n_params": int(n_params),
+            "model": model, "n_points": int(n_points), "eval_region": region, "n_params": int(n_params),
             "after_mean_mm": float(g["after_mean"].mean()), "after_sd_mm": float(g["after_mean"].std(ddof=1))
             if len(g) > 1 else 0.0, "after_max_mm": float(g["after_max"].mean()),
             "floor_mm": float(g["floor_mean"].mean()), "before_mm": float(g["before_mean"].mean()),
@@ -296,8 +296,8 @@ class RobotCampaignResult:
     wall_time_s: float
 
     def summary(self):
-        d = self.frame.groupby(["n_points", "metric"]).value_mm.mean().unstack("metric").reset_index()
-        return d
+        """The schema of every campaign (:func:`summarize`)."""
+        return summarize(self.frame)
 
 
 def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: int = 50, data: str = "position",
@@ -338,25 +338,37 @@ def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: 
     qe = poses(eval_box, eval_points, q_eval, "eval")
     kinds = torch.tensor(chain.param_is_rotation)
     rows, t0 = [], time.perf_counter()
+    std_vec = torch.where(kinds, std["angle"], std["length"])
+    sigma = repeatability / math.sqrt(3)
     for n in n_list:
         qm = qm_all[:n] if qm_all is not None else poses(meas_box, n, None, "meas")  # a box plan per count
-        gen = torch.Generator().manual_seed(derive_seed(seed, chain.name, n))
-        truth = torch.randn(trials, chain.n_params, generator=gen, dtype=torch.float64) * \
-            torch.where(kinds, std["angle"], std["length"])
-        dq = torch.randn(trials, 1, n, chain.n_joints, generator=gen, dtype=torch.float64) * js
-        noise = torch.randn(trials, 1, n, 3, generator=gen, dtype=torch.float64) * (repeatability / math.sqrt(3))
+        ne = qe.shape[0]
+        truth = torch.empty(trials, chain.n_params, dtype=torch.float64)
+        dq = torch.empty(trials, 1, n, chain.n_joints, dtype=torch.float64)
+        noise = torch.empty(trials, 1, n, 3, dtype=torch.float64)
+        dqe = torch.empty(trials, ne, chain.n_joints, dtype=torch.float64)
+        seeds = [derive_seed(seed, chain.name, n, "trial", t) for t in range(trials)]
+        for t, sd in enumerate(seeds):  # one generator per trial: trial t never depends on the batch
+            gen = torch.Generator().manual_seed(sd)
+            truth[t] = torch.randn(chain.n_params, generator=gen, dtype=torch.float64) * std_vec
+            dq[t] = torch.randn(1, n, chain.n_joints, generator=gen, dtype=torch.float64) * js
+            noise[t] = torch.randn(1, n, 3, generator=gen, dtype=torch.float64) * sigma
+            dqe[t] = torch.randn(ne, chain.n_joints, generator=gen, dtype=torch.float64) * js
         meas = measure(chain, qm, truth, dq, noise)
         res = identify(chain, qm, meas, params, scaling="jac")
-        dqe = torch.randn(trials, qe.shape[0], chain.n_joints, generator=gen, dtype=torch.float64) * js
         actual = move(chain, qe, truth, dqe)
         after = (actual - _tcp(chain, qe, res.errors[:, None])).norm(dim=-1) * 1e3
         floor = (actual - _tcp(chain, qe, truth[:, None])).norm(dim=-1) * 1e3
         before = (actual - _tcp(chain, qe, None)).norm(dim=-1) * 1e3
+        region = "box" if eval_box is not None else ("given" if q_eval is not None else "random")
         for t in range(trials):
+            common = {"trial": t, "seed": seeds[t], "model": "identifiable", "n_params": len(params), "n_points": n,
+                      "eval_region": region, "status": int(res.status[t]), "cond_scaled": float(res.cond_scaled[t])}
             for metric, v in (("after_mean", after[t].mean()), ("after_max", after[t].max()),
-                              ("floor_mean", floor[t].mean()), ("before_mean", before[t].mean())):
-                rows.append({"trial": t, "n_points": n, "metric": metric, "value_mm": float(v),
-                             "status": int(res.status[t]), "cond_scaled": float(res.cond_scaled[t])})
+                              ("after_rms", after[t].pow(2).mean().sqrt()), ("floor_mean", floor[t].mean()),
+                              ("floor_max", floor[t].max()), ("before_mean", before[t].mean()),
+                              ("before_max", before[t].max())):
+                rows.append({**common, "metric": metric, "value_mm": float(v)})
     return RobotCampaignResult(frame=pd.DataFrame(rows), params=params, reduction=red, estimates=res.errors,
                                truth=truth, status=res.status, wall_time_s=time.perf_counter() - t0)
 

@@ -98,8 +98,8 @@ def _cmd_identifiability(args) -> int:
         params = reduction.kept
     q = _read_poses(args.poses, chain.n_joints)
     rep = identifiability(chain, q, params, errors=_read_errors(args.errors, chain),
-                          scaling="jac" if (args.scaling == "extreme" and not _is_puma(args)) else args.scaling,
-                          data="pose" if args.data == "pose" else "position", threshold=args.threshold)
+                          scaling=args.scaling, data="pose" if args.data == "pose" else "position",
+                          threshold=args.threshold)
     if args.json:
         out = rep.to_dict()
         if reduction is not None:
@@ -111,7 +111,9 @@ def _cmd_identifiability(args) -> int:
               f"{len(reduction.kept)} (removed {len(reduction.removed)})")
     print(f"{rep.n_params} parameters, {rep.n_equations} equations from {rep.n_poses} poses")
     print(f"rank {rep.rank} (tolerance {rep.rtol:.1e} x S1)")
-    print(f"condition number: unscaled {rep.cond_unscaled:.4g}, scaled ({args.scaling}) {rep.cond_scaled:.4g}")
+    cond = f"{rep.cond_scaled:.4g}" if rep.rank == rep.n_params else \
+        f"inf (rank {rep.rank} < {rep.n_params}; {rep.cond_scaled_rank:.4g} over the rank)"
+    print(f"condition number: unscaled {rep.cond_unscaled:.4g}, scaled ({rep.scaling}) {cond}")
     print("weakest direction (|v_r|): " + ", ".join(f"{n} {w:.3f}" for n, w in rep.weakest[:6]))
     if rep.dependencies:
         print("exact dependencies: " + "; ".join(" ~ ".join(g) for g in rep.dependencies))

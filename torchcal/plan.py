@@ -179,7 +179,7 @@ class Plan:
     """A measurement (or evaluation) plan: target points and the joint configurations reaching them.
 
     Attributes:
-        points: target TCP positions, m, ``(n, 3)``. q: joint angles, rad, ``(n, 6)``.
+        points: target TCP positions, m, ``(n, 3)``. q: joint angles, rad, ``(n, n_joints)``.
         box: the box the points lie on. seed: the seed of the wrist draw.
     """
 
@@ -233,8 +233,16 @@ def _unreached(points: torch.Tensor, missing: torch.Tensor):
     return bad, ", ".join(f"#{i} ({', '.join(f'{v * 1e3:.1f}' for v in points[i].tolist())}) mm" for i in bad[:10])
 
 
+def is_puma_like(chain: Chain) -> bool:
+    """Whether the scenario's PUMA pose policy applies (the paper's 6-joint PUMA chain)."""
+    return chain.n_joints == 6 and chain.name.startswith("puma560")
+
+
 def plan_poses(chain: Chain, box: Box, m: int, *, seed: int = 0, layers: int = 4, max_redraws: int = 20) -> Plan:
-    """Points on ``box`` (see :func:`box_surface_points`) and joint configurations by the pose policy.
+    """Points on ``box`` (see :func:`box_surface_points`) and joint configurations reaching them.
+
+    The paper's PUMA uses the scenario's pose policy (module docstring); any other chain the generic
+    IK (:func:`plan_poses_generic`: damped least squares on all joints from seeded random starts).
 
     A point whose drawn wrist angles admit no valid arm configuration gets new wrist angles, up
     to ``max_redraws`` times (the point itself never moves); all draws come from one generator
@@ -244,6 +252,8 @@ def plan_poses(chain: Chain, box: Box, m: int, *, seed: int = 0, layers: int = 4
         UnreachableError: listing every point (index, mm) still without a valid configuration.
     """
     pts = box_surface_points(box, m, layers)
+    if not is_puma_like(chain):
+        return Plan(points=pts, q=plan_poses_generic(chain, pts, seed=seed), box=box, seed=seed)
     g = torch.Generator().manual_seed(seed)
     wrist = draw_wrist_angles(m, g)
     q, found = _solve_points(chain, pts, wrist)
