@@ -70,3 +70,57 @@ def predicted_errors(J_eval: torch.Tensor, cov: torch.Tensor, bias: torch.Tensor
     """
     var = torch.einsum("nip,pq,niq->n", J_eval, cov, J_eval)
     return (bias.pow(2).sum(-1) + var + torch.diagonal(C_eval, dim1=-2, dim2=-1).sum(-1)).sqrt()
+
+
+def trial_generators(seed: int, trials: int, *parts) -> list[torch.Generator]:
+    """One generator per trial, seeded from ``(seed, parts, t)``: trial ``t`` draws the same numbers
+    whatever the number of trials, the batch it runs in or the process."""
+    from .scenario import derive_seed
+
+    return [torch.Generator().manual_seed(derive_seed(seed, *parts, t)) for t in range(trials)]
+
+
+def simulate(model, q: torch.Tensor, truth: torch.Tensor, *, joint_std, repeatability: float = 5e-5,
+             repeats: int = 1, seed: int = 0, trials: int | None = None) -> torch.Tensor:
+    """Simulated measurements of the actual robot: ``T`` trials at the planned readings ``q``.
+
+    Each trial has its own generator (:func:`trial_generators`): joint-encoder errors
+    ``N(0, joint_std^2)`` and instrument noise ``N(0, (R / sqrt 3)^2)`` per axis, ``repeats``
+    repeats averaged.
+
+    Args:
+        model: a :class:`~torchcal.model.CalibrationModel` or a chain (point measurements).
+        q: planned joint readings, rad, ``(N, n_joints)``.
+        truth: the true parameters, SI, ``(n_params,)`` or ``(T, n_params)``.
+        joint_std: rad per joint ``(n_joints,)`` (or one float). repeatability: R, m.
+
+    Returns:
+        ``(T, N, 3)`` points (chains and point setups), ``(T, N, K, 3)`` marker bodies; pose setups
+        are simulated with position noise only on the probe origin, ``(T, N, 4, 4)``.
+    """
+    import math
+
+    from .model import as_model
+
+    m = as_model(model)
+    truth = truth if truth.ndim == 2 else truth[None].expand(trials or 1, -1)
+    T, N, n = truth.shape[0], q.shape[0], q.shape[-1]
+    js = torch.as_tensor(joint_std, dtype=q.dtype).expand(n)
+    sigma = repeatability / math.sqrt(3.0)
+    K = m.setup.n_markers
+    out = []
+    for t, g in enumerate(trial_generators(seed, T, "simulate")):
+        dq = torch.randn(repeats, N, n, generator=g, dtype=q.dtype) * js
+        y = m.predict(q[None] + dq, truth[t].expand(repeats, -1))
+        noise = torch.randn(repeats, N, K, 3, generator=g, dtype=q.dtype) * sigma
+        if m.kind == "pose":
+            y = y.clone()
+            y[..., :3, 3] = y[..., :3, 3] + noise[:, :, 0]
+            out.append(y.mean(0))  # averaging frames is first-order; use repeats=1 for poses
+        else:
+            out.append((y + noise).mean(0))
+    y = torch.stack(out)
+    return y[:, :, 0] if m.kind == "point" else y
+
+
+__all__ += ["simulate", "trial_generators"]
