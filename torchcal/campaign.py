@@ -26,12 +26,12 @@ from dataclasses import dataclass
 
 import torch
 
-from .identifiability import analyze, extreme_scaling
+from .identifiability import analyze, extreme_scaling, identifiable_parameters, prune
 from .identify import identify
-from .kinematics import _tcp
+from .kinematics import _tcp, random_configurations
 from .plan import Plan, plan_poses
 from .robots import puma560_params
-from .scenario import CampaignConfig, Scenario, derive_seed, parse_model
+from .scenario import PRUNING_SPECS, RANDOM, CampaignConfig, Scenario, derive_seed, parse_model
 from .simulate import measure, move, noise_covariance, predicted_covariance, predicted_errors
 
 __all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans", "RobotCampaignResult", "run_robot_campaign",
@@ -108,21 +108,42 @@ def _scale(scenario: Scenario, chain, params):
 
 
 def campaign_plans(scenario: Scenario, config: CampaignConfig, chain=None):
-    """The measurement plan and the evaluation plans of a configuration (cached per scenario)."""
+    """The measurement plan and the evaluation plans of a configuration (cached per scenario): the
+    plans a user inspects are the plans :func:`run_campaign` uses. Box regions are planned by
+    :func:`torchcal.plan.plan_poses` (the PUMA's pose policy, the generic IK for other robots);
+    the region ``"random"`` draws configurations uniform inside the joint limits."""
     chain = chain if chain is not None else scenario.chain(config.target)
     cache = scenario._cache
 
-    def get(box, m, seed):
-        key = ("plan", chain.name, box, m, seed)
+    def get(box, name, m, seed):
+        key = ("plan", chain.name, box, name, m, seed)
         if key not in cache:
-            cache[key] = plan_poses(chain, box, m, seed=seed, layers=scenario.layers)
+            if box is None:
+                q = random_configurations(chain, m, torch.Generator().manual_seed(seed))
+                cache[key] = Plan(points=_tcp(chain, q, None), q=q, box=None, seed=seed)
+            else:
+                cache[key] = plan_poses(chain, box, m, seed=seed, layers=scenario.layers)
         return cache[key]
 
-    box = scenario.measurement_box(config.meas_region, config.meas_volume)
-    plan = get(box, config.n_points, derive_seed(config.seed, "plan", box.name, config.n_points))
-    evals = {r: get(scenario.evaluation_box(r), config.eval_points, derive_seed(config.seed, "eval", r, config.eval_points))
-             for r in config.eval_regions}
+    volume = config.meas_volume if config.meas_region != RANDOM else None
+    box = scenario.measurement_box(config.meas_region, volume)
+    name = box.name if box is not None else RANDOM
+    plan = get(box, name, config.n_points, derive_seed(config.seed, "plan", name, config.n_points))
+    evals = {r: get(scenario.evaluation_box(r), r, config.eval_points,
+                    derive_seed(config.seed, "eval", r, config.eval_points)) for r in config.eval_regions}
     return plan, evals
+
+
+def campaign_parameters(scenario: Scenario, config: CampaignConfig, chain=None) -> tuple[str, ...]:
+    """The columns every model of a campaign is a subset of: the paper's 27 / 24 for the PUMA,
+    the identifiable set (:func:`~torchcal.identifiability.identifiable_parameters`) otherwise."""
+    chain = chain if chain is not None else scenario.chain(config.target)
+    if scenario.is_puma:
+        return puma560_params("flange" if config.target == "flange" else "position")
+    key = ("identifiable", chain.name)
+    if key not in scenario._cache:
+        scenario._cache[key] = identifiable_parameters(chain, "position")
+    return scenario._cache[key].kept
 
 
 def _progress(enabled, total, desc):
@@ -137,23 +158,30 @@ def _progress(enabled, total, desc):
 
 def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool | None = None,
                  max_iter: int = 50) -> CampaignResult:
-    """Run a simulated calibration campaign (module docstring). Returns :class:`CampaignResult`."""
+    """Run a simulated calibration campaign on any scenario (module docstring).
+
+    Returns :class:`CampaignResult`; its frame has the one schema of every campaign."""
     import pandas as pd
 
+    config.validate(scenario)
     chain = scenario.chain(config.target)
     data_kind = "flange" if config.target == "flange" else "position"
-    base = puma560_params(data_kind)
+    base = campaign_parameters(scenario, config, chain)
     plan, eval_plans = campaign_plans(scenario, config, chain)
     scale_all = _scale(scenario, chain, base)
 
-    # identification models: masks over the base columns; the pruned one decided on this plan
+    # identification models: masks over the base columns; pruned ones decided on this plan
     J_plan = _tcp_jacobian_rows(chain, plan.q, base)  # nominal, SI: model choice, conditions, prediction
-    kept = analyze(J_plan * scale_all, base, n_poses=plan.n, threshold=config.threshold).kept \
-        if "pruned" in config.models else None
     model_params = {}
     for spec in config.models:
-        names = parse_model(spec)
-        model_params[spec] = kept if names is None else names
+        names = parse_model(spec, base)
+        if names is None:
+            steps = PRUNING_SPECS[spec.strip()]
+            names = prune(J_plan * scale_all, base, threshold=config.threshold, exactly=steps)[1]
+        model_params[spec] = names
+        if 3 * plan.n < len(names):
+            raise ValueError(f"model {spec!r} has {len(names)} parameters but {plan.n} points give {3 * plan.n} "
+                             f"equations; use at least {-(-len(names) // 3)} points")
     if data_kind == "flange":
         bad = [s for s, n in model_params.items() if any(p not in base for p in n)]
         if bad:
@@ -172,22 +200,26 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     key = config.key()
     seeds = [derive_seed(key, t) for t in range(T)]
     e_true_fixed = scenario.true_error_vector(chain)
-    n, r = plan.n, config.repeats
-    dq_meas = torch.empty(T, r, n, 6, dtype=torch.float64)
+    n, r, nj = plan.n, config.repeats, chain.n_joints
+    dq_meas = torch.empty(T, r, n, nj, dtype=torch.float64)
     noise = torch.empty(T, r, n, 3, dtype=torch.float64)
-    dq_eval = {k: torch.empty(T, p.n, 6, dtype=torch.float64) for k, p in eval_plans.items()}
+    dq_eval = {k: torch.empty(T, p.n, nj, dtype=torch.float64) for k, p in eval_plans.items()}
     truth = e_true_fixed.expand(T, -1).clone()
     kinds = torch.tensor(chain.param_is_rotation)
+    draw = config.true_error_std if config.true_errors == "random" else scenario.true_error_std
+    # position data cannot see the tool orientation: its true errors stay zero
+    unseen = [i for i, nm in enumerate(chain.error_names) if nm in ("dgt", "dbt", "dat", "tool.yaw", "tool.pitch",
+                                                                     "tool.roll")]
     for t, sd in enumerate(seeds):  # one generator per trial: its numbers never depend on the batch
         g = torch.Generator().manual_seed(sd)
-        dq_meas[t] = torch.randn(r, n, 6, generator=g, dtype=torch.float64) * joint_std
+        dq_meas[t] = torch.randn(r, n, nj, generator=g, dtype=torch.float64) * joint_std
         noise[t] = torch.randn(r, n, 3, generator=g, dtype=torch.float64) * sigma
         for k in eval_plans:
-            dq_eval[k][t] = torch.randn(eval_plans[k].n, 6, generator=g, dtype=torch.float64) * joint_std
-        if config.true_errors == "random":
-            std = torch.where(kinds, config.true_error_std["angle"], config.true_error_std["length"])
+            dq_eval[k][t] = torch.randn(eval_plans[k].n, nj, generator=g, dtype=torch.float64) * joint_std
+        if draw is not None:
+            std = torch.where(kinds, draw["angle"], draw["length"])
             truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64) * std
-            truth[t, [i for i, nm in enumerate(chain.error_names) if nm in ("dgt", "dbt", "dat")]] = 0.0
+            truth[t, unseen] = 0.0
     measured = measure(chain, plan.q, truth, dq_meas, noise)  # (T, n, 3)
 
     bar = _progress(progress, max_iter, f"campaign {config.meas_region}{config.meas_volume or ''} x{T * K}")
@@ -300,77 +332,34 @@ class RobotCampaignResult:
         return summarize(self.frame)
 
 
-def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: int = 50, data: str = "position",
-                       repeatability: float = 5e-5, joint_noise_std=None, true_error_std=None, params=None,
-                       seed: int = 0, q_meas=None, q_eval=None, meas_box=None, eval_box=None) -> RobotCampaignResult:
-    """Simulated calibrations of any chain, scored on held-out poses against the noise floor.
-
-    Measurement and evaluation poses are random configurations inside the joint limits, or points
-    in layers on ``meas_box`` / ``eval_box`` (:class:`~torchcal.plan.Box`) reached by the generic
-    IK (:func:`~torchcal.plan.plan_poses_generic`), or the given ``q_meas (N, n)`` / ``q_eval``.
-    The true robot draws every error parameter per trial
-    from ``N(0, std)`` (``true_error_std``: ``{"length": m, "angle": rad}``, default 0.5 mm and
-    0.05 deg); ``params`` default to :func:`torchcal.builders.identifiable_parameters` for
-    ``data``. Joint noise defaults to 0.002 deg on every joint.
-    """
+def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: int = 50, repeatability: float = 5e-5,
+                       joint_noise_std=None, true_error_std=None, seed: int = 0, meas_box=None,
+                       eval_box=None) -> RobotCampaignResult:
+    """:func:`run_campaign` for a chain object, swept over point counts: a scenario whose true robot
+    draws every error per trial from ``N(0, std)`` (``true_error_std``: ``{"length": m, "angle": rad}``,
+    default 0.5 mm and 0.05 deg), joint noise 0.002 deg on every joint unless given, poses
+    uniform inside the joint limits or points in layers on ``meas_box`` / ``eval_box``
+    (:class:`~torchcal.plan.Box`, generic IK), the identifiable set as the model."""
     import pandas as pd
 
-    from .identifiability import identifiable_parameters
-    from .identifiability import random_joint_configurations
-
-    red = identifiable_parameters(chain, data) if params is None else None
-    params = tuple(params) if params is not None else red.kept
     std = {"length": 5e-4, "angle": math.radians(0.05), **(true_error_std or {})}
-    js = torch.full((chain.n_joints,), math.radians(0.002), dtype=torch.float64) if joint_noise_std is None else \
-        torch.as_tensor(joint_noise_std, dtype=torch.float64)
-    n_list = (n_points,) if isinstance(n_points, int) else tuple(n_points)
-    g = torch.Generator().manual_seed(derive_seed(seed, chain.name, "poses"))
-    from .plan import box_surface_points, plan_poses_generic
-
-    def poses(box, n, given, purpose):
-        if given is not None:
-            return given
-        if box is not None:
-            return plan_poses_generic(chain, box_surface_points(box, n), seed=derive_seed(seed, purpose, n))
-        return random_joint_configurations(chain, n, g)
-
-    qm_all = poses(meas_box, max(n_list), q_meas, "meas") if meas_box is None else None
-    qe = poses(eval_box, eval_points, q_eval, "eval")
-    kinds = torch.tensor(chain.param_is_rotation)
-    rows, t0 = [], time.perf_counter()
-    std_vec = torch.where(kinds, std["angle"], std["length"])
-    sigma = repeatability / math.sqrt(3)
-    for n in n_list:
-        qm = qm_all[:n] if qm_all is not None else poses(meas_box, n, None, "meas")  # a box plan per count
-        ne = qe.shape[0]
-        truth = torch.empty(trials, chain.n_params, dtype=torch.float64)
-        dq = torch.empty(trials, 1, n, chain.n_joints, dtype=torch.float64)
-        noise = torch.empty(trials, 1, n, 3, dtype=torch.float64)
-        dqe = torch.empty(trials, ne, chain.n_joints, dtype=torch.float64)
-        seeds = [derive_seed(seed, chain.name, n, "trial", t) for t in range(trials)]
-        for t, sd in enumerate(seeds):  # one generator per trial: trial t never depends on the batch
-            gen = torch.Generator().manual_seed(sd)
-            truth[t] = torch.randn(chain.n_params, generator=gen, dtype=torch.float64) * std_vec
-            dq[t] = torch.randn(1, n, chain.n_joints, generator=gen, dtype=torch.float64) * js
-            noise[t] = torch.randn(1, n, 3, generator=gen, dtype=torch.float64) * sigma
-            dqe[t] = torch.randn(ne, chain.n_joints, generator=gen, dtype=torch.float64) * js
-        meas = measure(chain, qm, truth, dq, noise)
-        res = identify(chain, qm, meas, params, scaling="jac")
-        actual = move(chain, qe, truth, dqe)
-        after = (actual - _tcp(chain, qe, res.errors[:, None])).norm(dim=-1) * 1e3
-        floor = (actual - _tcp(chain, qe, truth[:, None])).norm(dim=-1) * 1e3
-        before = (actual - _tcp(chain, qe, None)).norm(dim=-1) * 1e3
-        region = "box" if eval_box is not None else ("given" if q_eval is not None else "random")
-        for t in range(trials):
-            common = {"trial": t, "seed": seeds[t], "model": "identifiable", "n_params": len(params), "n_points": n,
-                      "eval_region": region, "status": int(res.status[t]), "cond_scaled": float(res.cond_scaled[t])}
-            for metric, v in (("after_mean", after[t].mean()), ("after_max", after[t].max()),
-                              ("after_rms", after[t].pow(2).mean().sqrt()), ("floor_mean", floor[t].mean()),
-                              ("floor_max", floor[t].max()), ("before_mean", before[t].mean()),
-                              ("before_max", before[t].max())):
-                rows.append({**common, "metric": metric, "value_mm": float(v)})
-    return RobotCampaignResult(frame=pd.DataFrame(rows), params=params, reduction=red, estimates=res.errors,
-                               truth=truth, status=res.status, wall_time_s=time.perf_counter() - t0)
+    sc = Scenario(name=chain.name, raw={}, robot={"kind": "chain", "chain": chain}, true_error_std=std,
+                  joint_noise_std=None if joint_noise_std is None else tuple(float(v) for v in joint_noise_std),
+                  repeatability=repeatability,
+                  measurement_regions={"box": meas_box} if meas_box is not None else {},
+                  evaluation_regions={"box": eval_box} if eval_box is not None else {})
+    frames, res, wall = [], None, 0.0
+    for n in ((n_points,) if isinstance(n_points, int) else tuple(n_points)):
+        cfg = CampaignConfig(meas_region="box" if meas_box is not None else RANDOM, meas_volume=None,
+                             eval_regions=("box" if eval_box is not None else RANDOM,), n_points=n,
+                             eval_points=eval_points, trials=trials, seed=seed, models=("identifiable",))
+        res = run_campaign(sc, cfg)
+        frames.append(res.frame)
+        wall += res.wall_time_s
+    frame = pd.concat(frames, ignore_index=True)
+    status = torch.tensor(frame.drop_duplicates(["n_points", "trial"]).status.tolist()[-trials:])
+    return RobotCampaignResult(frame=frame, params=res.params, reduction=sc._cache[("identifiable", chain.name)],
+                               estimates=res.estimates[:, 0], truth=res.truth, status=status, wall_time_s=wall)
 
 
 NONGEOMETRIC_MODELS = ("geometry", "geometry+physical", "geometry+learned", "all")

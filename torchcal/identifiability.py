@@ -299,12 +299,16 @@ def check_threshold(threshold) -> float:
 
 
 def prune(Js: torch.Tensor, params: Sequence[str], *, threshold: float = 100.0, rtol: float | None = None,
-          min_params: int = 1, max_steps: int | None = None) -> tuple[list[PruneStep], tuple[str, ...]]:
+          min_params: int = 1, max_steps: int | None = None, exactly: int | None = None
+          ) -> tuple[list[PruneStep], tuple[str, ...]]:
     """The paper's model optimisation on a scaled Jacobian ``(M, P)``.
 
     Returns the steps and the kept parameter names (module docstring for the rule); at most
-    ``max_steps`` removals (``max_steps=1`` is the paper's single step from 27 to 26 parameters).
+    ``max_steps`` removals; ``exactly=k`` removes k parameters by the SVD rule whatever the
+    condition number (``exactly=1``: the paper's single step from 27 to 26 parameters).
     """
+    if exactly is not None:
+        max_steps = exactly
     threshold = check_threshold(threshold)
     names = list(params)
     cols = list(range(len(names)))
@@ -312,7 +316,7 @@ def prune(Js: torch.Tensor, params: Sequence[str], *, threshold: float = 100.0, 
     while len(cols) > min_params and (max_steps is None or len(steps) < max_steps):
         s, V, rank, _ = _svd(Js[:, cols], rtol)
         cond = float(s[0] / s[rank - 1])
-        if rank == len(cols) and cond < threshold:
+        if rank == len(cols) and cond < threshold and exactly is None:
             break
         k = _pick(torch.diagonal(_null_projector(V, rank)) if rank < len(cols) else V[:, -1])
         removed = names[cols[k]]

@@ -1,11 +1,17 @@
 """Scenarios (the simulated world) and campaign configurations, as frozen, validated dataclasses.
 
-A :class:`Scenario` is what the standard scenario file holds: the robot model (eq. 25 reading,
-nominal overrides, tool), the "true" robot's geometric errors, the noise defaults, and the
-named measurement and evaluation boxes with their volume factors. A :class:`CampaignConfig`
-is one simulated calibration plan on it: which box and volume to measure in, how many points
-and repeats, the instrument repeatability, which identification models, how many trials and
-the seed. Everything is SI (m, rad); the JSON file keeps its own units in its key names.
+A :class:`Scenario` is data: the robot (the paper's PUMA-560 with its eq. 25 reading and nominal
+overrides, or any DH / URDF robot), the tool (marker) point, the "true" robot's errors (given,
+or drawn per trial from a standard deviation), the noise defaults, and the named measurement and
+evaluation boxes with their volume factors. One reader, :func:`load_scenario`, takes both file
+layouts: the paper's standard scenario (``model`` / ``true_robot`` / ``regions``) and a robot
+scenario (``robot`` / ``tool_mm`` / ``true_robot`` / ``noise`` / ``regions``), see
+``torchcal/data/ur10_marker.json``. The region ``"random"`` (configurations uniform inside the
+joint limits) exists in every scenario.
+
+A :class:`CampaignConfig` is one simulated calibration plan on it: which box and volume to measure
+in, how many points and repeats, the instrument repeatability, which identification models, how
+many trials and the seed. Everything is SI (m, rad); JSON files keep their units in key names.
 """
 
 from __future__ import annotations
@@ -22,11 +28,13 @@ import torch
 from .errors import UnknownParameterError, check_choice
 from .kinematics import Chain
 from .plan import Box
-from .robots import PUMA560_ERROR_NAMES, load_scenario_json, puma560, puma560_params
+from .robots import load_scenario_json, puma560, puma560_params
 
 __all__ = ["Scenario", "CampaignConfig", "load_scenario", "parse_model", "derive_seed"]
 
 _MODEL_BASES = {"30": "pose", "27": "position", "24": "flange"}
+RANDOM = "random"  # the region of configurations uniform inside the joint limits
+_PUMA_JOINT_STD = tuple(math.radians(v) for v in (0.007, 0.007, 0.007, 0.002, 0.002, 0.002))
 
 
 def derive_seed(*parts) -> int:
@@ -38,14 +46,25 @@ def derive_seed(*parts) -> int:
 
 @dataclass(frozen=True)
 class Scenario:
-    """The simulated world (module docstring). Load the standard one with :func:`load_scenario`."""
+    """The simulated world (module docstring). Load one with :func:`load_scenario`.
+
+    Attributes:
+        robot: ``{"kind": "puma560"}``, ``{"kind": "dh", "rows": [[theta, d, a, alpha], ...] (m, rad),
+            "convention", "joint_types", "limits", "base"}`` or ``{"kind": "urdf", "path", "tip"}``.
+        eq25: the PUMA's reading of eq. 25. tool: tool / marker point in the tip frame, m.
+        true_errors: the true robot's errors by name (SI); ``true_error_std`` ``{"length": m,
+            "angle": rad}`` for errors drawn per trial instead (``CampaignConfig.true_errors``).
+        joint_noise_std: rad per joint (None: 0.002 deg on every joint).
+    """
 
     name: str
     raw: Mapping = field(repr=False, compare=False)
+    robot: Mapping = field(default_factory=lambda: {"kind": "puma560"})
     eq25: str = "z"
     tool: tuple[float, float, float] | None = None
     true_errors: Mapping[str, float] = field(default_factory=dict)
-    joint_noise_std: tuple[float, ...] = tuple(math.radians(v) for v in (0.007, 0.007, 0.007, 0.002, 0.002, 0.002))
+    true_error_std: Mapping[str, float] | None = None
+    joint_noise_std: tuple[float, ...] | None = None
     repeatability: float = 5e-5
     measurement_regions: Mapping[str, Box] = field(default_factory=dict)
     measurement_volumes: Mapping[str, float] = field(default_factory=dict)
@@ -58,32 +77,75 @@ class Scenario:
 
     def __post_init__(self):
         check_choice("Scenario.eq25", self.eq25, ("z", "y"))
-        unknown = [k for k in self.true_errors if k not in PUMA560_ERROR_NAMES]
+        check_choice("Scenario.robot kind", dict(self.robot).get("kind"), ("puma560", "dh", "urdf", "chain"))
+        chain = self.chain()
+        unknown = [k for k in self.true_errors if k not in chain.error_names]
         if unknown:
-            raise UnknownParameterError(f"Scenario.true_errors: unknown parameter(s) {unknown}; "
-                                        f"valid names are {PUMA560_ERROR_NAMES}")
-        if len(self.joint_noise_std) != 6 or any(not (s >= 0) for s in self.joint_noise_std):
-            raise ValueError(f"Scenario.joint_noise_std must be 6 values >= 0 (rad), got {self.joint_noise_std}")
+            raise UnknownParameterError(f"Scenario {self.name!r}: true_errors has unknown parameter(s) {unknown}; "
+                                        f"valid names are {list(chain.error_names)}")
+        if self.joint_noise_std is None:
+            object.__setattr__(self, "joint_noise_std", _PUMA_JOINT_STD if self.is_puma else
+                               (math.radians(0.002),) * chain.n_joints)
+        object.__setattr__(self, "joint_noise_std", tuple(float(v) for v in self.joint_noise_std))
+        if len(self.joint_noise_std) != chain.n_joints or any(not (s >= 0) for s in self.joint_noise_std):
+            raise ValueError(f"Scenario.joint_noise_std must be {chain.n_joints} values >= 0 (rad), got "
+                             f"{self.joint_noise_std}")
         if not self.repeatability >= 0:
             raise ValueError(f"Scenario.repeatability must be >= 0 (m), got {self.repeatability}")
         for name, f in {**self.measurement_volumes, **self.evaluation_volumes}.items():
             if not f > 0:
                 raise ValueError(f"Scenario volume {name!r} must have an edge factor > 0, got {f}")
+        if self.true_error_std is not None:
+            bad = {k: v for k, v in self.true_error_std.items() if k not in ("length", "angle") or not v >= 0}
+            if bad or set(self.true_error_std) != {"length", "angle"}:
+                raise ValueError(f"Scenario.true_error_std needs {{'length': m, 'angle': rad}} >= 0, got "
+                                 f"{dict(self.true_error_std)}")
+
+    @property
+    def is_puma(self) -> bool:
+        return dict(self.robot).get("kind") == "puma560"
 
     def chain(self, target: str = "tcp") -> Chain:
-        """The model: ``target="tcp"`` (the scenario's tool point) or ``"flange"``."""
+        """The model: ``target="tcp"`` (the scenario's tool point) or ``"flange"`` (the PUMA's flange)."""
         check_choice("target", target, ("tcp", "flange"))
-        tool = "flange" if target == "flange" else self.tool
-        return puma560(eq25=self.eq25, tool=tool, scenario=self.raw)
+        key = ("chain", target)
+        if key in self._cache:
+            return self._cache[key]
+        spec = dict(self.robot)
+        if spec["kind"] == "chain":  # a chain object given in Python (not a file)
+            ch = spec["chain"]
+        elif spec["kind"] == "puma560":
+            ch = puma560(eq25=self.eq25, tool="flange" if target == "flange" else self.tool, scenario=self.raw)
+        else:
+            if target == "flange":
+                raise ValueError(f"Scenario {self.name!r}: target 'flange' is the paper's PUMA; give the tool point")
+            from .builders import dh_chain, urdf_chain
+
+            tool = self.tool if self.tool is not None else (0.0, 0.0, 0.0)
+            if spec["kind"] == "dh":
+                ch = dh_chain(spec["rows"], convention=spec.get("convention", "standard"),
+                              joint_types=spec.get("joint_types"), base=spec.get("base", (0, 0, 0, 0, 0, 0)), tool=tool,
+                              limits=spec.get("limits"), name=spec.get("name", self.name))
+            else:
+                ch = urdf_chain(spec["path"], spec["tip"], tool=tool, name=spec.get("name"))
+        self._cache[key] = ch
+        return ch
 
     def true_error_vector(self, chain: Chain, dtype=torch.float64) -> torch.Tensor:
         """The true robot's errors as ``(n_params,)``, SI."""
         return chain.errors_from_dict(dict(self.true_errors), dtype=dtype)
 
-    def measurement_box(self, region: str, volume: str | None = None) -> Box:
-        """Box ``region`` (e.g. "S2"), scaled by ``volume`` ("V1".."V4") about its centre."""
+    def region_names(self) -> tuple[str, ...]:
+        return tuple(self.measurement_regions) + (RANDOM,)
+
+    def measurement_box(self, region: str, volume: str | None = None) -> Box | None:
+        """Box ``region`` (e.g. "S2"), scaled by ``volume`` ("V1".."V4") about its centre; None for
+        ``"random"`` (configurations uniform inside the joint limits)."""
+        if region == RANDOM:
+            return None
         if region not in self.measurement_regions:
-            raise ValueError(f"unknown measurement region {region!r}; the scenario has {sorted(self.measurement_regions)}")
+            raise ValueError(f"unknown measurement region {region!r}; the scenario has "
+                             f"{sorted(self.measurement_regions) + [RANDOM]}")
         box = self.measurement_regions[region]
         if volume is None:
             return box
@@ -91,22 +153,29 @@ class Scenario:
             raise ValueError(f"unknown measurement volume {volume!r}; the scenario has {sorted(self.measurement_volumes)}")
         return box.scaled(self.measurement_volumes[volume], f"{region}{volume}")
 
-    def evaluation_box(self, region: str, volume: str | None = None) -> Box:
-        """Evaluation box ``region`` ("E1".."E3"), or an evaluation volume ("EV1".."EV4", E2's centre)."""
+    def evaluation_box(self, region: str, volume: str | None = None) -> Box | None:
+        """Evaluation box ``region`` ("E1".."E3"), an evaluation volume ("EV1".."EV4", E2's centre), or
+        None for ``"random"``."""
+        if region == RANDOM:
+            return None
         if region in self.evaluation_volumes:
             return self.evaluation_regions["E2"].scaled(self.evaluation_volumes[region], region)
         if region not in self.evaluation_regions:
             raise ValueError(f"unknown evaluation region {region!r}; the scenario has "
-                             f"{sorted(self.evaluation_regions) + sorted(self.evaluation_volumes)}")
+                             f"{sorted(self.evaluation_regions) + sorted(self.evaluation_volumes) + [RANDOM]}")
         box = self.evaluation_regions[region]
         return box if volume is None else box.scaled(self.evaluation_volumes[volume], f"{region}{volume}")
+
+    def default_models(self) -> tuple[str, ...]:
+        return ("27", "pruned") if self.is_puma else ("identifiable",)
 
     def with_(self, **changes) -> Scenario:
         """A copy with some fields changed (validated again)."""
         return replace(self, **changes)
 
     @classmethod
-    def from_dict(cls, sc: Mapping, eq25: str | None = None) -> Scenario:
+    def from_dict(cls, sc: Mapping, eq25: str | None = None, *, base_dir: str | Path | None = None) -> Scenario:
+        """From either file layout (module docstring); relative URDF paths resolve against ``base_dir``."""
         from .robots import _to_si
 
         def boxes(d):
@@ -115,47 +184,86 @@ class Scenario:
         def factors(d):
             return {k: float(v) for k, v in d.items() if k != "about"}
 
+        if not isinstance(sc, Mapping):
+            raise ValueError(f"a scenario must be a JSON object, got {type(sc).__name__}")
         noise = sc.get("noise", {})
         regions = sc.get("regions", {})
         plan = sc.get("plan", {})
-        n = sc["model"]["nominal"]
-        tool = (n["px6_mm"] * 1e-3, n["py6_mm"] * 1e-3, n["pz6_mm"] * 1e-3)
-        return cls(
-            name=sc.get("name", "scenario"),
-            raw=sc,
-            eq25=eq25 or "z",
-            tool=tool,
-            true_errors=dict(_to_si(k, v) for k, v in sc.get("true_robot", {}).get("errors", {}).items()),
-            joint_noise_std=tuple(math.radians(v) for v in noise.get("joint_std_deg", [0.007] * 3 + [0.002] * 3)),
+        truth = sc.get("true_robot", {})
+        std = truth.get("error_std")
+        common = dict(
+            name=sc.get("name", "scenario"), raw=sc,
+            true_errors=dict(_to_si(k, v) for k, v in truth.get("errors", {}).items()),
+            true_error_std=None if std is None else {"length": std["length_mm"] * 1e-3,
+                                                      "angle": math.radians(std["angle_deg"])},
             repeatability=noise.get("measurement_repeatability_mm", 0.05) * 1e-3,
             measurement_regions=boxes(regions.get("measurement", {})),
-            measurement_volumes=factors(regions.get("S2_volumes", {})),
+            measurement_volumes=factors(regions.get("S2_volumes", regions.get("measurement_volumes", {}))),
             evaluation_regions=boxes(regions.get("evaluation", {})),
             evaluation_volumes=factors(regions.get("evaluation_volumes", {})),
-            layers=int(plan.get("layers", 4)),
-            scaling_poses=20000,
+            layers=int(plan.get("layers", 4)), scaling_poses=int(plan.get("scaling_poses", 20000)),
         )
+        js = noise.get("joint_std_deg")
+        if "robot" in sc:  # a robot scenario
+            robot = dict(sc["robot"])
+            if robot.get("kind") == "urdf" and base_dir is not None and not Path(robot["path"]).is_absolute():
+                robot["path"] = str(Path(base_dir) / robot["path"])
+            n = None if js is None else ([js] if isinstance(js, (int, float)) else list(js))
+            tool = sc.get("tool_mm")
+            return cls(robot=robot, tool=None if tool is None else tuple(v * 1e-3 for v in tool),
+                       joint_noise_std=None if n is None else tuple(math.radians(v) for v in n) *
+                       (1 if len(n) > 1 else len(robot.get("rows", [])) or 1), **common)
+        n = sc["model"]["nominal"]
+        tool = (n["px6_mm"] * 1e-3, n["py6_mm"] * 1e-3, n["pz6_mm"] * 1e-3)
+        return cls(eq25=eq25 or "z", tool=tool,
+                   joint_noise_std=tuple(math.radians(v) for v in (js or [0.007] * 3 + [0.002] * 3)), **common)
 
 
 def load_scenario(path: str | Path | None = None, *, eq25: str = "z") -> Scenario:
-    """Load a scenario file (default: the shipped standard scenario ``puma560_paper.json``)."""
-    return Scenario.from_dict(load_scenario_json(path), eq25=eq25)
+    """Load a scenario file (default: the shipped standard scenario ``puma560_paper.json``); a
+    name without a path (``"ur10_marker"``) is a scenario shipped in the package data."""
+    from .robots import scenario_path
+
+    if path is not None and not str(path).endswith(".json") and not Path(path).exists():
+        path = scenario_path(str(path))
+    p = Path(path) if path is not None else scenario_path()
+    try:
+        raw = load_scenario_json(p)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: not valid JSON (line {exc.lineno}, column {exc.colno}): {exc.msg}") from None
+    return Scenario.from_dict(raw, eq25=eq25, base_dir=p.parent)
 
 
-def parse_model(spec: str, chain: Chain | None = None) -> tuple[str, ...] | None:
-    """Parameter names of a model spec: ``"27"``, ``"30"``, ``"24"``, ``"27-dpz3"``, ``"27-dpz5-dab"``;
-    ``"pruned"`` returns None (decided per plan by the SVD rule)."""
+PRUNING_SPECS = {"pruned": None, "pruned1": 1}  # SVD rule until cond < threshold; exactly one step whatever the cond (27 -> 26)
+
+
+def parse_model(spec: str, base: tuple[str, ...] | None = None) -> tuple[str, ...] | None:
+    """Parameter names of a model spec.
+
+    ``"27"``, ``"30"``, ``"24"`` (the paper's PUMA sets), ``"identifiable"`` (``base``: the
+    identifiable set of any robot), each optionally minus names (``"27-dpz3"``,
+    ``"identifiable-base.z"``); ``"pruned"`` and ``"pruned1"`` return None (decided per plan by
+    the SVD rule: until the condition number is below the threshold, or exactly one step -- the
+    paper's optimised 26-parameter model from 27).
+    """
+    if not isinstance(spec, str):
+        raise TypeError(f"model spec must be a string such as '27' or 'pruned', got {spec!r}")
     spec = spec.strip()
-    if spec == "pruned":
+    if spec in PRUNING_SPECS:
         return None
-    base, *minus = spec.split("-")
-    if base not in _MODEL_BASES:
-        raise ValueError(f"model spec {spec!r}: must be 'pruned' or start with one of {sorted(_MODEL_BASES)} "
-                         "(optionally minus parameter names, e.g. '27-dpz3')")
-    names = list(puma560_params(_MODEL_BASES[base]))
+    head, *minus = spec.split("-")
+    if head == "identifiable":
+        if base is None:
+            return None if not minus else tuple(minus)  # validated against the robot at run time
+        names = list(base)
+    elif head in _MODEL_BASES:
+        names = list(puma560_params(_MODEL_BASES[head]))
+    else:
+        raise ValueError(f"model spec {spec!r}: must be 'pruned', 'pruned1', 'identifiable' or start with one of "
+                         f"{sorted(_MODEL_BASES)} (optionally minus parameter names, e.g. '27-dpz3')")
     unknown = [m for m in minus if m not in names]
     if unknown:
-        raise UnknownParameterError(f"model spec {spec!r}: {unknown} not among the {base} parameters {names}")
+        raise UnknownParameterError(f"model spec {spec!r}: {unknown} not among the {head} parameters {names}")
     return tuple(n for n in names if n not in minus)
 
 
@@ -169,11 +277,13 @@ class CampaignConfig:
         n_points, repeats: measurement points and repeats per point (averaged).
         repeatability: instrument repeatability R, m (None: the scenario's); sigma = R / sqrt(3).
         joint_noise_std: rad per joint (None: the scenario's).
-        models: identification model specs (:func:`parse_model`).
+        models: identification model specs (:func:`parse_model`); the paper's PUMA sets ("27", ...)
+            need the PUMA scenario, ``"identifiable"`` works for every robot.
         trials, seed: Monte Carlo trials and the master seed.
         eval_points: points per evaluation box.
-        true_errors: ``"fixed"`` (the scenario's) or ``"random"`` (drawn per trial with
-            ``true_error_std``: ``{"length": m, "angle": rad}``).
+        true_errors: ``"fixed"`` (the scenario's truth: its given errors, or errors drawn per trial
+            from the scenario's own ``true_error_std``) or ``"random"`` (drawn per trial with this
+            config's ``true_error_std``: ``{"length": m, "angle": rad}``).
         target: ``"tcp"`` or ``"flange"``.
         threshold: condition number for the ``"pruned"`` model.
     """
@@ -195,14 +305,25 @@ class CampaignConfig:
     threshold: float = 100.0
 
     def __post_init__(self):
+        if isinstance(self.models, str) or not all(isinstance(m, str) for m in self.models):
+            raise TypeError(f"CampaignConfig.models must be a tuple of model spec strings, got {self.models!r}")
+        for name in ("n_points", "repeats", "trials", "seed", "eval_points"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise TypeError(f"CampaignConfig.{name} must be an integer, got {v!r} ({type(v).__name__})")
+        for name in ("meas_region", "true_errors", "target"):
+            if not isinstance(getattr(self, name), str):
+                raise TypeError(f"CampaignConfig.{name} must be a string, got {getattr(self, name)!r}")
+        from .identifiability import check_threshold
+
+        check_threshold(self.threshold)
         if self.n_points < 1 or self.repeats < 1 or self.trials < 1 or self.eval_points < 1:
             raise ValueError(f"CampaignConfig: n_points, repeats, trials and eval_points must be >= 1, got "
                              f"{self.n_points}, {self.repeats}, {self.trials}, {self.eval_points}")
         if self.repeatability is not None and not self.repeatability >= 0:
             raise ValueError(f"CampaignConfig.repeatability must be >= 0 (m), got {self.repeatability}")
-        if self.joint_noise_std is not None and (len(self.joint_noise_std) != 6 or
-                                                 any(not (s >= 0) for s in self.joint_noise_std)):
-            raise ValueError(f"CampaignConfig.joint_noise_std must be 6 values >= 0 (rad), got {self.joint_noise_std}")
+        if self.joint_noise_std is not None and any(not (s >= 0) for s in self.joint_noise_std):
+            raise ValueError(f"CampaignConfig.joint_noise_std must be values >= 0 (rad), got {self.joint_noise_std}")
         check_choice("CampaignConfig.true_errors", self.true_errors, ("fixed", "random"))
         if not self.models:
             raise ValueError("CampaignConfig.models must name at least one model")
@@ -217,6 +338,22 @@ class CampaignConfig:
         if isinstance(self.eval_regions, str):
             object.__setattr__(self, "eval_regions", (self.eval_regions,))
         object.__setattr__(self, "models", tuple(self.models))
+
+    def validate(self, scenario: Scenario) -> None:
+        """Check this configuration against ``scenario`` (regions, volumes, models, noise), before any
+        computation; raises ValueError naming what is wrong and what the scenario has."""
+        scenario.measurement_box(self.meas_region, self.meas_volume if self.meas_region != RANDOM else None)
+        for r in self.eval_regions:
+            scenario.evaluation_box(r)
+        chain = scenario.chain(self.target)
+        if self.joint_noise_std is not None and len(self.joint_noise_std) != chain.n_joints:
+            raise ValueError(f"CampaignConfig.joint_noise_std has {len(self.joint_noise_std)} values for a robot with "
+                             f"{chain.n_joints} joints")
+        for m in self.models:
+            head = m.split("-")[0]
+            if head in _MODEL_BASES and not scenario.is_puma:
+                raise ValueError(f"CampaignConfig: model {m!r} is one of the paper's PUMA sets; for "
+                                 f"{scenario.name!r} use 'identifiable', 'pruned' or 'pruned1'")
 
     def to_dict(self) -> dict:
         d = asdict(self)
