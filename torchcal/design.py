@@ -1,0 +1,803 @@
+"""Optimal experiment design: which of many candidate poses to measure.
+
+``select_poses(model, candidates_q, k, criterion="d")`` picks ``k`` of ``N`` candidate joint
+configurations (a real data file's rows, drawn configurations, ...) so that the identification of
+the model's parameters is as good as possible, judged at the nominal model before anything is
+measured. It works on the per-sample identification Jacobian blocks ``J_i (rows, P)`` of every
+candidate (:func:`torchcal.identifiability.sample_jacobian`; 3 rows for a point, ``3 K`` for a
+marker body, 6 for a pose), column-scaled by ``column_scale(..., "jac")`` over *all* candidates
+(each column of the stacked candidate Jacobian has unit norm), so the criteria are unit-free.
+
+Information matrix of a selection ``S``: ``A(S) = sum_{i in S} J_i^T J_i + lambda I`` with the ridge
+``lambda = 1e-9 trace(sum_all J_i^T J_i) / P`` (``1e-9`` with the ``jac`` scaling): it keeps the
+early greedy steps (``k rows < P``, a singular sum) well defined and changes the criteria of a
+full-rank selection by a relative ~1e-9 / (k / N), i.e. not at all in practice. Every
+criterion is *maximised*; with ``lam_1 >= ... >= lam_P`` the eigenvalues of ``A`` (``s_j^2``, the
+squared singular values of the stacked scaled Jacobian) and ``m = |S|``:
+
+* ``"d"``: ``log det A`` (D-optimality);
+* ``"o1"``: ``(prod s_j)^(1/P) / sqrt(m)`` (Borm & Menq's O1). At fixed ``m`` it ranks exactly like
+  ``"d"`` (``log O1 = log det A / 2P - log m / 2``), so its greedy and exchange choices are D's;
+* ``"o4"``: ``s_P^2 / s_1`` (noise amplification index, Nahvi & Hollerbach);
+* ``"cond"``: ``-log(s_1 / s_P)`` (minus the log condition number);
+* ``"test"``: ``-sqrt(mean_t trace(J_t A^-1 J_t^T))`` over test poses ``t`` (their position rows):
+  minus the first-order predicted RMS position error at the test poses, per unit measurement noise
+  (covariance ``A^-1`` of the estimate for unit, white noise; invariant to the column scaling).
+
+Algorithm (deterministic; ties go to the lowest candidate index):
+
+1. greedy: from the empty set (``"d"``, ``"o1"``) or from the D-greedy set of
+   ``ceil(P / rows)`` poses (the other criteria, which are flat on a rank-deficient ``A``), add the
+   candidate with the best criterion, evaluated for all candidates at once: for D by the rank
+   update ``log det(A + J_c^T J_c) = log det A + log det(I + Y_c^T Y_c)``, ``Y_c = L^-1 J_c^T``
+   (``A = L L^T``), batched small ``rows x rows`` determinants; for the others by the
+   eigenvalues / solves of every candidate-augmented matrix, ``chunk`` matrices at a time;
+2. exchange (Fedorov): over all pairs (selected ``i``, not selected ``c``) evaluate the swap
+   ``A - J_i^T J_i + J_c^T J_c`` and accept the best one when it improves the criterion by more than
+   a relative 1e-10; stop when none does or after ``max_exchange_rounds`` swaps. For D every pair
+   is evaluated exactly with batched Woodbury updates; for the other criteria the pairs are the
+   selected poses x the ``pool`` candidates that score best when added to the current design (all
+   candidates with ``pool=None``). The exchange never lowers the criterion.
+
+``random_value`` is the mean (``random_sd`` the standard deviation) of the criterion over
+``n_random`` random selections of the same size from the same candidates, drawn with ``seed``.
+
+The command ``python -m torchcal design`` (:func:`add_parser`, :func:`cmd_design`) selects poses
+from a data file (the output is the selected rows in the file's own format, ready for
+``python -m torchcal calibrate --data``) or from drawn configurations (:func:`draw_candidates`).
+:class:`DesignCondition` runs the designed-vs-random experiments of ``experiments/design_*.py``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+from .errors import check_choice
+
+__all__ = ["CRITERIA", "Design", "select_poses", "select_from_blocks", "design_blocks", "criterion_values",
+           "draw_candidates", "add_parser", "cmd_design", "main", "DesignCondition", "RIDGE"]
+
+CRITERIA = ("d", "o1", "o4", "cond", "test")
+RIDGE = 1e-9  # relative ridge of the information matrix (module docstring)
+_IMPROVE = 1e-10  # relative improvement an exchange must bring
+
+
+@dataclass(frozen=True)
+class Design:
+    """A selection of poses (module docstring).
+
+    Attributes:
+        indices: selected candidate indices (0-based), in selection order ``(K,)``.
+        criterion: the criterion's name. value: its value for the selection (maximised).
+        history: the value after the greedy phase, then after each accepted exchange (non-decreasing).
+        greedy_history: the value after each greedy addition (O1 may fall as ``m`` grows).
+        random_value, random_sd: mean and sd of the criterion over ``n_random`` random selections.
+        params: the parameters designed for. n_candidates: ``N``. ridge: the ridge ``lambda``.
+        seconds: wall time of the selection (blocks given: greedy + exchange + random baseline).
+    """
+
+    indices: tuple[int, ...]
+    criterion: str
+    value: float
+    history: tuple[float, ...]
+    greedy_history: tuple[float, ...]
+    random_value: float
+    random_sd: float
+    params: tuple[str, ...]
+    n_candidates: int
+    ridge: float
+    greedy_value: float
+    n_exchanges: int
+    seconds: float = field(default=0.0, compare=False)
+
+    @property
+    def k(self) -> int:
+        return len(self.indices)
+
+    def to_dict(self) -> dict:
+        return {"criterion": self.criterion, "k": self.k, "value": self.value, "greedy_value": self.greedy_value,
+                "random_value": self.random_value, "random_sd": self.random_sd, "n_exchanges": self.n_exchanges,
+                "indices": list(self.indices), "params": list(self.params), "seconds": self.seconds}
+
+
+# ----------------------------------------------------------------------------------------------
+# blocks and criteria
+# ----------------------------------------------------------------------------------------------
+def design_blocks(model, q: torch.Tensor, params: Sequence[str] | None = None, *, scale: torch.Tensor | None = None,
+                  x: torch.Tensor | None = None):
+    """Scaled per-sample Jacobian blocks ``(N, rows, P)`` of ``q (N, n)``, the parameter names and the
+    column scale ``(P,)`` (``column_scale(..., "jac")`` over all ``N`` unless ``scale`` is given)."""
+    from .identifiability import column_scale, identifiable_parameters, sample_jacobian
+    from .model import as_model
+
+    m = as_model(model)
+    params = tuple(identifiable_parameters(m).kept) if params is None else tuple(params)
+    J = sample_jacobian(m, q.to(torch.float64), params, x=x)
+    if scale is None:
+        scale = column_scale(m, params, "jac", J=J.reshape(-1, len(params)))
+    return J * scale, params, scale
+
+
+def _position_rows(model, Jt: torch.Tensor) -> torch.Tensor:
+    from .model import as_model
+
+    return Jt[:, :3] if as_model(model).kind == "pose" else Jt
+
+
+def _logdet_pd(A: torch.Tensor) -> torch.Tensor:
+    """``log det`` of symmetric positive definite ``A (..., P, P)``; ``-inf`` where not PD."""
+    L, info = torch.linalg.cholesky_ex(A)
+    ld = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+    return torch.where(info == 0, ld, torch.full_like(ld, -math.inf))
+
+
+def _logdet_small(M: torch.Tensor) -> torch.Tensor:
+    """``log det`` of many small SPD matrices ``(..., r, r)`` by Gaussian elimination vectorised over
+    the batch (much faster than batched LAPACK for r <= ~12); ``-inf`` where a pivot is not > 0."""
+    M = M.clone()
+    r = M.shape[-1]
+    prod = torch.ones(M.shape[:-2], dtype=M.dtype)  # product of the pivots (r small: no overflow), one log
+    ok = torch.ones(M.shape[:-2], dtype=torch.bool)
+    for j in range(r):
+        d = M[..., j, j]
+        ok &= d > 0
+        dd = torch.where(d > 0, d, torch.ones_like(d))
+        prod = prod * dd
+        if j + 1 < r:
+            v = M[..., j + 1:, j] / dd[..., None]
+            M[..., j + 1:, j + 1:] -= v[..., :, None] * M[..., j, None, j + 1:]
+    ld = torch.log(prod)
+    return torch.where(ok, ld, torch.full_like(ld, -math.inf))
+
+
+def criterion_values(A: torch.Tensor, m: int, criterion: str, G: torch.Tensor | None = None) -> torch.Tensor:
+    """The criterion of information matrices ``A (..., P, P)`` (ridge included) of ``m`` poses;
+    ``G (P, P)`` the test poses' ``sum J_t^T J_t / n_t`` for ``"test"``. Larger is better."""
+    check_choice("criterion", criterion, CRITERIA)
+    P = A.shape[-1]
+    if criterion == "d":
+        return _logdet_pd(A)
+    if criterion == "o1":
+        return torch.exp(_logdet_pd(A) / (2 * P)) / math.sqrt(m)
+    if criterion == "test":
+        if G is None:
+            raise ValueError("criterion 'test' needs test poses")
+        L, info = torch.linalg.cholesky_ex(A)
+        X = torch.cholesky_solve(G.expand(A.shape), L)
+        tr = torch.diagonal(X, dim1=-2, dim2=-1).sum(-1).clamp_min(0)
+        v = -tr.sqrt()
+        return torch.where(info == 0, v, torch.full_like(v, -math.inf))
+    lam = torch.linalg.eigvalsh(A).clamp_min(0)
+    lo, hi = lam[..., 0], lam[..., -1]
+    if criterion == "o4":
+        return lo / hi.sqrt()
+    return -0.5 * (torch.log(hi) - torch.log(lo.clamp_min(1e-300)))  # cond
+
+
+def _info(Js: torch.Tensor, idx, ridge: float) -> torch.Tensor:
+    B = Js[list(idx)]
+    P = Js.shape[-1]
+    return torch.einsum("nrp,nrq->pq", B, B) + ridge * torch.eye(P, dtype=Js.dtype)
+
+
+def _argmax(v: torch.Tensor) -> int:
+    return int(torch.argmax(v))  # the first maximum
+
+
+def _chunks(n: int, chunk: int):
+    for a in range(0, n, chunk):
+        yield a, min(n, a + chunk)
+
+
+def _d_gains(A: torch.Tensor, Js: torch.Tensor, chunk: int) -> torch.Tensor:
+    """``log det(A + J_c^T J_c) - log det A`` for every candidate ``c``, ``(N,)``."""
+    N, r, P = Js.shape
+    L = torch.linalg.cholesky(A)
+    out = torch.empty(N, dtype=Js.dtype)
+    eye = torch.eye(r, dtype=Js.dtype)
+    for a, b in _chunks(N, chunk):
+        Y = torch.linalg.solve_triangular(L, Js[a:b].reshape(-1, P).T, upper=False).T.reshape(b - a, r, P)
+        out[a:b] = _logdet_small(eye + (Y[:, :, None, :] * Y[:, None, :, :]).sum(-1))
+    return out
+
+
+def _generic_add(A: torch.Tensor, m: int, Js: torch.Tensor, cand: torch.Tensor, criterion: str, G, chunk: int):
+    JtJ = Js.mT @ Js  # (N, P, P)
+    out = torch.empty(len(cand), dtype=Js.dtype)
+    for a, b in _chunks(len(cand), chunk):
+        out[a:b] = criterion_values(A + JtJ[cand[a:b]], m + 1, criterion, G)
+    return out
+
+
+def _greedy(Js, k, criterion, G, ridge, chunk, start=()):
+    N, r, P = Js.shape
+    sel = list(start)
+    A = _info(Js, sel, ridge)
+    hist = []
+    while len(sel) < k:
+        free = torch.ones(N, dtype=torch.bool)
+        free[sel] = False
+        if criterion in ("d", "o1"):
+            g = _d_gains(A, Js, chunk)
+            g[~free] = -math.inf
+            c = _argmax(g)
+        else:
+            cand = free.nonzero()[:, 0]
+            v = _generic_add(A, len(sel), Js, cand, criterion, G, chunk)
+            c = int(cand[_argmax(v)])
+        sel.append(c)
+        A = _info(Js, sel, ridge)
+        hist.append(float(criterion_values(A, len(sel), criterion, G)))
+    return sel, hist
+
+
+def _d_swaps(A: torch.Tensor, Js: torch.Tensor, sel: list[int], chunk: int) -> torch.Tensor:
+    """``log det(A - J_i^T J_i + J_c^T J_c) - log det A`` for every selected position ``i`` and every
+    candidate ``c``, ``(K, N)`` (Woodbury; see the module docstring)."""
+    N, r, P = Js.shape
+    L = torch.linalg.cholesky(A)
+    Y = torch.linalg.solve_triangular(L, Js.reshape(-1, P).T, upper=False).T.reshape(N, r, P)  # rows of L^-1 J^T
+    eye = torch.eye(r, dtype=Js.dtype)
+    Yi = Y[sel]  # (K, r, P)
+    Mi = eye - (Yi[:, :, None, :] * Yi[:, None, :, :]).sum(-1)  # I - Y_i^T Y_i  (K, r, r)
+    rm = _logdet_small(Mi)  # log det(A_-i) - log det A
+    R = torch.linalg.cholesky(torch.linalg.inv(Mi))  # Minv = R R^T
+    Z = (R.mT @ Yi).reshape(-1, P)  # (K r, P): rows of (Y_i R)^T
+    K = len(sel)
+    out = torch.empty(K, N, dtype=Js.dtype)
+    cc_all = eye + (Y[:, :, None, :] * Y[:, None, :, :]).sum(-1)  # (N, r, r)
+    step = max(1, chunk // max(1, K))
+    for a, b in _chunks(N, step):
+        W = (Y[a:b].reshape(-1, P) @ Z.T).reshape(b - a, r, K, r).permute(2, 0, 1, 3)  # (K, n, r, r) = Y_c^T Y_i R
+        T = (W[..., :, None, :] * W[..., None, :, :]).sum(-1)
+        out[:, a:b] = rm[:, None] + _logdet_small(cc_all[None, a:b] + T)
+    return out
+
+
+def _exchange(Js, sel, criterion, G, ridge, chunk, rounds, pool):
+    N, r, P = Js.shape
+    A = _info(Js, sel, ridge)
+    value = float(criterion_values(A, len(sel), criterion, G))
+    hist = [value]
+    n_swaps = 0
+    JtJ = Js.mT @ Js if criterion not in ("d", "o1") else None
+    while n_swaps < rounds:
+        free = torch.ones(N, dtype=torch.bool)
+        free[sel] = False
+        if criterion in ("d", "o1"):
+            g = _d_swaps(A, Js, sel, chunk)
+            g[:, ~free] = -math.inf
+            flat = _argmax(g.reshape(-1))
+            i, c = divmod(flat, N)
+            best_gain = float(g[i, c])
+            if not best_gain > _IMPROVE * max(1.0, abs(value)):
+                break
+        else:
+            cand = free.nonzero()[:, 0]
+            if pool is not None and len(cand) > pool:
+                add = _generic_add(A, len(sel), Js, cand, criterion, G, chunk)
+                order = torch.argsort(-add, stable=True)[:pool]
+                cand = cand[torch.sort(order).values]
+            K, M = len(sel), len(cand)
+            pairs = torch.empty(K * M, dtype=Js.dtype)
+            ii = torch.arange(K).repeat_interleave(M)
+            cc = cand.repeat(K)
+            selt = torch.tensor(sel)
+            for a, b in _chunks(K * M, chunk):
+                pairs[a:b] = criterion_values(A - JtJ[selt[ii[a:b]]] + JtJ[cc[a:b]], len(sel), criterion, G)
+            j = _argmax(pairs)
+            if not float(pairs[j]) - value > _IMPROVE * max(1.0, abs(value)):
+                break
+            i, c = int(ii[j]), int(cc[j])
+        new = list(sel)
+        new[i] = c
+        A_new = _info(Js, new, ridge)
+        v_new = float(criterion_values(A_new, len(new), criterion, G))
+        if not v_new > value:  # rounding: the exact value does not improve
+            break
+        sel, A, value = new, A_new, v_new
+        hist.append(value)
+        n_swaps += 1
+    return sel, hist, n_swaps
+
+
+def _random_baseline(Js, k, criterion, G, ridge, seed, n_random):
+    N = Js.shape[0]
+    g = torch.Generator().manual_seed(seed)
+    A = torch.stack([_info(Js, torch.randperm(N, generator=g)[:k].tolist(), ridge) for _ in range(n_random)])
+    v = criterion_values(A, k, criterion, G)
+    v = v[torch.isfinite(v)]
+    if v.numel() == 0:
+        return -math.inf, 0.0
+    return float(v.mean()), float(v.std()) if v.numel() > 1 else 0.0
+
+
+def select_from_blocks(Js: torch.Tensor, k: int, *, criterion: str = "d", test_blocks: torch.Tensor | None = None,
+                       params: Sequence[str] = (), seed: int = 0, exchange: bool = True,
+                       max_exchange_rounds: int = 200, chunk: int = 4096, pool: int | None = 64,
+                       n_random: int = 32) -> Design:
+    """:func:`select_poses` on given scaled blocks ``Js (N, rows, P)`` (``test_blocks (N_t, rows_t, P)``
+    for ``"test"``, scaled alike). ``chunk``: matrices evaluated per batch (the result does not
+    depend on it). Module docstring for the algorithm."""
+    check_choice("criterion", criterion, CRITERIA)
+    t0 = time.perf_counter()
+    Js = Js.to(torch.float64)
+    N, r, P = Js.shape
+    if not 1 <= k <= N:
+        raise ValueError(f"select: k must lie in 1..{N} (the number of candidates), got {k}")
+    if not bool(torch.isfinite(Js).all()):
+        raise ValueError("the candidates' Jacobian holds NaN/Inf; check the candidate poses")
+    G = None
+    if criterion == "test":
+        if test_blocks is None:
+            raise ValueError("criterion 'test' needs test poses (test_q / --test-poses)")
+        Tb = test_blocks.to(torch.float64)
+        G = torch.einsum("nrp,nrq->pq", Tb, Tb) / Tb.shape[0]
+    total = torch.einsum("nrp,nrp->", Js, Js)
+    ridge = RIDGE * float(total) / P if float(total) > 0 else RIDGE
+    start = ()
+    if criterion not in ("d", "o1"):
+        n0 = min(k, -(-P // r))
+        start, _ = _greedy(Js, n0, "d", None, ridge, chunk)
+    sel, ghist = _greedy(Js, k, criterion, G, ridge, chunk, start)
+    if len(ghist) < 1:  # k == n0: the seed set itself
+        ghist = [float(criterion_values(_info(Js, sel, ridge), k, criterion, G))]
+    n_sw = 0
+    if exchange and k < N:
+        sel, hist, n_sw = _exchange(Js, sel, criterion, G, ridge, chunk, max_exchange_rounds, pool)
+    else:
+        hist = [ghist[-1]]
+    rv, rsd = _random_baseline(Js, k, criterion, G, ridge, seed, n_random)
+    return Design(indices=tuple(sel), criterion=criterion, value=hist[-1], history=tuple(hist),
+                  greedy_history=tuple(ghist), random_value=rv, random_sd=rsd, params=tuple(params), n_candidates=N,
+                  ridge=ridge, greedy_value=ghist[-1], n_exchanges=n_sw, seconds=time.perf_counter() - t0)
+
+
+def select_poses(model, candidates_q, k: int, *, criterion: str = "d", params: Sequence[str] | None = None,
+                 test_q: torch.Tensor | None = None, seed: int = 0, exchange: bool = True,
+                 max_exchange_rounds: int = 200, chunk: int = 4096, pool: int | None = 64,
+                 n_random: int = 32) -> Design:
+    """Select ``k`` of the candidate poses for calibrating ``model`` (module docstring).
+
+    Args:
+        model: a :class:`~torchcal.model.CalibrationModel` (any measurement setup) or a chain.
+        candidates_q: ``(N, n_joints)`` rad, or :class:`~torchcal.measurements.Measurements` (its joint
+            readings in the chain's order).
+        k: poses to select. criterion: one of :data:`CRITERIA` (all maximised).
+        params: parameters to design for (default: the model's identifiable set,
+            :func:`~torchcal.identifiability.identifiable_parameters`).
+        test_q: evaluation poses for ``"test"`` (default: the candidates themselves).
+        seed: seed of the random-selection baseline. exchange: run the exchange phase.
+        max_exchange_rounds: at most this many accepted swaps. chunk: matrices per batch.
+        pool: candidates per exchange round for criteria other than D (None: all).
+        n_random: random selections of the baseline.
+
+    Returns:
+        :class:`Design` (``seconds`` includes the Jacobians).
+    """
+    from .measurements import Measurements
+    from .model import as_model
+
+    t0 = time.perf_counter()
+    m = as_model(model)
+    if isinstance(candidates_q, Measurements):
+        from .calibrate import joint_readings
+
+        candidates_q = joint_readings(m.chain, candidates_q)
+    q = torch.as_tensor(candidates_q, dtype=torch.float64)
+    if q.ndim != 2 or q.shape[1] != m.n_joints:
+        raise ValueError(f"candidates must have shape (N, {m.n_joints}), got {tuple(q.shape)}")
+    Js, params, scale = design_blocks(m, q, params)
+    Tb = None
+    if criterion == "test":
+        Tb = Js if test_q is None else design_blocks(m, torch.as_tensor(test_q, dtype=torch.float64), params,
+                                                   scale=scale)[0]
+        Tb = _position_rows(m, Tb)
+    d = select_from_blocks(Js, k, criterion=criterion, test_blocks=Tb, params=params, seed=seed, exchange=exchange,
+                           max_exchange_rounds=max_exchange_rounds, chunk=chunk, pool=pool, n_random=n_random)
+    from dataclasses import replace
+
+    return replace(d, seconds=time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------------------------
+# candidates
+# ----------------------------------------------------------------------------------------------
+def _box_points_inside(box, n, g):
+    lo = torch.tensor(box.lo, dtype=torch.float64)
+    hi = torch.tensor(box.hi, dtype=torch.float64)
+    return lo + (hi - lo) * torch.rand(n, 3, generator=g, dtype=torch.float64)
+
+
+def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = False,
+                    max_rounds: int = 20) -> torch.Tensor:
+    """``n`` candidate configurations ``(n, n_joints)`` rad.
+
+    ``box=None``: uniform inside the joint limits (generator seeded with ``seed``). With a
+    :class:`~torchcal.plan.Box`: its surface points in layers reached by :func:`~torchcal.plan.plan_poses`
+    (``inside=False``), or points uniform inside the box (``inside=True``), reached by the PUMA pose
+    policy (the paper's chain) or the generic IK; unreachable points are replaced by new draws
+    (up to ``max_rounds`` times, then a ValueError).
+    """
+    from .kinematics import random_configurations
+    from .plan import _solve_points, draw_wrist_angles, is_puma_like, plan_poses, plan_poses_generic
+
+    if n < 1:
+        raise ValueError(f"draw_candidates: n must be >= 1, got {n}")
+    g = torch.Generator().manual_seed(seed)
+    if box is None:
+        return random_configurations(chain, n, g)
+    if not inside:
+        return plan_poses(chain, box, n, seed=seed).q
+    out = []
+    have = 0
+    for _ in range(max_rounds):
+        need = n - have
+        if need <= 0:
+            break
+        m = need + need // 4 + 4
+        pts = _box_points_inside(box, m, g)
+        if is_puma_like(chain):
+            q, found = _solve_points(chain, pts, draw_wrist_angles(m, g))
+            q = q[found]
+        else:
+            from .errors import UnreachableError
+
+            try:
+                q = plan_poses_generic(chain, pts, seed=int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
+            except UnreachableError:
+                keep = []
+                for i in range(m):  # slow path: keep what one point at a time reaches
+                    try:
+                        keep.append(plan_poses_generic(chain, pts[i:i + 1], seed=seed + i))
+                    except UnreachableError:
+                        pass
+                q = torch.cat(keep) if keep else torch.zeros(0, chain.n_joints, dtype=torch.float64)
+        out.append(q[:need])
+        have += min(need, q.shape[0])
+    if have < n:
+        raise ValueError(f"draw_candidates: only {have} of {n} points inside box {box.name!r} could be reached")
+    return torch.cat(out)[:n]
+
+
+# ----------------------------------------------------------------------------------------------
+# command line
+# ----------------------------------------------------------------------------------------------
+def add_parser(subparsers):
+    """Register ``design`` on an ``argparse`` sub-parsers object (``set_defaults(func=cmd_design)``)."""
+    p = subparsers.add_parser("design", help="select the best K of many candidate poses to measure (D-optimal, ...)")
+    p.add_argument("--robot", default="puma560", help="puma560 (default), dh:FILE.json or urdf:FILE.urdf")
+    p.add_argument("--tip", help="tip link of a URDF robot")
+    p.add_argument("--marker-mm", dest="marker_mm", help="tool / marker point X,Y,Z in mm in the tip frame "
+                   "(drawn candidates)")
+    p.add_argument("--eq25", choices=("z", "y"), default="z", help="reading of eq. 25 for the PUMA (default z)")
+    p.add_argument("--candidates", required=True, help="FORMAT:PATH of a data file (csv, ipa, mocap; a bare path is "
+                   "torchcal's CSV), or N: draw N configurations uniform inside the joint limits")
+    p.add_argument("--select", type=int, required=True, help="K: poses to select")
+    p.add_argument("--criterion", choices=CRITERIA, default="d", help="d (default) | o1 | o4 | cond | test")
+    p.add_argument("--test-poses", dest="test_poses", help="for --criterion test: CSV q1_deg..qn_deg or FORMAT:PATH "
+                   "(default: the candidates)")
+    p.add_argument("--model", choices=("geometric", "physical"), default="geometric",
+                   help="model designed for, data-file candidates (default geometric)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the drawn candidates and the random baseline")
+    p.add_argument("--out", required=True, help="selected poses: the candidates' format, or CSV q1_deg..qn_deg")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_design)
+    return p
+
+
+def _marker(args):
+    if getattr(args, "marker_mm", None) is None:
+        return None
+    v = [float(x) * 1e-3 for x in args.marker_mm.split(",")]
+    if len(v) != 3:
+        raise ValueError(f"--marker-mm needs X,Y,Z in mm, got {args.marker_mm!r}")
+    return v
+
+
+def _test_q(args, chain):
+    from .calibrate import joint_readings
+    from .readers import FORMATS, read_measurements
+
+    spec = args.test_poses
+    fmt, sep, _ = spec.partition(":")
+    if sep and fmt in FORMATS:
+        return joint_readings(chain, read_measurements(spec))
+    import pandas as pd
+
+    df = pd.read_csv(spec)
+    cols = [f"q{j + 1}_deg" for j in range(chain.n_joints)]
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise ValueError(f"--test-poses {spec}: missing column(s) {missing}; expected {','.join(cols)}")
+    return torch.deg2rad(torch.tensor(df[cols].to_numpy(dtype=float), dtype=torch.float64))
+
+
+def _write_drawn(path, q, idx):
+    import pandas as pd
+
+    cols = {"row": [i + 1 for i in idx]}
+    deg = torch.rad2deg(q[idx])
+    for j in range(q.shape[1]):
+        cols[f"q{j + 1}_deg"] = deg[:, j].tolist()
+    pd.DataFrame(cols).to_csv(path, index=False, float_format="%.10g")
+
+
+def _write_selected(fmt, data, idx, path):
+    from dataclasses import replace
+
+    from .readers import write_csv, write_ipa, write_mocap
+
+    sub = data.subset(idx)
+    meta = dict(sub.meta)
+    goal = meta.get("goal")
+    if goal is not None and torch.as_tensor(goal).shape[0] == len(data):
+        meta["goal"] = torch.as_tensor(goal)[torch.as_tensor(idx)]
+    sub = replace(sub, meta=meta)
+    {"ipa": write_ipa, "mocap": write_mocap, "csv": write_csv}[fmt](sub, path)
+    return sub
+
+
+def cmd_design(args) -> int:
+    """``python -m torchcal design`` (see :func:`add_parser`); 0 on success, 2 on bad input."""
+    import json
+    import sys
+
+    try:
+        return _cmd_design(args, json, sys)
+    except (ValueError, TypeError, KeyError, FileNotFoundError) as exc:
+        print(f"torchcal design: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _cmd_design(args, json, sys) -> int:
+    from .builders import load_robot
+    from .cli import check_output_path
+    from .model import as_model
+
+    check_output_path("--out", args.out)
+    if args.select < 1:
+        raise ValueError(f"--select must be >= 1, got {args.select}")
+    t0 = time.perf_counter()
+    spec = args.candidates.strip()
+    drawn = spec.isdigit()
+    data = fmt = None
+    if drawn:
+        n = int(spec)
+        if args.robot == "puma560":
+            from .robots import puma560
+
+            chain = puma560(eq25=args.eq25, tool=_marker(args))
+        else:
+            chain = load_robot(args.robot, tip=args.tip, tool=_marker(args))
+        model = as_model(chain)
+        q = draw_candidates(chain, n, args.seed)
+    else:
+        from .calibrate import build_model, joint_readings, register
+        from .readers import FORMATS, read_measurements
+
+        f, sep, _ = spec.partition(":")
+        spec = spec if sep and f in FORMATS else f"csv:{spec}"
+        fmt = spec.partition(":")[0]
+        data = read_measurements(spec)
+        if args.robot == "puma560":
+            from .robots import puma560
+
+            chain = puma560(eq25=args.eq25, tool="flange")
+        else:
+            chain = load_robot(args.robot, tip=args.tip, with_tool=False)
+        q = joint_readings(chain, data)
+        model = build_model(chain, register(chain, data, q), args.model)
+    if args.select > q.shape[0]:
+        raise ValueError(f"--select {args.select}: only {q.shape[0]} candidates")
+    test_q = _test_q(args, model.chain) if args.test_poses else None
+    d = select_poses(model, q, args.select, criterion=args.criterion, test_q=test_q, seed=args.seed)
+    idx = list(d.indices)
+    if drawn:
+        _write_drawn(args.out, q, idx)
+        rows = [i + 1 for i in idx]
+    else:
+        sub = _write_selected(fmt, data, idx, args.out)
+        rows = list(sub.rows)
+    seconds = time.perf_counter() - t0
+    result = {"criterion": d.criterion, "k": d.k, "value": d.value, "random_value": d.random_value,
+              "random_sd": d.random_sd, "rows": rows, "seconds": seconds, "greedy_value": d.greedy_value,
+              "n_exchanges": d.n_exchanges, "n_candidates": d.n_candidates, "n_params": len(d.params),
+              "out": str(args.out)}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{d.criterion}: selected {d.k} of {d.n_candidates} candidates for {len(d.params)} parameters: "
+              f"value {d.value:.6g} (greedy {d.greedy_value:.6g}, {d.n_exchanges} exchanges; random "
+              f"{d.random_value:.6g} +- {d.random_sd:.3g}) in {seconds:.2f} s; wrote {args.out}")
+        print("rows: " + " ".join(map(str, rows)))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``design`` alone (for tests and before the main CLI wires it): ``main(["design", ...])``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="torchcal")
+    sub = ap.add_subparsers(dest="command")
+    add_parser(sub)
+    args = ap.parse_args(argv)
+    return int(args.func(args))
+
+
+# ----------------------------------------------------------------------------------------------
+# experiments
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DesignCondition:
+    """Designed vs random pose selections, scored on held-out poses (plain data, picklable).
+
+    ``study="puma"``: the standard simulated PUMA: ``n_candidates`` poses uniform inside the
+    ``region`` box (reached by the pose policy), ``eval_points`` held-out poses on the ``eval_region``
+    box; every design (each criterion, and ``n_random`` random subsets) is measured ``trials``
+    times (:func:`~torchcal.simulate.simulate`, the scenario's joint noise, R = ``repeatability``;
+    the same noise seeds for every design) and identified in one batch (27-parameter identifiable
+    set, ``scaling="jac"``). ``"test"`` designs for the held-out poses.
+
+    ``study="real"``: candidates = the joint readings of a seeded random half of ``data`` (the
+    repository's file), designed on the nominal model only (instrument frame = identity, the file's
+    nominal probe frame: no measurement is used), calibrated (:func:`~torchcal.calibrate.calibrate`,
+    ``model``) on exactly the selected measured rows and evaluated on the other half. ``"test"`` uses
+    the candidate half as test poses; ``design_models`` lists the models designed for.
+
+    Rows: ``study, design (criterion or "random"), design_model, k, rep, trial, metric, value``
+    (+ ``criterion_value``, ``select_s``, ``fit_s``); metrics ``mean_mm`` / ``max_mm`` of the
+    held-out position error.
+    """
+
+    labels: dict
+    study: str = "puma"
+    ks: tuple = (15, 20, 30, 45, 60)
+    criteria: tuple = ("d", "o4", "cond", "test")
+    n_random: int = 5
+    trials: int = 10
+    n_candidates: int = 500
+    region: str = "S2"
+    eval_region: str = "E2"
+    eval_points: int = 64
+    repeatability: float = 5e-5
+    seed: int = 0
+    robot: str = "dh:data/real/ipa_ur10/ur10_cb3_dh.json"
+    data: str = "ipa:data/real/ipa_ur10/Series_C/measurements_random_poses.csv"
+    model: str = "geometric"
+    design_models: tuple = ("geometric",)
+
+    def to_dict(self):
+        return {"kind": "design", **{k: getattr(self, k) for k in (
+            "labels", "study", "ks", "criteria", "n_random", "trials", "n_candidates", "region", "eval_region",
+            "eval_points", "repeatability", "seed", "robot", "data", "model", "design_models")}}
+
+    def run(self):
+        check_choice("study", self.study, ("puma", "real"))
+        df = self._run_puma() if self.study == "puma" else self._run_real()
+        for k, v in self.labels.items():
+            df[k] = v
+        return df, None
+
+    # -- simulated PUMA ----------------------------------------------------------------------
+    def _run_puma(self):
+        import pandas as pd
+
+        from .identify import identify
+        from .kinematics import _tcp
+        from .plan import plan_poses
+        from .scenario import derive_seed, load_scenario
+        from .simulate import move, simulate
+
+        sc = load_scenario()
+        chain = sc.chain()
+        truth = sc.true_error_vector(chain)
+        js = torch.tensor(sc.joint_noise_std, dtype=torch.float64)
+        cand = draw_candidates(chain, self.n_candidates, derive_seed(self.seed, "design", "candidates"),
+                               sc.measurement_box(self.region), inside=True)
+        qe = plan_poses(chain, sc.evaluation_box(self.eval_region), self.eval_points,
+                        seed=derive_seed(self.seed, "design", "eval")).q
+        from .identifiability import identifiable_parameters
+
+        params = identifiable_parameters(chain).kept
+        Js, _, scale = design_blocks(chain, cand, params)
+        Tb = design_blocks(chain, qe, params, scale=scale)[0]
+        T = self.trials
+        dqe = torch.stack([torch.randn(qe.shape[0], 6, generator=torch.Generator().manual_seed(
+            derive_seed(self.seed, "design", "eval-noise", t)), dtype=torch.float64) * js for t in range(T)])
+        actual = move(chain, qe, truth.expand(T, -1), dqe)  # (T, ne, 3)
+        rows = []
+        for k in self.ks:
+            designs = []  # (name, rep, indices, value, seconds)
+            for c in self.criteria:
+                d = select_from_blocks(Js, k, criterion=c, test_blocks=Tb if c == "test" else None, params=params,
+                                       seed=self.seed, n_random=8)
+                designs.append((c, 0, list(d.indices), d.value, d.seconds))
+            g = torch.Generator().manual_seed(derive_seed(self.seed, "design", "random", k))
+            for r in range(self.n_random):
+                designs.append(("random", r, torch.randperm(cand.shape[0], generator=g)[:k].tolist(), float("nan"),
+                                0.0))
+            qb = torch.stack([cand[idx] for _, _, idx, _, _ in designs])  # (D, k, 6)
+            meas = torch.stack([simulate(chain, cand[idx], truth, joint_std=js, repeatability=self.repeatability,
+                                         seed=derive_seed(self.seed, "design", "meas", k), trials=T)
+                                for _, _, idx, _, _ in designs])  # (D, T, k, 3)
+            D = len(designs)
+            t0 = time.perf_counter()
+            res = identify(chain, qb.repeat_interleave(T, 0), meas.reshape(D * T, k, 3), params, scaling="jac",
+                           max_iter=50)
+            fit_s = time.perf_counter() - t0
+            est = res.errors.reshape(D, T, -1)
+            pred = _tcp(chain, qe, est[:, :, None, :])  # (D, T, ne, 3)
+            err = (actual[None] - pred).norm(dim=-1) * 1e3
+            for j, (name, rep, _, val, sec) in enumerate(designs):
+                for t in range(T):
+                    base = {"study": "puma", "design": name, "design_model": "27" if len(params) == 27 else
+                            str(len(params)), "k": k, "rep": rep, "trial": t, "criterion_value": val,
+                            "select_s": sec, "fit_s": fit_s, "status": int(res.status[j * T + t])}
+                    rows.append({**base, "metric": "mean_mm", "value": float(err[j, t].mean())})
+                    rows.append({**base, "metric": "max_mm", "value": float(err[j, t].max())})
+        return pd.DataFrame(rows)
+
+    # -- real data ---------------------------------------------------------------------------
+    def _run_real(self):
+        import pandas as pd
+
+        from .builders import load_robot
+        from .calibrate import build_model, calibrate, joint_readings, register
+        from .evaluate import evaluate
+        from .identifiability import identifiable_parameters
+        from .measurement_setup import MeasurementSetup
+        from .readers import read_measurements
+        from .reproduce import repository_root
+
+        root = repository_root()
+        kind, _, path = self.robot.partition(":")
+        chain = load_robot(f"{kind}:{root / path}", with_tool=False)
+        fmt, _, dpath = self.data.partition(":")
+        data = read_measurements(f"{fmt}:{root / dpath}")
+        perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(self.seed))
+        half = len(data) // 2
+        cand, held = data.subset(perm[:half]), data.subset(perm[half:])
+        qc = joint_readings(chain, cand)
+        # nominal setup: no measurement used (rotation weight from the file's noise figures, as register does)
+        reg = register(chain, cand, qc)
+        if cand.kind == "pose":
+            tool = cand.tool_nominal if cand.tool_nominal is not None else torch.eye(4, dtype=torch.float64)
+            setup = MeasurementSetup("pose", torch.eye(4, dtype=torch.float64), tool,
+                                     rotation_weight=reg.rotation_weight)
+        else:
+            setup = reg
+        rows = []
+        for dm in self.design_models:
+            m = build_model(chain, setup, dm)
+            params = identifiable_parameters(m).kept
+            Js, _, _ = design_blocks(m, qc, params)
+            Tb = _position_rows(m, Js)
+            for k in self.ks:
+                for c in self.criteria:
+                    d = select_from_blocks(Js, k, criterion=c, test_blocks=Tb if c == "test" else None,
+                                           params=params, seed=self.seed, n_random=8)
+                    rows += self._score(chain, cand, held, list(d.indices), c, dm, k, 0, d.value, d.seconds,
+                                        calibrate, evaluate)
+        for k in self.ks:
+            for r in range(self.n_random):
+                idx = torch.randperm(half, generator=torch.Generator().manual_seed(r))[:k].tolist()
+                rows += self._score(chain, cand, held, idx, "random", "-", k, r, float("nan"), 0.0, calibrate,
+                                    evaluate)
+        return pd.DataFrame(rows)
+
+    def _score(self, chain, cand, held, idx, name, dm, k, rep, val, sec, calibrate, evaluate):
+        t0 = time.perf_counter()
+        cal = calibrate(chain, cand.subset(idx), self.model)
+        fit_s = time.perf_counter() - t0
+        s = evaluate(cal, held).summary()
+        base = {"study": "real", "design": name, "design_model": dm, "k": k, "rep": rep, "trial": 0,
+                "criterion_value": val, "select_s": sec, "fit_s": fit_s, "status": int(cal.success),
+                "n_params": len(cal.params)}
+        return [{**base, "metric": "mean_mm", "value": s["position_mean_mm"]},
+                {**base, "metric": "max_mm", "value": s["position_max_mm"]}]
