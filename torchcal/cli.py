@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 
@@ -12,38 +13,223 @@ import torch
 __all__ = ["main"]
 
 
-def _read_poses(path: str, n_joints: int) -> torch.Tensor:
-    """Joint angles in rad, shape (N, n_joints), from a CSV with columns q1_deg..qn_deg."""
-    import pandas as pd
+_TWO_PI = 2.0 * math.pi
+_RADIAN_MAX_DEG = 10.0  # real degree poses almost always move some joint farther than this
+_LIST_OPTIONS_MM = ("--marker-mm", "--box-mm", "--eval-box-mm")  # comma lists that may start with '-'
 
-    df = pd.read_csv(path)
-    cols = [f"q{j + 1}_deg" for j in range(n_joints)]
-    missing = [c for c in cols if c not in df.columns]
-    if missing:
-        raise ValueError(f"{path}: missing column(s) {missing}; expected a header {','.join(cols)}")
-    q = torch.tensor(df[cols].to_numpy(dtype=float), dtype=torch.float64)
-    if not torch.isfinite(q).all():
-        raise ValueError(f"{path}: joint angles must be finite numbers")
+
+def _warn(message: str, warnings: list | None = None) -> None:
+    """Collect ``message`` in ``warnings`` (printed later) or print it now on stderr."""
+    if warnings is None:
+        print(f"warning: {message}", file=sys.stderr)
+    else:
+        warnings.append(message)
+
+
+def _check_nonempty(path, what: str = "") -> None:
+    """ValueError naming ``path`` if it holds nothing but white space (FileNotFoundError if missing)."""
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    with open(p, "rb") as f:
+        head = f.read(4096)
+        empty = not head.strip() and not f.read(1)
+    if empty:
+        raise ValueError(f"{path}: the file is empty{'; expected ' + what if what else ''}")
+
+
+def _pose_columns(n_joints: int) -> list[str]:
+    return [f"q{j + 1}_deg" for j in range(n_joints)]
+
+
+def _numeric_rows(df, cols, path, first_row: int = 1) -> torch.Tensor:
+    """``df[cols]`` as float64; ValueError naming file, row, line and column of the first bad cell
+    (the readers' message; ``first_row`` is the file row of ``df``'s first row, for chunks)."""
+    from .readers.csv import numeric_columns
+
+    try:
+        return numeric_columns(df.reset_index(drop=True), cols, path)
+    except ValueError as exc:
+        if first_row == 1:
+            raise
+        import re
+
+        m = re.match(r"^(.*?), row (\d+) \(line (\d+)\)(.*)$", str(exc), re.S)
+        if not m:
+            raise
+        r = int(m.group(2)) + first_row - 1
+        raise ValueError(f"{m.group(1)}, row {r} (line {r + 1}){m.group(4)}") from None
+
+
+class _PoseChecks:
+    """Unit and joint-limit checks of a poses file, accumulated over its chunks."""
+
+    def __init__(self, path, cols, chain=None):
+        self.path, self.cols, self.chain = path, cols, chain
+        self.max_abs = 0.0
+        self.n_outside = 0
+        self.first_outside = None
+
+    def update(self, q_deg: torch.Tensor, first_row: int = 1) -> None:
+        if q_deg.numel():
+            self.max_abs = max(self.max_abs, float(q_deg.abs().max()))
+        limits = None if self.chain is None else self.chain.joint_limits
+        if limits is None:
+            return
+        lim = torch.rad2deg(torch.tensor(limits, dtype=torch.float64))
+        tol = 1e-9
+        bad = (q_deg < lim[:, 0] - tol) | (q_deg > lim[:, 1] + tol)
+        n = int(bad.sum())
+        if n and self.first_outside is None:
+            i, j = (int(v) for v in bad.nonzero()[0])
+            self.first_outside = (first_row + i, j, float(q_deg[i, j]), float(lim[j, 0]), float(lim[j, 1]))
+        self.n_outside += n
+
+    def report(self, warnings: list | None = None) -> None:
+        if 0.0 < self.max_abs <= _TWO_PI and self.max_abs < _RADIAN_MAX_DEG:
+            _warn(f"{self.path}: columns {self.cols}: values look like radians; the column names say degrees "
+                  f"(largest |value| {self.max_abs:.4g}, below {_RADIAN_MAX_DEG:g} deg); convert with "
+                  "degrees = radians x 180 / pi", warnings)
+        if self.first_outside is not None:
+            r, j, v, lo, hi = self.first_outside
+            more = f" ({self.n_outside - 1} more value(s) outside the limits)" if self.n_outside > 1 else ""
+            _warn(f"{self.path}, row {r} (line {r + 1}): {self.cols[j]} = {v:g} deg is outside the joint limits "
+                  f"[{round(lo, 3):g}, {round(hi, 3):g}] deg{more}; computing anyway", warnings)
+
+
+def _read_poses(path: str, n_joints: int, chain=None, warnings: list | None = None) -> torch.Tensor:
+    """Joint angles in rad, shape (N, n_joints), from a CSV with columns q1_deg..qn_deg.
+
+    Bad cells are refused naming file, row and column; radians in the degree columns and (given
+    ``chain``) joints past their limits are warned about (``warnings``: collect instead of print)."""
+    from .readers.csv import load_table, require_columns
+
+    cols = _pose_columns(n_joints)
+    _check_nonempty(path, f"a header {','.join(cols)} and one row per pose")
+    df = load_table(path)
+    require_columns(df, cols, path)
+    q = _numeric_rows(df, cols, path)
+    checks = _PoseChecks(path, cols, chain)
+    checks.update(q)
+    checks.report(warnings)
     return torch.deg2rad(q)
 
 
+def _iter_poses(path: str, chain, chunk_rows: int, warnings: list | None = None):
+    """``(first row, q rad (n, n_joints))`` chunk by chunk (at most ``chunk_rows`` rows in memory)."""
+    import pandas as pd
+
+    from .readers.csv import require_columns
+
+    cols = _pose_columns(chain.n_joints)
+    _check_nonempty(path, f"a header {','.join(cols)} and one row per pose")
+    checks = _PoseChecks(path, cols, chain)
+    first = 1
+    try:
+        reader = pd.read_csv(path, dtype=str, keep_default_na=False, chunksize=chunk_rows)
+        for df in reader:
+            df.columns = [str(c).strip() for c in df.columns]
+            require_columns(df, cols, path)
+            q = _numeric_rows(df, cols, path, first)
+            checks.update(q, first)
+            yield first, torch.deg2rad(q)
+            first += len(df)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: cannot read the table: {e}") from e
+    if first == 1:
+        raise ValueError(f"{path}: the file holds a header but no data rows")
+    checks.report(warnings)
+
+
+def _json_kind(v) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    kind = {dict: "an object", list: "a list", str: "a string"}.get(type(v), type(v).__name__)
+    return f"{kind} {v!r}"
+
+
 def _read_errors(path: str | None, chain) -> torch.Tensor | None:
+    """ERRORS.json ``{name: value in m or rad}`` as an error vector; every bad entry is named."""
     if path is None:
         return None
+    _check_nonempty(path, "a JSON object {name: value in m or rad}")
     with open(path) as f:
-        values = json.load(f)
+        text = f.read()
+    try:
+        values = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}, line {e.lineno}, column {e.colno}: not valid JSON: {e.msg}") from None
     if not isinstance(values, dict):
-        raise ValueError(f"{path}: expected a JSON object {{name: value in m or rad}}")
+        raise ValueError(f"{path}: expected a JSON object {{name: value in m or rad}}, got {_json_kind(values)}")
+    for k, v in values.items():
+        if isinstance(v, bool):
+            raise ValueError(f"{path}: {k} = {_json_kind(v)}: expected a number (m or rad)")
+        if not isinstance(v, (int, float)):
+            raise ValueError(f"{path}: parameter {k!r}: expected a number (m or rad), got {_json_kind(v)}")
+        if not math.isfinite(v):
+            raise ValueError(f"{path}: parameter {k!r}: {v} is not a finite number (m or rad)")
+    from .errors import check_names
+
+    check_names(f"{path}", list(values), chain.error_names)
+    rotation = dict(zip(chain.error_names, chain.param_is_rotation))
+    for k, v in values.items():
+        if rotation[k] and abs(v) >= 0.5:
+            raise ValueError(f"{path}: {k} = {v} rad: errors are small deviations in m and rad; did you give "
+                             f"degrees? ({v} deg = {math.radians(v):.6g} rad)")
+        if not rotation[k] and abs(v) >= 1.0:
+            raise ValueError(f"{path}: {k} = {v} m: errors are small deviations in m and rad; did you give mm? "
+                             f"({v} mm = {v * 1e-3:g} m)")
     return chain.errors_from_dict(values)
+
+
+def _parse_mm_list(option: str, value, n: int, what: str) -> list[float]:
+    """``value`` ``"a,b,c"`` as ``n`` finite floats (mm); ValueError naming ``option`` otherwise."""
+    try:
+        v = [float(x) for x in str(value).split(",")]
+    except ValueError:
+        v = None
+    if v is None or len(v) != n or not all(math.isfinite(x) for x in v):
+        raise ValueError(f"{option} needs {what} in mm, got {value!r}")
+    return v
 
 
 def _marker(args):
     if getattr(args, "marker_mm", None) is None:
         return None
-    v = [float(x) * 1e-3 for x in args.marker_mm.split(",")]
-    if len(v) != 3:
-        raise ValueError(f"--marker-mm needs X,Y,Z in mm, got {args.marker_mm!r}")
-    return v
+    return [x * 1e-3 for x in _parse_mm_list("--marker-mm", args.marker_mm, 3, "X,Y,Z")]
+
+
+def _parse_points(value, allow_list: bool) -> tuple[int, ...]:
+    """``--points``: a count >= 1 (a comma list of counts for other robots)."""
+    items = str(value).split(",")
+    try:
+        pts = tuple(int(v) for v in items)
+    except ValueError:
+        pts = ()
+    if not pts or any(p < 1 for p in pts) or (len(pts) > 1 and not allow_list):
+        form = "a number of points >= 1" + (" or a comma list of them (32,64)" if allow_list else "")
+        raise ValueError(f"--points needs {form}, got {value!r}")
+    return pts
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--marker-mm -50,0,-60`` -> ``--marker-mm=-50,0,-60`` (argparse takes a value starting with
+    '-' that is not a plain number for an option)."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a in _LIST_OPTIONS_MM and i + 1 < len(argv) and argv[i + 1].startswith("-") and argv[i + 1] != "--" \
+                and not argv[i + 1].startswith("--"):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
 
 
 def _is_puma(args) -> bool:
@@ -59,23 +245,49 @@ def _robot(args):
     return load_robot(args.robot, tip=args.tip, tool=_marker(args))
 
 
+def _write_xyz_mm(out, p_mm: torch.Tensor) -> None:
+    """Rows ``x,y,z`` with 6 decimals (``f"{v:.6f}"``)."""
+    import numpy as np
+
+    np.savetxt(out, p_mm.detach().cpu().numpy(), fmt="%.6f", delimiter=",")
+
+
 def _cmd_fk(args) -> int:
+    import os
+
     from .kinematics import tcp_position
 
+    if args.chunk_rows < 1:
+        raise ValueError(f"--chunk-rows needs a number of rows >= 1, got {args.chunk_rows}")
+    check_output_path("--out", args.out)
     chain = _robot(args)
-    q = _read_poses(args.poses, chain.n_joints)
-    p = tcp_position(chain, q, _read_errors(args.errors, chain)) * 1000.0
-    out = sys.stdout
-    out.write("x_mm,y_mm,z_mm\n")
-    for row in p.tolist():
-        out.write(",".join(f"{v:.6f}" for v in row) + "\n")
+    errors = _read_errors(args.errors, chain)
+    # stream: at most --chunk-rows poses in memory; to a temporary file renamed at the end (no partial
+    # --out file on a bad row), or to stdout
+    tmp = None if args.out is None else f"{args.out}.tmp-{os.getpid()}"
+    out = sys.stdout if tmp is None else open(tmp, "w")
+    try:
+        for first, q in _iter_poses(args.poses, chain, args.chunk_rows):
+            p = tcp_position(chain, q, errors) * 1000.0
+            if first == 1:
+                out.write("x_mm,y_mm,z_mm\n")
+            _write_xyz_mm(out, p)
+        if tmp is not None:
+            out.close()
+            os.replace(tmp, args.out)
+            tmp = None
+    finally:
+        if tmp is not None:
+            out.close()
+            os.unlink(tmp)
     return 0
 
 
 def _cmd_identifiability(args) -> int:
-    from .identifiability import identifiability
+    from .identifiability import check_threshold, identifiability
     from .robots import puma560, puma560_params
 
+    check_threshold(args.threshold)  # before reading or computing anything
     reduction = None
     if _is_puma(args):
         chain = puma560(eq25=args.eq25, tool="flange" if args.data == "flange" else _marker(args))
@@ -96,7 +308,7 @@ def _cmd_identifiability(args) -> int:
                                tool_orientation=True)
         reduction = identifiable_parameters(chain, args.data)
         params = reduction.kept
-    q = _read_poses(args.poses, chain.n_joints)
+    q = _read_poses(args.poses, chain.n_joints, chain)
     rep = identifiability(chain, q, params, errors=_read_errors(args.errors, chain),
                           scaling=args.scaling, data="pose" if args.data == "pose" else "position",
                           threshold=args.threshold)
@@ -127,13 +339,14 @@ def _cmd_campaign(args) -> int:
     from .campaign import run_campaign
     from .scenario import CampaignConfig, load_scenario
 
+    points = _parse_points(args.points, allow_list=not _is_puma(args))
+    check_output_path("--out", args.out)
     if not _is_puma(args):
         from .campaign import run_robot_campaign
 
         from .plan import Box
 
         chain = _robot(args)
-        points = tuple(int(v) for v in str(args.points).split(","))
         boxes = {k: Box.from_mm([float(v) for v in getattr(args, k).split(",")], k) if getattr(args, k) else None
                  for k in ("box_mm", "eval_box_mm")}
         res = run_robot_campaign(chain, n_points=points, trials=args.trials, seed=args.seed,
@@ -152,7 +365,7 @@ def _cmd_campaign(args) -> int:
 
     scenario = load_scenario(args.scenario, eq25=args.eq25)
     evals = tuple(r for item in (args.eval or ["E1,E2,E3"]) for r in item.split(",") if r)
-    cfg = CampaignConfig(meas_region=args.meas, meas_volume=args.volume, eval_regions=evals, n_points=int(args.points),
+    cfg = CampaignConfig(meas_region=args.meas, meas_volume=args.volume, eval_regions=evals, n_points=points[0],
                          repeats=args.repeats, repeatability=None if args.R_mm is None else args.R_mm * 1e-3,
                          models=tuple(m for m in args.models.split(",") if m), trials=args.trials, seed=args.seed)
     res = run_campaign(scenario, cfg)
@@ -171,8 +384,12 @@ def _cmd_campaign(args) -> int:
 def _cmd_reproduce(args) -> int:
     import time
 
+    from pathlib import Path
+
     from .reproduce import Mode, load_experiments, run_experiments
 
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ValueError(f"--out {args.out}: is a file; give a folder for the results")
     exps = load_experiments(args.experiments, [o for item in (args.only or []) for o in item.split(",") if o])
     t0 = time.perf_counter()
     res = run_experiments(exps, args.out, mode=Mode(quick=not args.full, trials=args.trials), n_jobs=args.n_jobs,
@@ -228,25 +445,91 @@ def _data_spec(spec: str) -> str:
     return spec if sep and fmt in FORMATS else f"csv:{spec}"
 
 
+def _read_data(option: str, spec: str):
+    """Measurements of ``spec`` (``FORMAT:PATH``), refused right after reading when they hold NaN/Inf
+    (naming the file and rows) and when the file is empty."""
+    from . import readers
+
+    spec = _data_spec(spec)
+    path = spec.partition(":")[2]
+    _check_nonempty(path, "a header and one row per sample")
+    data = readers.read_measurements(spec)
+    fields = {"joint readings": data.q, "points": data.points, "poses": data.poses, "point_std": data.point_std,
+              "rotation_std": data.rotation_std, "temperature": data.temperature}
+    bad = torch.zeros(len(data), dtype=torch.bool)
+    where = []
+    for name, t in fields.items():
+        if t is None:
+            continue
+        b = ~torch.isfinite(t.reshape(len(data), -1)).all(-1)
+        if bool(b.any()):
+            where.append(name)
+            bad |= b
+    if bool(bad.any()):
+        rows = [data.rows[i] for i in bad.nonzero()[:, 0].tolist()]
+        shown = f"{rows[:20]}" + (f" (and {len(rows) - 20} more)" if len(rows) > 20 else "")
+        raise ValueError(f"{option} {path}: rows {shown} of {len(data)} hold non-finite values (NaN/Inf) in "
+                         f"{', '.join(where)}; remove or fix those samples")
+    return data
+
+
+def _check_data_joints(chain, data, q: torch.Tensor, warnings: list) -> None:
+    """Radians in the ``*_deg`` columns and joints past their limits of a torchcal CSV (warnings)."""
+    if not data.source.lower().endswith(".csv") or data.meta.get("prismatic"):
+        return
+    cols = data.meta.get("columns") or []
+    names = chain.meta.get("joints")
+    order = list(names) if names and all(n in data.joint_names for n in names) else list(data.joint_names)
+    deg_cols = [f"{n}_deg" for n in order]
+    if not all(c in cols for c in deg_cols):
+        return
+    checks = _PoseChecks(data.source, deg_cols, chain)
+    q_deg = torch.rad2deg(q)
+    checks.update(q_deg)
+    if checks.first_outside is not None and data.rows:  # the file's row numbers
+        r, j, v, lo, hi = checks.first_outside
+        checks.first_outside = (data.rows[r - 1], j, v, lo, hi)
+    checks.report(warnings)
+
+
+def _large_length_errors(chain, model, names, values) -> list[str]:
+    """Identified length errors above 50 mm or above 25 % of their elementary's nominal length."""
+    nominal = {e.error: e.nominal for e in chain.elementaries if e.error is not None}
+    out = []
+    for n, v in zip(names, values):
+        if model.param_is_rotation[model.names.index(n)] or n.startswith(("instrument.", "tool.", "marker")):
+            continue
+        L = abs(nominal.get(n, 0.0))
+        if abs(v) > 0.05:
+            out.append(f"identified length error {n} = {v * 1e3:.3f} mm is above 50 mm; check the robot model and "
+                       "the units of the data")
+        elif L > 0 and abs(v) > 0.25 * L:
+            out.append(f"identified length error {n} = {v * 1e3:.3f} mm is {abs(v) / L:.0%} of its nominal length "
+                       f"{L * 1e3:.3f} mm (more than 25 %); check the robot model and the units of the data")
+    return out
+
+
 def _cmd_calibrate(args) -> int:
     import io
 
     from .calibrate import calibrate
     from .evaluate import evaluate
     from .identifiability import identifiability
-    from .readers import read_measurements
-
     for option, path in (("--out", args.out), ("--predict-out", args.predict_out if args.predict else None),
                          ("--urdf-out", args.urdf_out)):
         check_output_path(option, path)
     marker = _marker(args)
     chain = _chain_for_data(args)
-    data = read_measurements(_data_spec(args.data))
-    validation = read_measurements(_data_spec(args.validate)) if args.validate else None
+    data = _read_data("--data", args.data)
+    validation = _read_data("--validate", args.validate) if args.validate else None
     evals = []
     for item in args.evaluate or []:
         spec, _, flag = item.rpartition("@") if item.endswith("@register") else (item, "", "")
-        evals.append((read_measurements(_data_spec(spec)), flag == "register"))
+        evals.append((_read_data("--evaluate", spec), flag == "register"))
+    warnings = []
+    from .calibrate import joint_readings
+
+    _check_data_joints(chain, data, joint_readings(chain, data), warnings)
     setup = None
     if marker is not None and data.kind == "point":
         from .calibrate import joint_readings
@@ -270,7 +553,6 @@ def _cmd_calibrate(args) -> int:
     rep = identifiability(cal.model, q, cal.params, errors=cal.x, scaling="jac")
     m = cal.model
     M = len(data) * m.setup.rows_per_sample
-    warnings = []
     if cal.dof <= 0:
         warnings.append(f"{M} equations for {len(cal.params)} parameters: no degrees of freedom left, the "
                         "standard deviations are meaningless; measure more poses")
@@ -280,11 +562,7 @@ def _cmd_calibrate(args) -> int:
     if cal.outliers:
         warnings.append(f"{len(cal.outliers)} sample(s) with residuals far above the fit's (median + 5 MAD): "
                         f"rows {list(cal.outliers)[:20]} of {data.source}")
-    big = [n for n, v in zip(cal.params, cal.fit.x[0].tolist())
-           if not m.param_is_rotation[m.names.index(n)] and not n.startswith(("instrument.", "tool.", "marker"))
-           and abs(v) > 0.02]
-    if big:
-        warnings.append(f"identified length error(s) above 20 mm: {big}; check the robot model and the units of the data")
+    warnings += _large_length_errors(chain, m, cal.params, cal.fit.x[0].tolist())
     frames = {k: v.tolist() for k, v in cal.frames().items()}
     result = {
         "robot": args.robot, "model": args.model, "data": args.data, "n_points": len(data), "n_params": len(cal.params),
@@ -309,7 +587,7 @@ def _cmd_calibrate(args) -> int:
     if args.predict:
         from .readers import read_csv
 
-        qp = _read_poses(args.predict, chain.n_joints)
+        qp = _read_poses(args.predict, chain.n_joints, chain, warnings)
         pred = m.predict(qp, cal.x)
         pts = pred[..., :3, 3] if m.kind == "pose" else pred[:, 0]
         buf = io.StringIO()
@@ -363,6 +641,9 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fk", help="TCP positions (mm) of the PUMA-560 model at given poses")
     p.add_argument("--poses", required=True, help="CSV with columns q1_deg..q6_deg")
     p.add_argument("--errors", help="JSON {parameter: value in m or rad}; missing names are zero")
+    p.add_argument("--out", help="write the CSV here (default: stdout)")
+    p.add_argument("--chunk-rows", dest="chunk_rows", type=int, default=100_000,
+                   help="poses read, computed and written at a time (100000)")
     robot_args(p)
     p.set_defaults(func=_cmd_fk)
 
@@ -427,17 +708,22 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--experiments", help="folder of experiment scripts (default: the checkout's experiments/)")
     p.set_defaults(func=_cmd_reproduce)
 
+    from .design import add_parser as design_parser
+
+    design_parser(sub)
+
     return ap
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code (2 for bad input, with the reason on stderr)."""
     ap = _parser()
-    args = ap.parse_args(argv)
+    args = ap.parse_args(_join_negative_values(list(sys.argv[1:] if argv is None else argv)))
     if not getattr(args, "func", None):
         ap.print_help()
         return 0
     try:
+        _marker(args)  # --marker-mm checked before anything is read or computed
         return int(args.func(args) or 0)
     except (ValueError, TypeError, KeyError, FileNotFoundError) as exc:
         print(f"torchcal {args.command}: error: {exc}", file=sys.stderr)

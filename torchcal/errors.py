@@ -20,6 +20,7 @@ __all__ = [
     "UnreachableError",
     "IdentifiabilityError",
     "check_floating",
+    "check_same_dtype",
     "check_last_dim",
     "check_finite",
     "check_names",
@@ -54,8 +55,12 @@ class IdentifiabilityError(ValueError):
     """An identification problem is degenerate (too few equations, rank deficient)."""
 
 
+_HALF = (torch.float16, torch.bfloat16)
+
+
 def check_floating(name: str, x: torch.Tensor) -> torch.Tensor:
-    """Raise TypeError unless ``x`` is a floating-point tensor."""
+    """Raise TypeError unless ``x`` is a float32 or float64 tensor (half precision is refused:
+    ~3 significant digits cannot hold sub-millimetre positions on metre-long links)."""
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     if not x.is_floating_point():
@@ -63,7 +68,23 @@ def check_floating(name: str, x: torch.Tensor) -> torch.Tensor:
             f"{name} must be a floating-point tensor (float64 recommended), got {x.dtype}; "
             f"convert with {name}.to(torch.float64)"
         )
+    if x.dtype in _HALF:
+        digits = "~3" if x.dtype == torch.float16 else "~2"
+        raise TypeError(
+            f"{name} is {x.dtype}: {str(x.dtype).removeprefix('torch.')} has {digits} significant digits; "
+            f"use float64 (or float32): {name}.to(torch.float64)"
+        )
     return x
+
+
+def check_same_dtype(names: Sequence[str], *xs: torch.Tensor) -> None:
+    """Raise TypeError unless the tensors ``xs`` (named ``names``) share one dtype."""
+    dtypes = [x.dtype for x in xs]
+    if len(set(dtypes)) > 1:
+        target = torch.float64 if torch.float64 in dtypes else dtypes[0]
+        given = " but ".join(f"{n} is {d}" for n, d in zip(names, dtypes))
+        fix = ", ".join(f"{n}.to({target})" for n, d in zip(names, dtypes) if d != target)
+        raise TypeError(f"{given}; use one dtype (float64 recommended): {fix}")
 
 
 def check_last_dim(name: str, x: torch.Tensor, size: int, what: str = "") -> torch.Tensor:

@@ -28,7 +28,8 @@ from functools import cached_property
 
 import torch
 
-from .errors import JointLimitError, ShapeError, check_choice, check_finite, check_floating, check_last_dim
+from .errors import (JointLimitError, ShapeError, check_choice, check_finite, check_floating, check_last_dim,
+                     check_same_dtype)
 
 __all__ = [
     "KINDS",
@@ -418,8 +419,7 @@ def _check_inputs(chain: Chain, q, errors, enforce_limits: bool):
         check_floating("errors", errors)
         check_last_dim("errors", errors, chain.n_params, f"error parameters {list(chain.error_names)}")
         check_finite("errors", errors)
-        if errors.dtype != q.dtype:
-            raise TypeError(f"errors dtype {errors.dtype} differs from q dtype {q.dtype}; use one dtype")
+        check_same_dtype(("q", "errors"), q, errors)
         try:
             torch.broadcast_shapes(q.shape[:-1], errors.shape[:-1])
         except RuntimeError:
