@@ -15,7 +15,7 @@ def claims(frame):
     return [
         Claim("27 parameters, 32 points: rank and scaled condition", "rank 27, cond > 1e6",
               f"eq25 z: rank {z['rank']}, cond {z.cond_scaled:.3g}; eq25 y: rank {y['rank']}, cond {y.cond_scaled:.3g} "
-              f"(exact dependency {y.dependencies or 'none'})",
+              f"({y.cond_scaled_over_rank:.3g} over its rank; exact dependency {y.dependencies or 'none'})",
               bool(z["rank"] == 27 and z.cond_scaled > 1e6),
               "the faithful eq. 25 'z' model has no near-dependency; read literally ('y'), dpz5 moves along the "
               "joint-6 axis like dpzt: an exact dependency, i.e. the paper's 'rank 27, cond > 1e6' is what a "

@@ -365,7 +365,7 @@ def _cmd_campaign(args) -> int:
 
     scenario = load_scenario(args.scenario, eq25=args.eq25)
     evals = tuple(r for item in (args.eval or ["E1,E2,E3"]) for r in item.split(",") if r)
-    cfg = CampaignConfig(meas_region=args.meas, meas_volume=args.volume, eval_regions=evals, n_points=points[0],
+    cfg = CampaignConfig(meas_region=args.meas, meas_volume=args.volume or None, eval_regions=evals, n_points=points[0],
                          repeats=args.repeats, repeatability=None if args.R_mm is None else args.R_mm * 1e-3,
                          models=tuple(m for m in args.models.split(",") if m), trials=args.trials, seed=args.seed)
     res = run_campaign(scenario, cfg)

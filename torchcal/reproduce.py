@@ -188,7 +188,8 @@ class IdentifiabilityCondition:
         d = rep.to_dict()
         row = {**self.labels, "eq25": self.eq25, "data": self.data, "region": self.region, "volume": self.volume or "",
                "n_points": self.n_points, "n_params": d["n_params"], "rank": d["rank"],
-               "cond_unscaled": d["cond_unscaled"], "cond_scaled": d["cond_scaled"],
+               "cond_unscaled": d["cond_unscaled"], "cond_scaled": d["cond_scaled"] if d["cond_scaled"] is not None else float("inf"),
+               "cond_scaled_over_rank": d["cond_scaled_over_rank"],
                "weakest": " ".join(f"{w['name']}:{w['weight']:.3f}" for w in d["weakest"][:4]),
                "dependencies": "; ".join(" ~ ".join(g) for g in d["dependencies"]),
                "pruning": " ".join(f"-{s['removed']}({s['cond_scaled_after']:.3g})" for s in d["pruning"]),
