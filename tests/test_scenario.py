@@ -1,0 +1,64 @@
+"""Scenarios are data: the paper's and a DH robot's file through one reader; configs validated early."""
+
+import json
+import math
+
+import pytest
+import torch
+
+import torchcal as tc
+
+
+def test_both_layouts_load_through_one_reader():
+    puma = tc.load_scenario()
+    ur = tc.load_scenario("ur10_marker")
+    assert puma.is_puma and not ur.is_puma
+    assert puma.chain().n_joints == 6 and ur.chain().n_params == 33  # 6 base + 4 per link (beta for d at parallel axes) + 3 tool
+    assert ur.tool == pytest.approx((0.06, 0.0, 0.05))
+    assert ur.true_error_std == pytest.approx({"length": 5e-4, "angle": math.radians(0.05)})
+    assert ur.joint_noise_std == pytest.approx((math.radians(0.002),) * 6)
+    assert "random" in ur.region_names() and "front" in ur.region_names()
+
+
+def test_trial_t_is_the_same_whatever_the_number_of_trials_for_a_dh_scenario():
+    sc = tc.load_scenario("ur10_marker")
+    common = dict(meas_region="random", meas_volume=None, eval_regions=("random",), models=("identifiable",), seed=5)
+    a = tc.run_campaign(sc, tc.CampaignConfig(trials=2, **common)).frame
+    b = tc.run_campaign(sc, tc.CampaignConfig(trials=4, **common)).frame
+    b = b[b.trial < 2].reset_index(drop=True)
+    assert a.drop(columns=["cond_scaled"]).equals(b.drop(columns=["cond_scaled"]))
+
+
+def test_configs_are_checked_against_the_scenario_before_any_work():
+    ur = tc.load_scenario("ur10_marker")
+    with pytest.raises(ValueError, match=r"'27' is one of the paper's PUMA sets"):
+        tc.run_campaign(ur, tc.CampaignConfig(meas_region="random", meas_volume=None, eval_regions=("random",)))
+    with pytest.raises(ValueError, match=r"unknown measurement region 'S9'"):
+        tc.run_campaign(tc.load_scenario(), tc.CampaignConfig(meas_region="S9"))
+    with pytest.raises(ValueError, match="threshold must be a finite condition number"):
+        tc.CampaignConfig(threshold=-1)
+    with pytest.raises(ValueError, match="threshold must be a finite condition number"):
+        tc.CampaignConfig(threshold=float("nan"))
+    with pytest.raises(TypeError, match="n_points must be an integer"):
+        tc.CampaignConfig(n_points="32")
+    with pytest.raises(TypeError, match="models must be a tuple"):
+        tc.CampaignConfig(models="27")
+
+
+def test_a_bad_scenario_file_names_itself(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text('{"name": "x", "robot": {"kind": "dh", "rows": [[0, 0.1, 0, 0]]},\n "tool_mm": [0, 0, 1],}')
+    with pytest.raises(ValueError, match=r"bad.json: not valid JSON \(line 2"):
+        tc.load_scenario(p)
+    p.write_text(json.dumps({"name": "x", "robot": {"kind": "dh", "rows": [[0, 0.1, 0, 0]]},
+                             "true_robot": {"errors": {"dq9_mm": 1.0}}}))
+    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['dq9'\]"):
+        tc.load_scenario(p)
+
+
+def test_pruned1_removes_exactly_one_parameter_and_names_it():
+    sc = tc.load_scenario(eq25="y")
+    res = tc.run_campaign(sc, tc.CampaignConfig(models=("27", "pruned1"), trials=2, eval_regions=("E2",)))
+    gone = set(res.model_params["27"]) - set(res.model_params["pruned1"])
+    assert gone == {"dpz5"}  # the literal eq. 25: dpz5 ~ dpzt exactly, the one the SVD rule must drop
+    assert torch.isfinite(res.estimates).all()
