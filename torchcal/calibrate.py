@@ -41,7 +41,7 @@ from .registration import register_points, register_pose
 __all__ = ["MODELS", "Calibration", "calibrate", "joint_readings", "model_parameters", "build_model",
            "residual_report", "REGULARIZATION_GRID"]
 
-MODELS = ("registration", "offsets", "geometric", "physical")
+MODELS = ("registration", "offsets", "geometric", "physical", "hybrid")
 REGULARIZATION_GRID = (0.0, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
 OUTLIER_MAD = 5.0  # a sample is flagged when its residual exceeds median + 5 MAD-sigmas
 
@@ -95,6 +95,10 @@ def build_model(chain: Chain, setup: MeasurementSetup, name: str) -> Calibration
     """The calibration model for a named model: ``physical`` adds gravity-driven deflections."""
     check_choice("model", name, MODELS)
     terms = (GravityCompliance(chain),) if name == "physical" else ()
+    if name == "hybrid":  # the richest physical candidate; calibrate() keeps what cross-validation selects
+        from .learned import physical_candidates
+
+        terms = physical_candidates(chain, ("gravity+harmonics",))["gravity+harmonics"]
     return CalibrationModel(chain, setup, terms)
 
 
@@ -115,6 +119,10 @@ class Calibration:
         outliers: rows (of the source file) flagged as outliers.
         weights: final robust weights per sample ``(N,)`` (ones without a robust loss).
         data: the training data.
+        selection: for ``hybrid``, what the cross-validation on the training data kept
+            (:func:`torchcal.learned.select`: ``physical``, ``learned`` or None with
+            ``learned_off_reason``, the CV tables ``physical_cv`` / ``learned_cv``, ``history`` of the
+            alternating fit's costs); empty for the other models.
     """
 
     model: CalibrationModel
@@ -130,6 +138,7 @@ class Calibration:
     outliers: tuple[int, ...] = ()
     weights: torch.Tensor = field(default=None, repr=False)
     data: Measurements = field(default=None, repr=False)
+    selection: dict = field(default_factory=dict, repr=False)
 
     @property
     def success(self) -> bool:
@@ -234,6 +243,8 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
         raise ValueError(f"regularization must be a weight >= 0 or 'cv', got {regularization!r}")
     q = joint_readings(chain, data)
     setup = setup if setup is not None else register(chain, data, q)
+    if model == "hybrid":
+        return _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust, folds, seed, max_iter)
     m = build_model(chain, setup, model)
     reduction = identifiable_parameters(m) if model in ("geometric", "physical") else None
     params = model_parameters(m, model, reduction=reduction)
@@ -291,3 +302,33 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
         err = errs.mean(0).tolist()
     best = min(range(G), key=lambda j: (round(err[j], 12), -grid[j]))
     return grid[best], tuple(zip(grid, err))
+
+
+def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust, folds, seed, max_iter):
+    """``hybrid``: geometry + physical terms + a learned residual, each kept only where the
+    cross-validation on the training data shows a gain beyond its fold-to-fold noise
+    (:mod:`torchcal.learned`); then one alternating fit (LM for the parameters, Adam for the network)."""
+    from .learned import fit_hybrid, physical_candidates, select
+
+    if robust is not None:
+        raise ValueError("model='hybrid' does not support a robust loss yet; use robust=None")
+    meas = measured_tensor(data)
+    reg = 0.0 if regularization == "cv" else float(regularization)
+    sel = select(chain, setup, q, meas, folds=folds, seed=seed, prior_weight=reg, max_iter=max_iter)
+    cv_table = ()
+    if regularization == "cv":
+        m = CalibrationModel(chain, setup, physical_candidates(chain, (sel["physical"],))[sel["physical"]])
+        params = identifiable_parameters(m).kept
+        reg, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter)
+    hf = fit_hybrid(chain, setup, q, meas, sel, prior_weight=reg, max_iter=max_iter, seed=seed)
+    sel = {**sel, "history": hf.history, "terms": [type(t).__name__ for t in hf.model.terms]}
+    m, fit = hf.model, hf.fit
+    x = fit.errors[0]
+    res = residual_report(m, q, x, meas)
+    dof = len(data) * setup.rows_per_sample - len(hf.params)
+    sd = _parameter_sd(fit, dof)
+    flagged = _flag_outliers(res)
+    outliers = tuple(data.rows[i] for i in flagged.nonzero()[:, 0].tolist())
+    return Calibration(model=m, name="hybrid", params=hf.params, x=x, sd=sd, reduction=hf.reduction, fit=fit,
+                       regularization=float(reg), cv=cv_table, residuals=res, outliers=outliers,
+                       weights=torch.ones(len(data), dtype=q.dtype), data=data, selection=sel)

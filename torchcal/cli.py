@@ -679,8 +679,8 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="calibrate your robot from measured data (points, marker bodies, 6D poses)")
     p.add_argument("--data", required=True, help="FORMAT:PATH with FORMAT csv, ipa (UR10 laser tracker) or mocap "
                    "(TIAGo motion capture); a bare path is torchcal's CSV (q1_deg..qn_deg,x_mm,y_mm,z_mm)")
-    p.add_argument("--model", default="geometric", choices=("registration", "offsets", "geometric", "physical"),
-                   help="registration | offsets | geometric (default) | physical")
+    p.add_argument("--model", default="geometric", choices=("registration", "offsets", "geometric", "physical", "hybrid"),
+                   help="registration | offsets | geometric (default) | physical | hybrid (+ learned terms where CV says they pay)")
     p.add_argument("--validate", help="FORMAT:PATH of data to choose the regularisation on (with --regularization cv)")
     p.add_argument("--evaluate", action="append", help="FORMAT:PATH[@register] to evaluate on (repeatable); "
                    "@register re-registers the instrument frame only")

@@ -149,11 +149,31 @@ class CalibrationModel:
         return e
 
     def actual_joints(self, q: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """Readings plus the joint-space terms' corrections, ``(B, N, n)``; ``x (B, P)``."""
+        """Readings plus the joint-space terms' corrections, ``(B, N, n)``; ``x (B, P)``. Terms with a
+        ``joint_offset(q) -> (B, N, n)`` method (fixed learned terms, :mod:`torchcal.learned`) add it."""
         if not self.terms:
             return q
         th = x[..., self._layout[4]]
-        return q + (self.term_basis(q) @ th[:, None, :, None])[..., 0]
+        qa = q + (self.term_basis(q) @ th[:, None, :, None])[..., 0]
+        for t in self.terms:
+            f = getattr(t, "joint_offset", None)
+            if f is not None:
+                qa = qa + f(q)
+        return qa
+
+    @cached_property
+    def _cartesian_terms(self) -> tuple:
+        return tuple(t for t in self.terms if getattr(t, "cartesian_offset", None) is not None)
+
+    def cartesian_offset(self, q: torch.Tensor) -> torch.Tensor | None:
+        """Sum of the fixed Cartesian terms' offsets ``cartesian_offset(q) -> (B, N, 3)`` (m, robot base
+        frame), turned into the instrument frame by the setup's nominal rotation; None without such terms."""
+        if not self._cartesian_terms:
+            return None
+        d = sum(t.cartesian_offset(q) for t in self._cartesian_terms)
+        if self.setup.instrument is not None:
+            d = d @ self.setup.instrument[:3, :3].to(d.dtype).T
+        return d
 
     def term_basis(self, q: torch.Tensor) -> torch.Tensor:
         """``(..., n_joints, P_terms)``: joint correction per unit term parameter."""
@@ -186,6 +206,13 @@ class CalibrationModel:
             out = _tcp(self.wrapped, qa[:, :, None, :], e[:, None])
         else:
             out = _tcp(self.wrapped, qa, e[:, None])[:, :, None, :]
+        d = self.cartesian_offset(qb)
+        if d is not None:
+            if self.kind == "pose":
+                out = out.clone()
+                out[..., :3, 3] = out[..., :3, 3] + d
+            else:
+                out = out + d[:, :, None, :]
         return out[0] if squeeze else out
 
     def residual(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor) -> torch.Tensor:
@@ -213,7 +240,8 @@ class CalibrationModel:
             (R, p), Jw = _autograd_pose_jacobian(self.wrapped, qa, e[:, None], (B, N))
             w = self.setup.rotation_weight
             Jw = torch.cat([Jw[..., :3, :], w * Jw[..., 3:, :]], -2) * out_scale  # (B, N, 6, Pw)
-            r = out_scale * _pose_residual(R, p, measured, w)
+            d = self.cartesian_offset(q)
+            r = out_scale * _pose_residual(R, p if d is None else p + d, measured, w)
             Jq = None
             if with_joints:
                 Jq = joint_jacobian(self.wrapped, qa, e[:, None], pose=True)
@@ -227,7 +255,8 @@ class CalibrationModel:
                                                out_scale=out_scale)
             y, Jsub = outs[0], outs[1]
             Jq = outs[2] if with_joints else None  # (B, N, K, 3, n)
-            r = out_scale * (y - measured).flatten(1)
+            d = self.cartesian_offset(q)
+            r = out_scale * ((y if d is None else y + d[:, :, None, :]) - measured).flatten(1)
             Jw_full = Jsub.new_zeros(Jsub.shape[:-1] + (Pw,))
             if wcols:
                 Jw_full[..., wcols] = Jsub

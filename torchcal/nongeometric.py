@@ -397,7 +397,23 @@ class GravityCompliance:
             for c in later:
                 self._pairs.append((j, c))
             self._pairs.append((j, None))
+        # a point on joint j's axis (a DH origin along it, e.g. the UR's wrist) never loads the joint: its
+        # regressor is rounding noise, which a column-normalised rank test would take for a parameter
+        self._pairs = [pc for pc in self._pairs if not self._vanishes(pc)]
         self.names = tuple(f"grav.{names[j]}@{'tip' if c is None else names[c]}" for j, c in self._pairs)
+
+    def _vanishes(self, pair, n: int = 64, rtol: float = 1e-9) -> bool:
+        from .kinematics import random_configurations
+
+        q = random_configurations(self.chain, n, torch.Generator().manual_seed(0), torch.float64)
+        Rs, ps, (_, p_end) = _elementary_frames(self.chain, q, None)
+        j, c = pair
+        k = self._joint_el[j]
+        lever = (p_end if c is None else ps[self._joint_el[c]]) - ps[k]
+        axis = Rs[k][..., :, self.chain.elementaries[k].axis]
+        g = torch.tensor(self.gravity, dtype=q.dtype).expand_as(lever)
+        tau = (torch.linalg.cross(lever, g) * axis).sum(-1)
+        return float(tau.abs().max()) <= rtol * max(float(lever.norm(dim=-1).max()), 1e-12)
 
     def basis(self, q: torch.Tensor) -> torch.Tensor:
         """``(..., n_joints, P)``: joint deflection per unit parameter, rad."""
@@ -417,3 +433,42 @@ class GravityCompliance:
 
 
 __all__ += ["GravityCompliance"]
+
+
+class JointHarmonics:
+    """Gear transmission harmonics for any serial chain: ``dq_j = sum_n s_jn sin(n q_j) + c_jn cos(n q_j)``.
+
+    Parameters ``harm.<joint>.s<n>`` and ``harm.<joint>.c<n>`` (rad) for every joint of ``joints``
+    (0-based; default every revolute joint) and multiple ``n`` of ``multiples``. A multiple ``0`` gives
+    only the constant ``harm.<joint>.c0`` -- exactly the joint's offset, which
+    :func:`torchcal.identifiability.identifiable_parameters` then removes and names with it.
+    """
+
+    def __init__(self, chain: Chain, joints: Sequence[int] | None = None, multiples: Sequence[int] = (1, 2),
+                 joint_names: Sequence[str] | None = None):
+        els = chain.elementaries
+        rev = [e.joint for e in els if e.joint is not None and e.is_rotation]
+        self.chain = chain
+        self.joints = tuple(sorted(rev) if joints is None else joints)
+        self.multiples = tuple(int(n) for n in multiples)
+        if any(n < 0 for n in self.multiples) or len(set(self.multiples)) != len(self.multiples):
+            raise ValueError(f"JointHarmonics: multiples must be distinct integers >= 0, got {multiples}")
+        names = list(joint_names or chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)])
+        self._cols = [(j, n, sc) for j in self.joints for n in self.multiples for sc in (("c",) if n == 0 else "sc")]
+        self.names = tuple(f"harm.{names[j]}.{sc}{n}" for j, n, sc in self._cols)
+
+    def basis(self, q: torch.Tensor) -> torch.Tensor:
+        """``(..., n_joints, P)``: joint correction per unit parameter, rad."""
+        out = torch.zeros(q.shape + (len(self._cols),), dtype=q.dtype)
+        for i, (j, n, sc) in enumerate(self._cols):
+            out[..., j, i] = torch.sin(n * q[..., j]) if sc == "s" else torch.cos(n * q[..., j])
+        return out
+
+    def correction(self, q, theta):
+        return (self.basis(q) @ theta.unsqueeze(-1))[..., 0]
+
+    def __repr__(self) -> str:
+        return f"JointHarmonics(joints={self.joints}, multiples={self.multiples}, {len(self.names)} parameters)"
+
+
+__all__ += ["JointHarmonics"]

@@ -1,0 +1,152 @@
+"""Physical terms for any chain, learned residuals, their CV selection and the hybrid model (issue 13)."""
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchcal.builders import load_robot
+from torchcal.identifiability import identifiability, identifiable_parameters, random_joint_configurations
+from torchcal.identify import identify
+from torchcal.learned import LearnedCartesianTerm, LearnedJointTerm, gravity_features, select
+from torchcal.measurement_setup import MeasurementSetup
+from torchcal.model import CalibrationModel
+from torchcal.nongeometric import GravityCompliance, JointHarmonics
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ur10():
+    torch.set_num_threads(1)
+    return load_robot(f"dh:{ROOT / 'data/real/ipa_ur10/ur10_cb3_dh.json'}", with_tool=False)
+
+
+def _q(chain, n, seed):
+    return random_joint_configurations(chain, n, torch.Generator().manual_seed(seed))
+
+
+def _point_model(chain, terms=()):
+    return CalibrationModel(chain, MeasurementSetup(kind="point", rotation_weight=1.0), terms)
+
+
+def _net(cls, chain, hidden=4, scale=0.0, seed=0, requires_grad=False):
+    F = gravity_features(chain, torch.zeros(1, chain.n_joints, dtype=torch.float64)).shape[-1]
+    n_out = chain.n_joints if cls is LearnedJointTerm else 3
+    g = torch.Generator().manual_seed(seed)
+    ws = [scale * torch.randn(a, b, generator=g, dtype=torch.float64) for a, b in ((F, hidden), (hidden, hidden),
+                                                                                 (hidden, n_out))]
+    bs = [scale * torch.randn(b, generator=g, dtype=torch.float64) for b in (hidden, hidden, n_out)]
+    net = cls(chain, ws, bs, torch.zeros(F, dtype=torch.float64), torch.ones(F, dtype=torch.float64), 1e-4)
+    if requires_grad:  # the stored weights are detached copies; make the leaves the net's own
+        net.weights = tuple(w.requires_grad_(True) for w in net.weights)
+        net.biases = tuple(b.requires_grad_(True) for b in net.biases)
+    return net
+
+
+def test_gravity_compliance_recovered_noise_free(ur10):
+    m = _point_model(ur10, (GravityCompliance(ur10),))
+    red = identifiable_parameters(m)
+    assert any(n.startswith("grav.") for n in red.kept)
+    g = torch.Generator().manual_seed(1)
+    truth = m.zeros()
+    idx = m.param_index(red.kept)
+    scale = torch.tensor([1e-4 if m.names[i].startswith("grav.") else 1e-3 for i in idx], dtype=torch.float64)
+    truth[idx] = scale * torch.randn(len(idx), generator=g, dtype=torch.float64)
+    q, q_new = _q(ur10, 60, 2), _q(ur10, 40, 3)
+    meas = m.predict(q, truth)[:, 0]
+    fit = identify(m, q, meas, red.kept, scaling="jac", ftol=1e-15, xtol=1e-15, gtol=1e-15, max_iter=50)
+    x = fit.errors[0]
+    grav = [i for i in idx if m.names[i].startswith("grav.")]
+    rel = ((x[grav] - truth[grav]) / truth[grav]).abs().max()
+    assert float(rel) < 1e-9
+    assert float((m.predict(q_new, x) - m.predict(q_new, truth)).abs().max()) < 1e-12
+
+
+def test_constant_harmonic_is_named_with_the_joint_offset(ur10):
+    h = JointHarmonics(ur10, joints=(1,), multiples=(0, 1))
+    assert h.names == ("harm.q2.c0", "harm.q2.s1", "harm.q2.c1")
+    m = _point_model(ur10, (h,))
+    red = identifiable_parameters(m)
+    assert "harm.q2.c0" in red.removed
+    group = red.groups[red.removed.index("harm.q2.c0")]
+    assert "dtheta2" in group
+    assert "harm.q2.s1" in red.kept and "harm.q2.c1" in red.kept
+    rep = identifiability(m, _q(ur10, 50, 4), scaling="jac")
+    assert any("harm.q2.c0" in d and "dtheta2" in d for d in rep.dependencies)
+
+
+def test_gradients_of_every_term_finite_at_zero(ur10):
+    q = torch.zeros(3, ur10.n_joints, dtype=torch.float64)
+    q[1, 1] = -math.pi / 2  # UR10's stretched-up configuration; q[2] = pi on every joint
+    q[2] = math.pi
+    q.requires_grad_(True)
+    nets = [_net(LearnedJointTerm, ur10, requires_grad=True), _net(LearnedCartesianTerm, ur10, requires_grad=True)]
+    terms = (GravityCompliance(ur10), JointHarmonics(ur10, multiples=(0, 1, 2))) + tuple(nets)
+    m = _point_model(ur10, terms)
+    x = m.zeros().requires_grad_(True)
+    out = m.predict(q, x).sum()
+    leaves = [q, x] + [t for n in nets for t in n.weights + n.biases]
+    grads = torch.autograd.grad(out, leaves, allow_unused=True)
+    for leaf, gr in zip(leaves, grads):
+        assert gr is not None and bool(torch.isfinite(gr).all())
+    assert float(grads[1].abs().sum()) > 0  # the term parameters do move the prediction
+    # every weight is zero: the hidden units are tanh(0) = 0, so the output biases carry the signal
+    assert float(grads[2 + 5].abs().sum()) > 0 and float(grads[2 + 6 + 5].abs().sum()) > 0
+
+
+def test_learned_terms_enter_predict_and_the_jacobian_residual_consistently(ur10):
+    q = _q(ur10, 7, 5)
+    for cls in (LearnedJointTerm, LearnedCartesianTerm):
+        net = _net(cls, ur10, scale=1.0, seed=6)
+        base, m = _point_model(ur10, (GravityCompliance(ur10),)), _point_model(ur10, (GravityCompliance(ur10), net))
+        assert m.names == base.names
+        x = 1e-4 * torch.randn(m.n_params, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+        meas = base.predict(q, x)[None]
+        d = (m.predict(q, x) - base.predict(q, x))[:, 0]
+        assert float(d.norm(dim=-1).min()) > 1e-7  # the net moves the prediction
+        if cls is LearnedCartesianTerm:
+            assert torch.allclose(d, net.cartesian_offset(q), atol=1e-15)
+        r = m.residual(q[None], x[None], meas)
+        r2, J = m.residual_and_jacobian(q[None], x[None], meas, list(range(5)))
+        assert torch.allclose(r, r2, atol=1e-14)
+
+
+def test_learned_term_switched_off_when_truth_is_geometric(ur10):
+    m = _point_model(ur10)
+    red = identifiable_parameters(m)
+    truth = m.zeros()
+    idx = m.param_index(red.kept)
+    truth[idx] = 1e-3 * torch.randn(len(idx), generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    q = _q(ur10, 80, 9)
+    noise = 5e-5 * torch.randn(80, 3, generator=torch.Generator().manual_seed(10), dtype=torch.float64)
+    meas = m.predict(q, truth)[:, 0] + noise
+    sel = select(ur10, m.setup, q, meas, physical=("none",), steps=150,
+                 nets={"kinds": ("joint", "cartesian"), "hidden": (4,), "weight_decay": (1e-5, 1e-3)})
+    assert sel["physical"] == "none"
+    assert sel["learned"] is None
+    assert sel["learned_off_reason"].startswith("switched off")
+    assert len(sel["learned_cv"]) == 4
+
+
+def test_learned_term_kept_when_truth_has_an_unmodelled_smooth_joint_error(ur10):
+    class Truth:  # a smooth gravity-like deflection of joint 3 that no physical candidate here has
+        names, cartesian_offset = (), None
+
+        def basis(self, q):
+            return torch.zeros(q.shape + (0,), dtype=q.dtype)
+
+        def joint_offset(self, q):
+            d = torch.zeros_like(q)
+            d[..., 2] = 4e-4 * torch.cos(q[..., 1] + q[..., 2])
+            return d
+
+    m = _point_model(ur10)
+    q = _q(ur10, 120, 11)
+    meas = _point_model(ur10, (Truth(),)).predict(q, m.zeros())[:, 0]
+    sel = select(ur10, m.setup, q, meas, physical=("none",), steps=300,
+                 nets={"kinds": ("joint",), "hidden": (4,), "weight_decay": (1e-4,)})
+    assert sel["learned"] == {"kind": "joint", "hidden": 4, "weight_decay": 1e-4}
+    row = sel["learned_cv"][0]
+    assert row["gain_mm"] > 0.3 * sel["baseline_cv_mm"]

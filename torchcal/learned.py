@@ -1,0 +1,395 @@
+"""Learned residuals with a physical inductive bias, selected by cross-validation, fitted with the geometry.
+
+Terms. A learned term is stored on the :class:`~torchcal.model.CalibrationModel` like any error
+term but has no parameters in ``x`` (``names == ()``, an empty basis); it is fixed while the LM runs:
+
+* :class:`LearnedJointTerm` -- per-joint corrections ``dq (..., n)`` rad as a smooth function of the
+  configuration (``joint_offset(q)``), added to the actual joint values like compliance would be;
+* :class:`LearnedCartesianTerm` -- a Cartesian offset of the measured point(s), m, in the robot base
+  frame (``cartesian_offset(q)``), the old ``ResidualMLP`` idea.
+
+Both are small tanh MLPs on *gravity-aligned* features (:func:`gravity_features`): the direction of
+gravity seen in the frame after every joint (for parallel joints these are sin/cos of their
+cumulative angles, which is what a gravity load depends on) and sin/cos of every joint angle (gear
+effects), standardised on the training data. The output layer starts at zero.
+
+Fit (:func:`fit_hybrid`, one objective: the LM's sum of squared residual rows, mm): the geometric and
+physical parameters by the batched LM (:func:`torchcal.identify.identify`); the network by Adam on
+the residual the LM leaves, linearised in the network output (``r + A o``, ``A`` the residual's
+derivative w.r.t. a joint offset -- central differences -- or the instrument rotation for a Cartesian
+offset); then the LM again with the network as a fixed offset, alternating until the cost stops
+falling.
+
+Selection (:func:`select`), on the training data only, ``folds``-fold cross-validation (the folds of
+:func:`torchcal.calibrate.calibrate`'s regularisation CV): physical term sets are compared by the
+held-out mean position error of per-fold LM fits (all folds one batch, held-out samples weighted 0);
+then every network candidate (kind x hidden size x weight decay) is trained per fold on what the
+chosen physical model leaves. A candidate is kept only when its mean CV gain over the simpler model
+exceeds ``z`` standard errors of the per-fold differences and ``min_rel_gain`` (0.5 %) of the
+simpler model's CV error; otherwise it is switched off and the
+selection says so.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from .kinematics import Chain, _elementary_frames
+from .model import CalibrationModel
+
+__all__ = ["gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "select", "fit_hybrid", "HybridFit",
+           "physical_candidates", "NET_GRID", "linearize"]
+
+# (kind, hidden) x weight decays tried by the selection
+NET_GRID = {"kinds": ("joint", "cartesian"), "hidden": (4, 16), "weight_decay": (1e-5, 1e-4, 1e-3)}
+OUT_SCALE = {"joint": 1e-4, "cartesian": 1e-4}  # rad / m per unit network output
+
+
+def gravity_features(chain: Chain, q: torch.Tensor, gravity=(0.0, 0.0, -1.0)) -> torch.Tensor:
+    """``(..., 5 n)``: gravity's direction in the frame after every joint (3 each, nominal chain) and
+    ``sin q_j, cos q_j``. Smooth everywhere (no square roots, no atan2)."""
+    Rs, _, (R_end, _) = _elementary_frames(chain, q, None)
+    g = torch.tensor(gravity, dtype=q.dtype)
+    out = []
+    for k, e in enumerate(chain.elementaries):
+        if e.joint is not None:
+            R = Rs[k + 1] if k + 1 < len(Rs) else R_end
+            out.append((R.transpose(-1, -2) @ g).expand(q.shape[:-1] + (3,)))
+    return torch.cat(out + [torch.sin(q), torch.cos(q)], -1)
+
+
+class _Net:
+    """A tanh MLP ``features -> out``: weights ``W_i (a, b)``, biases ``(b,)``, fixed (no gradients kept)."""
+
+    def __init__(self, chain, weights, biases, mean, std, out_scale, gravity=(0.0, 0.0, -1.0), lo=None, hi=None):
+        self.chain = chain
+        # standardised features are clamped to the training range: outside it the net stays flat
+        # instead of extrapolating (Series B's configurations lie partly outside Series C's)
+        self.lo = None if lo is None else lo.detach()
+        self.hi = None if hi is None else hi.detach()
+        self.weights = tuple(w.detach() for w in weights)
+        self.biases = tuple(b.detach() for b in biases)
+        self.mean, self.std = mean.detach(), std.detach()
+        self.out_scale = float(out_scale)
+        self.gravity = tuple(gravity)
+        self.names = ()
+
+    @property
+    def hidden(self) -> int:
+        return self.weights[0].shape[1]
+
+    def basis(self, q: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(q.shape + (0,), dtype=q.dtype)
+
+    def output(self, q: torch.Tensor) -> torch.Tensor:
+        h = (gravity_features(self.chain, q, self.gravity) - self.mean) / self.std
+        if self.lo is not None:
+            h = torch.maximum(torch.minimum(h, self.hi.to(q.dtype)), self.lo.to(q.dtype))
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = h @ w.to(q.dtype) + b.to(q.dtype)
+            if i < len(self.weights) - 1:
+                h = torch.tanh(h)
+        return self.out_scale * h
+
+    def __repr__(self):
+        return f"{type(self).__name__}(hidden={self.hidden}, depth={len(self.weights) - 1})"
+
+
+class LearnedJointTerm(_Net):
+    """Learned per-joint corrections, rad: ``joint_offset(q (..., n)) -> (..., n)`` (module docstring)."""
+
+    kind = "joint"
+    cartesian_offset = None
+
+    def joint_offset(self, q):
+        return self.output(q)
+
+
+class LearnedCartesianTerm(_Net):
+    """Learned Cartesian offset of the measured point, m, robot base frame: ``cartesian_offset(q) -> (..., 3)``."""
+
+    kind = "cartesian"
+    joint_offset = None
+
+    def cartesian_offset(self, q):
+        return self.output(q)
+
+
+class _Shift:
+    """A fixed joint offset per sample (for the finite-difference linearisation)."""
+
+    names = ()
+    cartesian_offset = None
+
+    def __init__(self, dq):
+        self.dq = dq
+
+    def basis(self, q):
+        return torch.zeros(q.shape + (0,), dtype=q.dtype)
+
+    def joint_offset(self, q):
+        return self.dq
+
+
+def _samples(model, meas):
+    return meas.unsqueeze(-2) if model.kind == "point" else meas
+
+
+def linearize(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, meas: torch.Tensor, kind: str = "joint",
+              step: float = 1e-6):
+    """Residual rows ``r (B, N, R)`` and ``A (B, N, R, n_out)`` (both mm) with ``r + A o`` the residual
+    after a joint offset (``kind="joint"``, ``o`` rad) or a base-frame Cartesian offset (``o`` m).
+    ``q (N, n)``, ``x (B, P)``, ``meas`` as identify takes it (one problem's, shared)."""
+    B, N = x.shape[0], q.shape[0]
+    qb = q.expand(B, N, q.shape[-1]).contiguous()
+    mb = _samples(model, meas).expand((B,) + _samples(model, meas).shape)
+    R = model.setup.rows_per_sample
+    r = 1e3 * model.residual(qb, x, mb).reshape(B, N, R)
+    if kind == "cartesian":
+        Ri = torch.eye(3, dtype=q.dtype) if model.setup.instrument is None else model.setup.instrument[:3, :3].to(q.dtype)
+        A = torch.zeros(R, 3, dtype=q.dtype)
+        K = 1 if model.kind == "pose" else R // 3
+        for k in range(K):
+            A[3 * k:3 * k + 3] = 1e3 * Ri
+        return r, A.expand(B, N, R, 3)
+    cols = []
+    for j in range(q.shape[-1]):
+        d = torch.zeros_like(qb)
+        d[..., j] = step
+        rp = model.with_terms(_Shift(d)).residual(qb, x, mb)
+        rm = model.with_terms(_Shift(-d)).residual(qb, x, mb)
+        cols.append(1e3 * (rp - rm).reshape(B, N, R) / (2 * step))
+    return r, torch.stack(cols, -1)
+
+
+def _pos_err(rows: torch.Tensor, kind: str) -> torch.Tensor:
+    """Per-sample position error (same units as rows) from residual rows ``(..., N, R)``."""
+    if kind == "pose":
+        return rows[..., :3].norm(dim=-1)
+    return rows.reshape(rows.shape[:-1] + (-1, 3)).norm(dim=-1).pow(2).mean(-1).sqrt()
+
+
+def physical_candidates(chain: Chain, names: Sequence[str] = ("none", "gravity", "gravity+harmonics")) -> dict:
+    """Named sets of physical terms, simplest first: ``none``, ``gravity``
+    (:class:`~torchcal.nongeometric.GravityCompliance`), ``gravity+harmonics`` (+ once/twice-per-turn
+    :class:`~torchcal.nongeometric.JointHarmonics` of every revolute joint)."""
+    from .nongeometric import GravityCompliance, JointHarmonics
+
+    table = {"none": lambda: (), "gravity": lambda: (GravityCompliance(chain),),
+             "gravity+harmonics": lambda: (GravityCompliance(chain), JointHarmonics(chain))}
+    return {n: table[n]() for n in names}
+
+
+def _folds(N, folds, seed):
+    perm = torch.randperm(N, generator=torch.Generator().manual_seed(seed))
+    size = N // folds
+    return [perm[k * size:(k + 1) * size] for k in range(folds)]
+
+
+def _gain(err_c, err_base):
+    """Mean CV gain (base - candidate) and its standard error over folds."""
+    d = err_base - err_c
+    K = d.shape[0]
+    return float(d.mean()), float(d.std(unbiased=True) / math.sqrt(K)) if K > 1 else float("inf")
+
+
+def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical=("none", "gravity",
+           "gravity+harmonics"), nets: dict | None = None, folds: int = 5, seed: int = 0, z: float = 1.0,
+           prior_weight: float = 0.0, max_iter: int = 100, steps: int = 400,
+           min_rel_gain: float = 0.005) -> dict:
+    """Which physical terms and which learned term pay, by ``folds``-fold CV on the training data
+    (module docstring). Returns the selection dict: ``physical`` (the kept set's name), ``learned``
+    (``None`` or ``{"kind", "hidden", "weight_decay"}``), ``learned_off_reason``, and the CV tables
+    ``physical_cv`` / ``learned_cv`` (mean held-out position error, mm, per candidate; gains and their
+    standard errors)."""
+    from .identifiability import identifiable_parameters
+    from .identify import identify
+
+    nets = NET_GRID if nets is None else nets
+    N = q.shape[0]
+    test = _folds(N, folds, seed)
+    W = torch.ones(folds, N, dtype=q.dtype)
+    for k, t in enumerate(test):
+        W[k, t] = 0.0
+    Tm = 1.0 - W  # held-out masks
+    ntest = Tm.sum(-1)
+    qK = q.expand(folds, *q.shape).contiguous()
+    mK = meas.expand((folds,) + meas.shape).contiguous()
+    sets = physical_candidates(chain, physical)
+    fits, errs = {}, {}
+    for name, terms in sets.items():
+        m = CalibrationModel(chain, setup, terms)
+        params = identifiable_parameters(m).kept
+        # every fold starts from the fit on all training samples (a start only: each fold converges to its
+        # own optimum, its held-out samples weighted 0) -- a few LM iterations instead of a dozen
+        full = identify(m, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter)
+        fit = identify(m, qK, mK, params, scaling="jac", sample_weights=W, prior_weight=prior_weight,
+                       max_iter=max_iter, errors0=full.errors[0])
+        rows = m.residual(qK, fit.errors, _samples(m, mK)).reshape(folds, N, -1) * 1e3
+        e = _pos_err(rows, m.kind)
+        errs[name] = (e * Tm).sum(-1) / ntest  # (folds,) mm
+        fits[name] = (m, fit)
+    # physical: walk from the simplest; a richer set replaces the current one only when it pays
+    chosen = list(sets)[0]
+    phys_table = []
+    for name in sets:
+        g, se = _gain(errs[name], errs[chosen]) if name != chosen else (0.0, 0.0)
+        keep = name != chosen and g > z * se and g > min_rel_gain * float(errs[chosen].mean())
+        phys_table.append({"terms": name, "cv_mean_mm": float(errs[name].mean()), "gain_mm": g, "se_mm": se,
+                           "vs": chosen, "kept": keep or name == list(sets)[0]})
+        if keep:
+            chosen = name
+    for row in phys_table:
+        row["chosen"] = row["terms"] == chosen
+    # learned terms on top of the chosen physical model
+    m, fit = fits[chosen]
+    feats_all = gravity_features(chain, q)
+    base = errs[chosen]
+    net_table, best = [], None
+    for kind in nets["kinds"]:
+        r, A = linearize(m, q, fit.errors, meas, kind)
+        A = A * OUT_SCALE[kind]  # the network's output is in units of OUT_SCALE (as the stored term applies it)
+        wds = torch.tensor(nets["weight_decay"], dtype=q.dtype)
+        Gw = len(wds)
+        for hidden in nets["hidden"]:
+            # features standardised on each fold's training samples
+            mu = torch.stack([(feats_all * W[k, :, None]).sum(0) / W[k].sum() for k in range(folds)])
+            sd = torch.stack([(((feats_all - mu[k]) ** 2) * W[k, :, None]).sum(0) / W[k].sum() for k in range(folds)]).sqrt()
+            sd = torch.where(sd > 1e-9, sd, torch.full_like(sd, float("inf")))
+            # one batch: fold-major, weight decay minor
+            X = (feats_all[None] - mu[:, None]) / sd[:, None]  # (folds, N, F)
+            big = torch.finfo(X.dtype).max
+            lo = torch.where(W[..., None] > 0, X, torch.full_like(X, big)).amin(1, keepdim=True)
+            hi = torch.where(W[..., None] > 0, X, torch.full_like(X, -big)).amax(1, keepdim=True)
+            X = torch.maximum(torch.minimum(X, hi), lo).repeat_interleave(Gw, 0)  # (folds*Gw, N, F)
+            Wf = _train_batched(X, A.repeat_interleave(Gw, 0), r.repeat_interleave(Gw, 0),
+                                W.repeat_interleave(Gw, 0), hidden, wds.repeat(folds), steps=steps, seed=seed)
+            res = r.repeat_interleave(Gw, 0) + (A.repeat_interleave(Gw, 0) @ Wf[..., None])[..., 0]
+            e = _pos_err(res, m.kind).reshape(folds, Gw, N)
+            e = (e * Tm[:, None]).sum(-1) / ntest[:, None]  # (folds, Gw)
+            for i, wd in enumerate(nets["weight_decay"]):
+                g, se = _gain(e[:, i], base)
+                row = {"kind": kind, "hidden": hidden, "weight_decay": wd, "cv_mean_mm": float(e[:, i].mean()),
+                       "gain_mm": g, "se_mm": se}
+                net_table.append(row)
+                if best is None or row["cv_mean_mm"] < best["cv_mean_mm"]:
+                    best = row
+    learned, reason = None, None
+    if best is not None and best["gain_mm"] > z * best["se_mm"] and best["gain_mm"] > min_rel_gain * float(base.mean()):
+        learned = {k: best[k] for k in ("kind", "hidden", "weight_decay")}
+    elif best is not None:
+        reason = (f"switched off: best candidate ({best['kind']}, hidden {best['hidden']}, weight decay "
+                  f"{best['weight_decay']:g}) gains {best['gain_mm'] * 1e3:.1f} um in CV, not more than "
+                  f"{z:g} x its fold-to-fold standard error {best['se_mm'] * 1e3:.1f} um and "
+                  f"{min_rel_gain:.1%} of the CV error without it")
+    return {"physical": chosen, "physical_cv": phys_table, "learned": learned, "learned_off_reason": reason,
+            "learned_cv": net_table, "baseline_cv_mm": float(base.mean()), "folds": folds, "z": z,
+            "min_rel_gain": min_rel_gain}
+
+
+def _train_batched(X, A, r, w, hidden, wd, *, steps, seed, init=None):
+    """:func:`_train_nets` with per-problem features ``X (G, N, F)``; returns the outputs ``(G, N, n_out)``."""
+    return _train_core(X, A, r, w, hidden, wd, steps=steps, seed=seed, init=init)[2]
+
+
+def _train_core(X, A, r, w, hidden, wd, *, steps, seed, init=None, lr=2e-2):
+    G, N, F = X.shape
+    n_out = A.shape[-1]
+    dt = X.dtype
+    if init is None:
+        gen = torch.Generator().manual_seed(seed)
+        W = [torch.randn(G, F, hidden, generator=gen, dtype=dt) * math.sqrt(1.0 / F),
+             torch.randn(G, hidden, hidden, generator=gen, dtype=dt) * math.sqrt(1.0 / hidden),
+             torch.zeros(G, hidden, n_out, dtype=dt)]
+        b = [torch.zeros(G, 1, hidden, dtype=dt), torch.zeros(G, 1, hidden, dtype=dt),
+             torch.zeros(G, 1, n_out, dtype=dt)]
+    else:
+        W, b = [t.clone() for t in init[0]], [t.clone() for t in init[1]]
+    for t in W + b:
+        t.requires_grad_(True)
+    opt = torch.optim.Adam(W + b, lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    wn = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+
+    def forward():
+        h = X
+        for i in range(3):
+            h = torch.baddbmm(b[i], h, W[i])
+            if i < 2:
+                h = torch.tanh(h)
+        return h
+
+    for _ in range(steps):
+        opt.zero_grad()
+        res = r + (A @ forward()[..., None])[..., 0]
+        loss = (res.pow(2).sum(-1) * wn).sum(-1) + wd * sum((t * t).sum((1, 2)) for t in W)
+        loss.sum().backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        out = forward()
+    return [t.detach() for t in W], [t.detach() for t in b], out
+
+
+@dataclass(frozen=True)
+class HybridFit:
+    """Outcome of :func:`fit_hybrid`: the model (physical terms + the learned term, if any), the
+    identified parameters, the last LM fit (network fixed), the cost history (m^2, one entry per LM)
+    and the selection."""
+
+    model: CalibrationModel
+    params: tuple
+    fit: object
+    reduction: object
+    history: tuple
+    selection: dict
+
+
+def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selection: dict, *,
+               prior_weight: float = 0.0, max_iter: int = 100, rounds: int = 4, steps: int = 400, seed: int = 0,
+               rtol: float = 1e-4) -> HybridFit:
+    """Fit the selected model on all of ``q, meas``: LM; then (with a learned term) alternately the
+    network on the linearised residual the LM leaves and the LM with the network as a fixed offset,
+    until the cost falls by less than ``rtol`` (relative) or after ``rounds`` rounds."""
+    from .identifiability import identifiable_parameters
+    from .identify import identify
+
+    terms = physical_candidates(chain, (selection["physical"],))[selection["physical"]]
+    m0 = CalibrationModel(chain, setup, terms)
+    reduction = identifiable_parameters(m0)
+    params = reduction.kept
+    fit = identify(m0, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter, return_jac=True)
+    history = [float(fit.cost[0])]
+    spec = selection.get("learned")
+    if not spec:
+        return HybridFit(m0, params, fit, reduction, tuple(history), selection)
+    kind, hidden, wd = spec["kind"], int(spec["hidden"]), float(spec["weight_decay"])
+    feats = gravity_features(chain, q)
+    mu, sd = feats.mean(0), feats.std(0, unbiased=False)
+    sd = torch.where(sd > 1e-9, sd, torch.full_like(sd, float("inf")))
+    X = ((feats - mu) / sd)[None]
+    w = torch.ones(1, q.shape[0], dtype=q.dtype)
+    cls = LearnedJointTerm if kind == "joint" else LearnedCartesianTerm
+    best_model, best_fit, init = m0, fit, None
+    for _ in range(rounds):
+        r, A = linearize(m0, q, best_fit.errors[:1], meas, kind)
+        A = A * OUT_SCALE[kind]
+        Wt, bt, _ = _train_core(X, A, r, w, hidden, torch.tensor([wd], dtype=q.dtype), steps=steps, seed=seed,
+                                init=init)
+        init = (Wt, bt)
+        net = cls(chain, [t[0] for t in Wt], [t[0, 0] for t in bt], mu, sd, OUT_SCALE[kind], lo=X[0].amin(0),
+                  hi=X[0].amax(0))
+        m1 = m0.with_terms(net)
+        fit1 = identify(m1, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter,
+                        return_jac=True, errors0=best_fit.errors[0])
+        history.append(float(fit1.cost[0]))
+        improved = float(fit1.cost[0]) < float(best_fit.cost[0]) * (1 - rtol)
+        if float(fit1.cost[0]) < float(best_fit.cost[0]):
+            best_model, best_fit = m1, fit1
+        if not improved:
+            break
+    return HybridFit(best_model, params, best_fit, reduction, tuple(history), selection)
