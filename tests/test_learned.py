@@ -150,3 +150,40 @@ def test_learned_term_kept_when_truth_has_an_unmodelled_smooth_joint_error(ur10)
     assert sel["learned"] == {"kind": "joint", "hidden": 4, "weight_decay": 1e-4}
     row = sel["learned_cv"][0]
     assert row["gain_mm"] > 0.3 * sel["baseline_cv_mm"]
+
+
+def test_periodic_terms_only_for_joints_whose_readings_span_a_turn():
+    from torchcal.builders import dh_chain
+    from torchcal.learned import periodic_joints, physical_candidates
+
+    ch = dh_chain([(0, 0.1, 0.2, 1.5707963267948966), (0, 0, 0.3, 0), (0, 0, 0.2, 0)], tool=(0.05, 0, 0))
+    q = torch.zeros(50, 3, dtype=torch.float64)
+    q[:, 0] = torch.linspace(-1.0, 1.2, 50)     # 2.2 rad: part of a turn (as joint 1 in the UR10's Series C)
+    q[:, 1] = torch.linspace(-3.2, 3.2, 50)     # a whole turn
+    q[:, 2] = torch.linspace(0.0, 3.3, 50)      # half a turn: enough for the second harmonic only
+    assert periodic_joints(ch, q) == (1,)
+    assert periodic_joints(ch, q, multiple=2) == (1, 2)
+    terms = physical_candidates(ch, ("gravity+harmonics",), q)["gravity+harmonics"]
+    harm = [t for t in terms if type(t).__name__ == "JointHarmonics"][0]
+    assert harm.joints == (1,)
+
+
+def test_a_learned_term_fades_far_from_its_training_data():
+    from torchcal.builders import dh_chain
+    from torchcal.learned import LearnedCartesianTerm, gravity_features
+
+    ch = dh_chain([(0, 0.1, 0.2, 1.5707963267948966), (0, 0, 0.3, 0), (0, 0, 0.2, 0)], tool=(0.05, 0, 0))
+    g = torch.Generator().manual_seed(0)
+    q_train = 0.3 * torch.rand(200, 3, generator=g, dtype=torch.float64)
+    f = gravity_features(ch, q_train)
+    mu, sd = f.mean(0), f.std(0).clamp_min(1e-9)
+    X = (f - mu) / sd
+    W = [torch.randn(X.shape[1], 4, generator=g, dtype=torch.float64), torch.randn(4, 3, generator=g, dtype=torch.float64)]
+    b = [torch.zeros(4, dtype=torch.float64), torch.ones(3, dtype=torch.float64)]
+    net = LearnedCartesianTerm(ch, W, b, mu, sd, 1e-4, support=X)
+    assert torch.allclose(net.trust(X[:5]), torch.ones(5, dtype=torch.float64), rtol=0, atol=1e-12)  # in full
+    q_far = torch.full((5, 3), 2.5, dtype=torch.float64)
+    X_far = (gravity_features(ch, q_far) - mu) / sd
+    assert float(net.trust(X_far).max()) < 1e-6                  # another part of the workspace: faded out
+    raw = LearnedCartesianTerm(ch, W, b, mu, sd, 1e-4)           # the same net without a support set
+    assert torch.allclose(net.cartesian_offset(q_far), raw.cartesian_offset(q_far) * net.trust(X_far)[:, None])

@@ -317,7 +317,7 @@ def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust,
     sel = select(chain, setup, q, meas, folds=folds, seed=seed, prior_weight=reg, max_iter=max_iter)
     cv_table = ()
     if regularization == "cv":
-        m = CalibrationModel(chain, setup, physical_candidates(chain, (sel["physical"],))[sel["physical"]])
+        m = CalibrationModel(chain, setup, physical_candidates(chain, (sel["physical"],), q)[sel["physical"]])
         params = identifiable_parameters(m).kept
         reg, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter)
     hf = fit_hybrid(chain, setup, q, meas, sel, prior_weight=reg, max_iter=max_iter, seed=seed)

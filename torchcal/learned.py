@@ -47,11 +47,26 @@ __all__ = ["gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "sele
 # (kind, hidden) x weight decays tried by the selection
 NET_GRID = {"kinds": ("joint", "cartesian"), "hidden": (4, 16), "weight_decay": (1e-5, 1e-4, 1e-3)}
 OUT_SCALE = {"joint": 1e-4, "cartesian": 1e-4}  # rad / m per unit network output
+TRUST_REACH = 3.0  # the learned output fades beyond ~3 median nearest-neighbour spacings from the data
 
 
-def gravity_features(chain: Chain, q: torch.Tensor, gravity=(0.0, 0.0, -1.0)) -> torch.Tensor:
-    """``(..., 5 n)``: gravity's direction in the frame after every joint (3 each, nominal chain) and
-    ``sin q_j, cos q_j``. Smooth everywhere (no square roots, no atan2)."""
+def periodic_joints(chain: Chain, q: torch.Tensor, multiple: int = 1) -> tuple[int, ...]:
+    """Revolute joints whose readings in ``q (N, n)`` span a whole period ``2 pi / multiple``.
+
+    A periodic function of a joint angle (a gear harmonic, a ``sin q_j`` feature) is pinned down by
+    the data only over the range they cover; fitted on a part of a turn it extrapolates freely (the
+    UR10's Series C covers 2.2 rad of joint 1; Series B lies outside it, where harmonics fitted on C
+    add 9.8 mm). Such joints get no periodic terms."""
+    span = (q.amax(0) - q.amin(0)).tolist() if q.shape[0] else [0.0] * chain.n_joints
+    rev = {e.joint for e in chain.elementaries if e.joint is not None and e.is_rotation}
+    return tuple(j for j in range(chain.n_joints) if j in rev and span[j] >= 2 * math.pi / multiple - 1e-9)
+
+
+def gravity_features(chain: Chain, q: torch.Tensor, gravity=(0.0, 0.0, -1.0),
+                     trig_joints: Sequence[int] | None = None) -> torch.Tensor:
+    """``(..., 3 n + 2 m)``: gravity's direction in the frame after every joint (3 each, nominal chain)
+    and ``sin q_j, cos q_j`` of the ``m`` joints ``trig_joints`` (default all; the learned terms use
+    :func:`periodic_joints` of their training data). Smooth everywhere (no square roots, no atan2)."""
     Rs, _, (R_end, _) = _elementary_frames(chain, q, None)
     g = torch.tensor(gravity, dtype=q.dtype)
     out = []
@@ -59,14 +74,28 @@ def gravity_features(chain: Chain, q: torch.Tensor, gravity=(0.0, 0.0, -1.0)) ->
         if e.joint is not None:
             R = Rs[k + 1] if k + 1 < len(Rs) else R_end
             out.append((R.transpose(-1, -2) @ g).expand(q.shape[:-1] + (3,)))
-    return torch.cat(out + [torch.sin(q), torch.cos(q)], -1)
+    qt = q if trig_joints is None else q[..., list(trig_joints)]
+    return torch.cat(out + [torch.sin(qt), torch.cos(qt)], -1)
 
 
 class _Net:
     """A tanh MLP ``features -> out``: weights ``W_i (a, b)``, biases ``(b,)``, fixed (no gradients kept)."""
 
-    def __init__(self, chain, weights, biases, mean, std, out_scale, gravity=(0.0, 0.0, -1.0), lo=None, hi=None):
+    def __init__(self, chain, weights, biases, mean, std, out_scale, gravity=(0.0, 0.0, -1.0), lo=None, hi=None,
+                 trig_joints=None, support=None, reach: float = TRUST_REACH):
         self.chain = chain
+        self.trig_joints = None if trig_joints is None else tuple(trig_joints)
+        # trust region: the output fades as exp(-d^2 / (2 h^2)) with the distance d of a configuration's
+        # standardised features to the nearest training sample, h = reach x the training samples' median
+        # nearest-neighbour distance -- near the data the net applies in full, far from it (another part
+        # of the workspace) the model falls back to its physical terms instead of extrapolating
+        self.support = None if support is None else support.detach()
+        self.bandwidth = None
+        if self.support is not None and self.support.shape[0] > 1:
+            d = torch.cdist(self.support, self.support)
+            d.fill_diagonal_(float("inf"))
+            self.bandwidth = float(reach * d.min(-1).values.median())
+        self._last = (None, None)
         # standardised features are clamped to the training range: outside it the net stays flat
         # instead of extrapolating (Series B's configurations lie partly outside Series C's)
         self.lo = None if lo is None else lo.detach()
@@ -85,15 +114,28 @@ class _Net:
     def basis(self, q: torch.Tensor) -> torch.Tensor:
         return torch.zeros(q.shape + (0,), dtype=q.dtype)
 
+    def trust(self, h: torch.Tensor) -> torch.Tensor:
+        """``(...,)`` in (0, 1]: how far standardised features ``h (..., F)`` lie from the training samples."""
+        if self.bandwidth is None or self.bandwidth <= 0:
+            return torch.ones(h.shape[:-1], dtype=h.dtype)
+        flat = h.reshape(-1, h.shape[-1])
+        d = torch.cat([torch.cdist(c, self.support.to(h.dtype)).min(-1).values for c in flat.split(4096)])
+        return torch.exp(-0.5 * (d / self.bandwidth) ** 2).reshape(h.shape[:-1])
+
     def output(self, q: torch.Tensor) -> torch.Tensor:
-        h = (gravity_features(self.chain, q, self.gravity) - self.mean) / self.std
+        if self._last[0] is q:  # the solver evaluates the same readings many times
+            return self._last[1]
+        h = (gravity_features(self.chain, q, self.gravity, self.trig_joints) - self.mean) / self.std
+        w = self.trust(h)
         if self.lo is not None:
             h = torch.maximum(torch.minimum(h, self.hi.to(q.dtype)), self.lo.to(q.dtype))
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = h @ w.to(q.dtype) + b.to(q.dtype)
+        for i, (wt, b) in enumerate(zip(self.weights, self.biases)):
+            h = h @ wt.to(q.dtype) + b.to(q.dtype)
             if i < len(self.weights) - 1:
                 h = torch.tanh(h)
-        return self.out_scale * h
+        out = self.out_scale * h * w[..., None]
+        self._last = (q, out)
+        return out
 
     def __repr__(self):
         return f"{type(self).__name__}(hidden={self.hidden}, depth={len(self.weights) - 1})"
@@ -173,14 +215,19 @@ def _pos_err(rows: torch.Tensor, kind: str) -> torch.Tensor:
     return rows.reshape(rows.shape[:-1] + (-1, 3)).norm(dim=-1).pow(2).mean(-1).sqrt()
 
 
-def physical_candidates(chain: Chain, names: Sequence[str] = ("none", "gravity", "gravity+harmonics")) -> dict:
+def physical_candidates(chain: Chain, names: Sequence[str] = ("none", "gravity", "gravity+harmonics"),
+                        q: torch.Tensor | None = None) -> dict:
     """Named sets of physical terms, simplest first: ``none``, ``gravity``
     (:class:`~torchcal.nongeometric.GravityCompliance`), ``gravity+harmonics`` (+ once/twice-per-turn
-    :class:`~torchcal.nongeometric.JointHarmonics` of every revolute joint)."""
+    :class:`~torchcal.nongeometric.JointHarmonics` of the joints whose training readings ``q`` span a
+    whole turn, :func:`periodic_joints`; every revolute joint when ``q`` is None)."""
     from .nongeometric import GravityCompliance, JointHarmonics
 
-    table = {"none": lambda: (), "gravity": lambda: (GravityCompliance(chain),),
-             "gravity+harmonics": lambda: (GravityCompliance(chain), JointHarmonics(chain))}
+    def harmonics():
+        joints = None if q is None else periodic_joints(chain, q)
+        return (GravityCompliance(chain),) + ((JointHarmonics(chain, joints=joints),) if joints != () else ())
+
+    table = {"none": lambda: (), "gravity": lambda: (GravityCompliance(chain),), "gravity+harmonics": harmonics}
     return {n: table[n]() for n in names}
 
 
@@ -219,7 +266,7 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
     ntest = Tm.sum(-1)
     qK = q.expand(folds, *q.shape).contiguous()
     mK = meas.expand((folds,) + meas.shape).contiguous()
-    sets = physical_candidates(chain, physical)
+    sets = physical_candidates(chain, physical, q)
     fits, errs = {}, {}
     for name, terms in sets.items():
         m = CalibrationModel(chain, setup, terms)
@@ -247,7 +294,8 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
         row["chosen"] = row["terms"] == chosen
     # learned terms on top of the chosen physical model
     m, fit = fits[chosen]
-    feats_all = gravity_features(chain, q)
+    trig = periodic_joints(chain, q)
+    feats_all = gravity_features(chain, q, trig_joints=trig)
     base = errs[chosen]
     net_table, best = [], None
     for kind in nets["kinds"]:
@@ -358,7 +406,7 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
     from .identifiability import identifiable_parameters
     from .identify import identify
 
-    terms = physical_candidates(chain, (selection["physical"],))[selection["physical"]]
+    terms = physical_candidates(chain, (selection["physical"],), q)[selection["physical"]]
     m0 = CalibrationModel(chain, setup, terms)
     reduction = identifiable_parameters(m0)
     params = reduction.kept
@@ -368,7 +416,8 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
     if not spec:
         return HybridFit(m0, params, fit, reduction, tuple(history), selection)
     kind, hidden, wd = spec["kind"], int(spec["hidden"]), float(spec["weight_decay"])
-    feats = gravity_features(chain, q)
+    trig = periodic_joints(chain, q)
+    feats = gravity_features(chain, q, trig_joints=trig)
     mu, sd = feats.mean(0), feats.std(0, unbiased=False)
     sd = torch.where(sd > 1e-9, sd, torch.full_like(sd, float("inf")))
     X = ((feats - mu) / sd)[None]
@@ -382,7 +431,7 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
                                 init=init)
         init = (Wt, bt)
         net = cls(chain, [t[0] for t in Wt], [t[0, 0] for t in bt], mu, sd, OUT_SCALE[kind], lo=X[0].amin(0),
-                  hi=X[0].amax(0))
+                  hi=X[0].amax(0), trig_joints=trig, support=X[0])
         m1 = m0.with_terms(net)
         fit1 = identify(m1, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter,
                         return_jac=True, errors0=best_fit.errors[0])
