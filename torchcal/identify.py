@@ -200,15 +200,20 @@ def identify(
     def data_rows(x, sel):
         return MM * m.residual(q_[sel], _full_errors(e0[sel], cols, x), meas_[sel])
 
+    # a bare chain (no setup frames, no terms) takes the chain's own kernels directly
+    chain_only = not m.terms and m.wrapped is m.chain and m.kind in ("point", "pose")
+
     def data_jac(x, sel):
         q_s, m_s, e_s = q_[sel], meas_[sel], _full_errors(e0[sel], cols, x)
-        if jacobian == "autograd":
+        if jacobian == "autograd" and not chain_only:
             return m.residual_and_jacobian(q_s, e_s, m_s, col_list, out_scale=MM)
         out, J = _tcp_and_jacobian(m.chain, q_s, e_s.unsqueeze(-2), col_list, jacobian, m.kind == "pose",
                                    out_scale=MM)
         if m.kind == "pose":
             R, p = out
-            r = torch.cat([p - m_s[..., :3, 3], orientation_error(R, m_s[..., :3, :3])], -1)
+            w = m.setup.rotation_weight
+            r = torch.cat([p - m_s[..., :3, 3], w * orientation_error(R, m_s[..., :3, :3])], -1)
+            J = torch.cat([J[..., :3, :], w * J[..., 3:, :]], -2)
         else:
             r = out - m_s[..., 0, :]
         return MM * r.flatten(1), J.reshape(x.shape[0], n_eq, P)
