@@ -33,7 +33,8 @@ from pathlib import Path
 import torch
 
 from .errors import ShapeError, check_choice
-from .kinematics import Chain, Elementary, Link, _apply, _identity
+from .kinematics import Chain, Elementary, Link
+from . import _kernels as kernels
 
 __all__ = ["dh_chain", "urdf_chain", "export_urdf", "load_robot", "URDFError"]
 
@@ -229,12 +230,12 @@ def urdf_chain(urdf: str | Path, tip: str, *, base: str | None = None, tool: Seq
 def _origin_of(chain: Chain, link: Link, errors: torch.Tensor):
     """The corrected URDF origin of a link built by :func:`urdf_chain`: every elementary of the link
     at joint value zero, errors folded in (a joint offset becomes a turn about the joint axis)."""
-    R, p = _identity(torch.Size(), torch.float64, None)
+    R, p = kernels.identity(torch.Size(), torch.float64, None)
     for el in link.elementaries:
         v = torch.tensor(el.nominal, dtype=torch.float64)
         if el.error is not None:
             v = v + errors[chain.error_names.index(el.error)]
-        R, p = _apply(R, p, el, v)
+        R, p = kernels.apply(R, p, el, v)
     return R, p
 
 

@@ -28,7 +28,8 @@ import torch
 
 from .identifiability import analyze, extreme_scaling, identifiable_parameters, prune
 from .identify import identify
-from .kinematics import _tcp, random_configurations
+from .kinematics import random_configurations
+from . import _kernels as kernels
 from .plan import Plan, plan_poses
 from .robots import puma560_params
 from .scenario import PRUNING_SPECS, RANDOM, CampaignConfig, Scenario, derive_seed, parse_model
@@ -120,7 +121,7 @@ def campaign_plans(scenario: Scenario, config: CampaignConfig, chain=None):
         if key not in cache:
             if box is None:
                 q = random_configurations(chain, m, torch.Generator().manual_seed(seed))
-                cache[key] = Plan(points=_tcp(chain, q, None), q=q, box=None, seed=seed)
+                cache[key] = Plan(points=kernels.tcp(chain, q, None), q=q, box=None, seed=seed)
             else:
                 cache[key] = plan_poses(chain, box, m, seed=seed, layers=scenario.layers)
         return cache[key]
@@ -239,10 +240,10 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     evals = {}
     for region, ep in eval_plans.items():
         actual = move(chain, ep.q, truth, dq_eval[region])  # (T, n_e, 3)
-        pred = _tcp(chain, ep.q, est[:, :, None, :])  # (T, K, n_e, 3)
+        pred = kernels.tcp(chain, ep.q, est[:, :, None, :])  # (T, K, n_e, 3)
         after = (actual[:, None] - pred).norm(dim=-1) * 1e3
-        before = (actual - _tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
-        floor = (actual - _tcp(chain, ep.q, truth[:, None, :])).norm(dim=-1) * 1e3
+        before = (actual - kernels.tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
+        floor = (actual - kernels.tcp(chain, ep.q, truth[:, None, :])).norm(dim=-1) * 1e3
         evals[region] = after
         vals = {
             "after_mean": after.mean(-1), "after_max": after.amax(-1), "after_rms": after.pow(2).mean(-1).sqrt(),
@@ -407,7 +408,7 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
         pred = fit.predict(model, ep.q).reshape(trials, K, ep.n, 3)
         after = (actual[:, None] - pred).norm(dim=-1) * 1e3
         floor = (actual - model.tcp(ep.q, e_true, th_true)).norm(dim=-1) * 1e3
-        before = (actual - _tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
+        before = (actual - kernels.tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
         fitted = (meas.repeat_interleave(K, 0) - fit.predict(model, plan.q)).norm(dim=-1).reshape(trials, K, n) * 1e3
         status = fit.solver.status.reshape(trials, K)
         for t in range(trials):

@@ -689,7 +689,7 @@ class DesignCondition:
         import pandas as pd
 
         from .identify import identify
-        from .kinematics import _tcp
+        from . import _kernels as kernels
         from .plan import plan_poses
         from .scenario import derive_seed, load_scenario
         from .simulate import move, simulate
@@ -732,7 +732,7 @@ class DesignCondition:
                            max_iter=50)
             fit_s = time.perf_counter() - t0
             est = res.errors.reshape(D, T, -1)
-            pred = _tcp(chain, qe, est[:, :, None, :])  # (D, T, ne, 3)
+            pred = kernels.tcp(chain, qe, est[:, :, None, :])  # (D, T, ne, 3)
             err = (actual[None] - pred).norm(dim=-1) * 1e3
             for j, (name, rep, _, val, sec) in enumerate(designs):
                 for t in range(T):

@@ -17,8 +17,9 @@ import torch
 
 from .errors import NonFiniteError, ShapeError, check_choice, check_floating, check_names
 from .identifiability import column_scale
-from .jacobian import METHODS, _tcp_and_jacobian, orientation_error
-from .kinematics import _check_inputs
+from .jacobian import METHODS, orientation_error
+from . import _kernels as kernels
+from .kinematics import check_inputs
 from .model import CalibrationModel, as_model
 from .solve import SolverResult, condition_number, least_squares
 
@@ -185,7 +186,7 @@ def identify(
     if e0.shape[-1] != m.n_params:
         raise ShapeError(f"errors0 must have shape (..., {m.n_params}) (one value per model parameter), "
                          f"got {tuple(e0.shape)}")
-    _check_inputs(m.chain, q[~bad] if bool(bad.any()) else q, None, False)
+    check_inputs(m.chain, q[~bad] if bool(bad.any()) else q, None, False)
     e0 = e0.expand(B, m.n_params)
     col_list = m.param_index(params)
     cols = torch.tensor(col_list, dtype=torch.long)
@@ -207,7 +208,7 @@ def identify(
         q_s, m_s, e_s = q_[sel], meas_[sel], _full_errors(e0[sel], cols, x)
         if jacobian == "autograd" and not chain_only:
             return m.residual_and_jacobian(q_s, e_s, m_s, col_list, out_scale=MM)
-        out, J = _tcp_and_jacobian(m.chain, q_s, e_s.unsqueeze(-2), col_list, jacobian, m.kind == "pose",
+        out, J = kernels.tcp_and_jacobian_unchecked(m.chain, q_s, e_s.unsqueeze(-2), col_list, jacobian, m.kind == "pose",
                                    out_scale=MM)
         if m.kind == "pose":
             R, p = out

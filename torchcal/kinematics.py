@@ -28,6 +28,7 @@ from functools import cached_property
 
 import torch
 
+from . import _kernels as kernels
 from .errors import (JointLimitError, ShapeError, check_choice, check_finite, check_floating, check_last_dim,
                      check_same_dtype)
 
@@ -251,7 +252,7 @@ class Chain:
 
     # ---- compiled form: segments of (joint elementary, fixed elementaries) -------------------
     @cached_property
-    def _segments(self):
+    def segments(self):
         """``[(None, base_fixed), (joint_elem_idx, fixed_idx...), ...]`` as index lists."""
         segs: list[tuple[int | None, list[int]]] = [(None, [])]
         for k, e in enumerate(self.elementaries):
@@ -261,7 +262,7 @@ class Chain:
                 segs[-1][1].append(k)
         return segs
 
-    def _tensors(self, dtype, device):
+    def nominal_tensors(self, dtype, device):
         key = (dtype, device)
         if key not in self._cache:
             els = self.elementaries
@@ -278,140 +279,29 @@ class Chain:
 # ----------------------------------------------------------------------------------------------
 # Forward model
 # ----------------------------------------------------------------------------------------------
-def _rotate(R: torch.Tensor, axis: int, v: torch.Tensor) -> torch.Tensor:
-    """``R @ Rot_axis(v)`` by mixing two columns; R (..., 3, 3), v (...)."""
-    i, j = (axis + 1) % 3, (axis + 2) % 3
-    c, s = torch.cos(v)[..., None], torch.sin(v)[..., None]
-    ci, cj = R[..., :, i], R[..., :, j]
-    new_i = c * ci + s * cj
-    new_j = c * cj - s * ci
-    cols = [None, None, None]
-    cols[axis], cols[i], cols[j] = R[..., :, axis].expand(new_i.shape), new_i, new_j
-    return torch.stack(cols, dim=-1)
 
 
-def _apply(R, p, e: Elementary, v):
-    """Post-multiply frame (R, p) by elementary ``e`` with value ``v``."""
-    if e.is_rotation:
-        return _rotate(R, e.axis, v), p
-    return R, p + R[..., :, e.axis] * v[..., None]
 
 
-def _values(chain: Chain, errors: torch.Tensor | None, dtype, device, batch_shape):
-    """Per-elementary values from nominal + errors, shape ``batch_shape + (K,)``."""
-    nominal, err_of = chain._tensors(dtype, device)
-    if errors is None or chain.n_params == 0:
-        return nominal.expand(batch_shape + nominal.shape)
-    has = err_of >= 0
-    gathered = errors[..., err_of.clamp(min=0)] * has.to(errors.dtype)
-    return nominal + gathered
 
 
-def _identity(batch_shape, dtype, device):
-    R = torch.eye(3, dtype=dtype, device=device).expand(batch_shape + (3, 3))
-    p = torch.zeros(batch_shape + (3,), dtype=dtype, device=device)
-    return R, p
 
 
-def _segment_frames(chain: Chain, vals: torch.Tensor, ebatch) -> list:
-    """Products of the fixed elementaries of every segment, on the errors' batch shape.
-
-    Returns one ``(R, p)`` per segment of ``chain._segments`` (the base, then the fixed part
-    after each joint), or None where a segment has no fixed elementaries.
-    """
-    els = chain.elementaries
-    out = []
-    for _, fixed in chain._segments:
-        if not fixed:
-            out.append(None)
-            continue
-        R, p = _identity(ebatch, vals.dtype, vals.device)
-        for k in fixed:
-            R, p = _apply(R, p, els[k], vals[..., k])
-        out.append((R, p))
-    return out
 
 
-def _joint_values(chain: Chain, q: torch.Tensor, vals: torch.Tensor) -> list:
-    """Value of every joint elementary (joint variable + nominal + error), one tensor per joint."""
-    els = chain.elementaries
-    return [_signed(q[..., els[k].joint], els[k]) + vals[..., k] for k, _ in chain._segments[1:]]
 
 
-def _signed(qj: torch.Tensor, e: Elementary) -> torch.Tensor:
-    return qj if e.direction == 1 else -qj
 
 
-def _through_joints(chain: Chain, thetas: list, segs: list, batch, dtype, device):
-    """Compose base, joints and fixed segments: ``S_0 J_1(theta_1) S_1 J_2(theta_2) ...``."""
-    els = chain.elementaries
-    R, p = segs[0] if segs[0] is not None else _identity(torch.Size(), dtype, device)
-    for (joint_k, _), theta, F in zip(chain._segments[1:], thetas, segs[1:]):
-        R, p = _apply(R, p, els[joint_k], theta)
-        if F is not None:  # einsum: far faster than broadcasting matmul for many 3x3 products
-            p = p + torch.einsum("...ij,...j->...i", R, F[1])
-            R = torch.einsum("...ij,...jk->...ik", R, F[0])
-    return R.expand(batch + (3, 3)), p.expand(batch + (3,))
 
 
-def _carry_point(chain: Chain, inputs: list):
-    """TCP by carrying the origin of the last frame back through every elementary, tip to base.
-
-    ``inputs[k]`` is ``(cos, sin)`` of a rotation elementary's value or a translation's value,
-    each broadcastable to the batch. Only scalar fields move: the cheapest graph to reverse.
-    """
-    v = [None, None, None]  # None: exactly zero so far
-    for e, J in zip(reversed(chain.elementaries), reversed(inputs)):
-        a = e.axis
-        if e.is_rotation:
-            i, j = (a + 1) % 3, (a + 2) % 3
-            c, s = J
-            vi, vj = v[i], v[j]
-            if vi is None and vj is None:
-                continue
-            if vi is None:
-                v[i], v[j] = -s * vj, c * vj
-            elif vj is None:
-                v[i], v[j] = c * vi, s * vi
-            else:
-                v[i], v[j] = c * vi - s * vj, s * vi + c * vj
-        else:
-            v[a] = J if v[a] is None else v[a] + J
-    return v
 
 
-def _compose(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
-    """End frame ``(R (..., 3, 3), p (..., 3))``.
-
-    Fixed elementaries between two joints depend only on the errors, so they are composed on
-    the errors' batch shape (e.g. ``(B, 1)``) and applied per pose with one 3x3 product.
-    """
-    dtype, device = q.dtype, q.device
-    ebatch = errors.shape[:-1] if errors is not None else torch.Size()
-    vals = _values(chain, errors, dtype, device, ebatch)
-    segs = _segment_frames(chain, vals, ebatch)
-    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
-    return _through_joints(chain, _joint_values(chain, q, vals), segs, batch, dtype, device)
 
 
-def _elementary_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
-    """Frames *before* each elementary, unfused: lists of ``R_k (..., 3, 3)``, ``p_k (..., 3)``,
-    plus the end frame. Used by the hand-derived Jacobian."""
-    dtype, device = q.dtype, q.device
-    ebatch = errors.shape[:-1] if errors is not None else torch.Size()
-    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
-    vals = _values(chain, errors, dtype, device, ebatch)
-    R, p = _identity(batch, dtype, device)
-    Rs, ps = [], []
-    for k, e in enumerate(chain.elementaries):
-        Rs.append(R)
-        ps.append(p)
-        v = vals[..., k] + (_signed(q[..., e.joint], e) if e.joint is not None else 0.0)
-        R, p = _apply(R, p, e, v.expand(batch))
-    return Rs, ps, (R, p)
 
 
-def _check_inputs(chain: Chain, q, errors, enforce_limits: bool):
+def check_inputs(chain: Chain, q, errors, enforce_limits: bool):
     check_floating("q", q)
     check_last_dim("q", q, chain.n_joints, "joint angles, rad")
     check_finite("q", q)
@@ -454,8 +344,8 @@ def forward_kinematics(
     Returns:
         Homogeneous frames, shape ``broadcast(q, errors batch) + (4, 4)``.
     """
-    _check_inputs(chain, q, errors, enforce_limits)
-    R, p = _compose(chain, q, errors)
+    check_inputs(chain, q, errors, enforce_limits)
+    R, p = kernels.compose(chain, q, errors)
     bottom = torch.zeros(R.shape[:-2] + (1, 4), dtype=R.dtype, device=R.device)
     bottom[..., 0, 3] = 1.0
     return torch.cat([torch.cat([R, p[..., None]], dim=-1), bottom], dim=-2)
@@ -468,42 +358,20 @@ def tcp_position(
 
     Arguments as in :func:`forward_kinematics`.
     """
-    _check_inputs(chain, q, errors, enforce_limits)
-    return _tcp(chain, q, errors)
+    check_inputs(chain, q, errors, enforce_limits)
+    return kernels.tcp(chain, q, errors)
 
 
-def _tcp(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None) -> torch.Tensor:
-    """TCP position without input checks (the solver's inner loop): the tool point carried back
-    through every elementary (:func:`_carry_point`), trigonometry of fixed elementaries taken on
-    the errors' batch shape."""
-    ebatch = errors.shape[:-1] if errors is not None else torch.Size()
-    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
-    return _stack_point(_carry_point(chain, _elementary_inputs(chain, q, errors)), batch, q.dtype, q.device)
 
 
-def _elementary_inputs(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None) -> list:
-    """What :func:`_carry_point` takes: per elementary ``(cos, sin)`` of a rotation's value or a
-    translation's value, fixed ones on the errors' batch shape, joints on the poses'."""
-    vals = _values(chain, errors, q.dtype, q.device, errors.shape[:-1] if errors is not None else torch.Size())
-    inputs = []
-    for k, e in enumerate(chain.elementaries):
-        v = vals[..., k]
-        if e.joint is not None:
-            v = _signed(q[..., e.joint], e) + v
-        inputs.append((torch.cos(v), torch.sin(v)) if e.is_rotation else v)
-    return inputs
 
 
-def _stack_point(x: list, batch, dtype, device) -> torch.Tensor:
-    """``[x, y, z]`` from :func:`_carry_point` (None for exact zeros) as one ``batch + (3,)`` tensor."""
-    zero = torch.zeros((), dtype=dtype, device=device)
-    return torch.stack([(zero if c is None else c).expand(batch) for c in x], -1)
 
 
 def link_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None = None) -> torch.Tensor:
     """Frame at the end of every link, shape ``batch + (n_links, 4, 4)`` (for plots and checks)."""
-    _check_inputs(chain, q, errors, False)
-    Rs, ps, end = _elementary_frames(chain, q, errors)
+    check_inputs(chain, q, errors, False)
+    Rs, ps, end = kernels.elementary_frames(chain, q, errors)
     ends, k = [], 0
     for link in chain.links:
         k += len(link.elementaries)
@@ -524,3 +392,9 @@ def random_configurations(chain: Chain, n: int, generator: torch.Generator | Non
 
 
 __all__.append("random_configurations")
+
+
+# plan.py still uses these former names; removed once it imports torchcal._kernels
+Chain._tensors = Chain.nominal_tensors
+Chain._segments = Chain.segments
+_apply, _elementary_frames, _identity, _signed, _tcp = kernels.apply, kernels.elementary_frames, kernels.identity, kernels.signed, kernels.tcp

@@ -38,7 +38,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .kinematics import Chain, _elementary_frames
+from .kinematics import Chain
+from . import _kernels as kernels
 from .model import CalibrationModel
 
 __all__ = ["gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "select", "fit_hybrid", "HybridFit",
@@ -67,7 +68,7 @@ def gravity_features(chain: Chain, q: torch.Tensor, gravity=(0.0, 0.0, -1.0),
     """``(..., 3 n + 2 m)``: gravity's direction in the frame after every joint (3 each, nominal chain)
     and ``sin q_j, cos q_j`` of the ``m`` joints ``trig_joints`` (default all; the learned terms use
     :func:`periodic_joints` of their training data). Smooth everywhere (no square roots, no atan2)."""
-    Rs, _, (R_end, _) = _elementary_frames(chain, q, None)
+    Rs, _, (R_end, _) = kernels.elementary_frames(chain, q, None)
     g = torch.tensor(gravity, dtype=q.dtype)
     out = []
     for k, e in enumerate(chain.elementaries):

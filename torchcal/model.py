@@ -29,8 +29,10 @@ from functools import cached_property
 import torch
 
 from .errors import check_last_dim, check_names
-from .jacobian import _autograd_pose_jacobian, _autograd_position_jacobian, joint_jacobian, orientation_error
-from .kinematics import Chain, _compose, _tcp
+from .jacobian import joint_jacobian, orientation_error
+from . import _kernels as kernels
+from .kinematics import Chain
+from . import _kernels as kernels
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup
 
 __all__ = ["CalibrationModel", "as_model"]
@@ -199,13 +201,13 @@ class CalibrationModel:
         qa = self.actual_joints(qb, xb)
         e = self.chain_errors(xb)
         if self.kind == "pose":
-            R, p = _compose(self.wrapped, qa, e[:, None])
+            R, p = kernels.compose(self.wrapped, qa, e[:, None])
             out = torch.cat([torch.cat([R, p[..., None]], -1),
                              torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype).expand(R.shape[:-2] + (1, 4))], -2)
         elif self.kind == "markers":
-            out = _tcp(self.wrapped, qa[:, :, None, :], e[:, None])
+            out = kernels.tcp(self.wrapped, qa[:, :, None, :], e[:, None])
         else:
-            out = _tcp(self.wrapped, qa, e[:, None])[:, :, None, :]
+            out = kernels.tcp(self.wrapped, qa, e[:, None])[:, :, None, :]
         d = self.cartesian_offset(qb)
         if d is not None:
             if self.kind == "pose":
@@ -237,7 +239,7 @@ class CalibrationModel:
                        (set(marker_pos) if any(c in marker_idx for c in cols) else set()))
         with_joints = any(c in term_idx for c in cols)
         if self.kind == "pose":
-            (R, p), Jw = _autograd_pose_jacobian(self.wrapped, qa, e[:, None], (B, N))
+            (R, p), Jw = kernels.pose_jacobian_autograd(self.wrapped, qa, e[:, None], (B, N))
             w = self.setup.rotation_weight
             Jw = torch.cat([Jw[..., :3, :], w * Jw[..., 3:, :]], -2) * out_scale  # (B, N, 6, Pw)
             d = self.cartesian_offset(q)
@@ -251,7 +253,7 @@ class CalibrationModel:
             K = self.setup.n_markers
             qk = qa[:, :, None, :]
             ek = e[:, None] if self.kind == "markers" else e[:, None, None, :]
-            outs = _autograd_position_jacobian(self.wrapped, qk, ek, (B, N, K), wcols or None, with_joints=with_joints,
+            outs = kernels.position_jacobian_autograd(self.wrapped, qk, ek, (B, N, K), wcols or None, with_joints=with_joints,
                                                out_scale=out_scale)
             y, Jsub = outs[0], outs[1]
             Jq = outs[2] if with_joints else None  # (B, N, K, 3, n)

@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .kinematics import Chain, _elementary_frames
+from .kinematics import Chain
+from . import _kernels as kernels
 
 __all__ = ["PUMA560_MASSES", "PUMA560_PAYLOAD", "JointCompliance", "GearHarmonics", "ResidualMLP", "TermModel", "gravity_torques"]
 
@@ -45,7 +46,7 @@ def gravity_torques(chain: Chain, q: torch.Tensor, masses: Sequence[float], payl
     ``masses[i]`` is a point mass at the end of link ``i + 1`` of the chain (link 0 is the base),
     ``payload`` one at the TCP; a mass loads the joints of its own and earlier links.
     """
-    Rs, ps, (_, p_end) = _elementary_frames(chain, q, None)
+    Rs, ps, (_, p_end) = kernels.elementary_frames(chain, q, None)
     ends, where, k = [], {}, 0
     for L, link in enumerate(chain.links):
         for e in link.elementaries:
@@ -181,11 +182,11 @@ class TermModel:
         return torch.cat([t.basis(q) for t in self.terms], -1)
 
     def tcp(self, q, errors=None, theta=None):
-        from .kinematics import _tcp
+        from . import _kernels as kernels
 
         if theta is not None and self.terms:
             q = q + self.joint_correction(q, theta)
-        return _tcp(self.chain, q, errors)
+        return kernels.tcp(self.chain, q, errors)
 
 
 @dataclass(frozen=True)
@@ -240,8 +241,8 @@ def identify_with_terms(model: TermModel, q: torch.Tensor, measured: torch.Tenso
         weight_decay: penalty on the network's squared weights (loss in mm^2).
     """
     from .identify import MM, _full_errors
-    from .jacobian import _autograd_position_jacobian
-    from .kinematics import _tcp
+    from . import _kernels as kernels
+    from . import _kernels as kernels
     from .solve import least_squares
 
     chain = model.chain
@@ -268,13 +269,13 @@ def identify_with_terms(model: TermModel, q: torch.Tensor, measured: torch.Tenso
     def fun(x, idx=None):
         sel = slice(None) if idx is None else idx
         e, th = split(x)
-        return MM * (_tcp(chain, actual_q(sel, th), e[:, None]) + offset[sel] - measured[sel]).flatten(-2)
+        return MM * (kernels.tcp(chain, actual_q(sel, th), e[:, None]) + offset[sel] - measured[sel]).flatten(-2)
 
     def jac(x, idx=None):
         sel = slice(None) if idx is None else idx
         e, th = split(x)
         qe = actual_q(sel, th)
-        p, Je, Jq = _autograd_position_jacobian(chain, qe, e[:, None], qe.shape[:-1], cols, with_joints=True,
+        p, Je, Jq = kernels.position_jacobian_autograd(chain, qe, e[:, None], qe.shape[:-1], cols, with_joints=True,
                                                 out_scale=MM)
         J = torch.cat([Je, Jq @ basis[sel]], -1) if Pt else Je
         return MM * (p + offset[sel] - measured[sel]).flatten(-2), J.reshape(x.shape[0], 3 * N, Pg + Pt)
@@ -291,7 +292,7 @@ def identify_with_terms(model: TermModel, q: torch.Tensor, measured: torch.Tenso
         if mlp is None:
             break
         e, th = split(res.x)
-        target = (measured - _tcp(chain, actual_q(slice(None), th), e[:, None])).detach()
+        target = (measured - kernels.tcp(chain, actual_q(slice(None), th), e[:, None])).detach()
         _fit_residual(mlp, qb, target, use_r, steps=mlp_steps, lr=mlp_lr, weight_decay=weight_decay)
         with torch.no_grad():
             offset = torch.where(use_r[:, None, None], mlp(qb), torch.zeros_like(measured))
@@ -339,13 +340,13 @@ def term_identifiability(model: TermModel, q: torch.Tensor, params: Sequence[str
     a term that duplicates a geometric parameter (a constant harmonic and a joint offset) is named
     in ``dependencies``."""
     from .identifiability import analyze, jacobian_scaling
-    from .jacobian import _autograd_position_jacobian
+    from . import _kernels as kernels
 
     chain = model.chain
     e = torch.zeros(chain.n_params, dtype=q.dtype) if errors is None else errors
     th = torch.zeros(len(model.names), dtype=q.dtype) if theta is None else theta
     qe = q + model.joint_correction(q, th)
-    _, Je, Jq = _autograd_position_jacobian(chain, qe, e, q.shape[:-1], chain.param_index(params), with_joints=True)
+    _, Je, Jq = kernels.position_jacobian_autograd(chain, qe, e, q.shape[:-1], chain.param_index(params), with_joints=True)
     J = torch.cat([Je, Jq @ model.basis(q)], -1).reshape(-1, len(params) + len(model.names))
     s = jacobian_scaling(J)
     return analyze(J * s, tuple(params) + model.names, n_poses=q.shape[0], J_unscaled=J, threshold=threshold, scale=s)
@@ -385,7 +386,7 @@ class GravityCompliance:
         names = list(joint_names or chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)])
         if joints is None:
             q0 = torch.zeros(1, chain.n_joints, dtype=torch.float64)
-            Rs, _, _ = _elementary_frames(chain, q0, None)
+            Rs, _, _ = kernels.elementary_frames(chain, q0, None)
             g = torch.tensor(self.gravity, dtype=torch.float64)
             joints = [j for j in range(chain.n_joints) if els[self._joint_el[j]].is_rotation and
                       float(torch.linalg.cross(Rs[self._joint_el[j]][0, :, els[self._joint_el[j]].axis], g).norm()) > 1e-6]
@@ -406,7 +407,7 @@ class GravityCompliance:
         from .kinematics import random_configurations
 
         q = random_configurations(self.chain, n, torch.Generator().manual_seed(0), torch.float64)
-        Rs, ps, (_, p_end) = _elementary_frames(self.chain, q, None)
+        Rs, ps, (_, p_end) = kernels.elementary_frames(self.chain, q, None)
         j, c = pair
         k = self._joint_el[j]
         lever = (p_end if c is None else ps[self._joint_el[c]]) - ps[k]
@@ -417,7 +418,7 @@ class GravityCompliance:
 
     def basis(self, q: torch.Tensor) -> torch.Tensor:
         """``(..., n_joints, P)``: joint deflection per unit parameter, rad."""
-        Rs, ps, (_, p_end) = _elementary_frames(self.chain, q, None)
+        Rs, ps, (_, p_end) = kernels.elementary_frames(self.chain, q, None)
         g = torch.tensor(self.gravity, dtype=q.dtype)
         els = self.chain.elementaries
         out = torch.zeros(q.shape + (len(self._pairs),), dtype=q.dtype)

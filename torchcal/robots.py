@@ -80,7 +80,7 @@ def load_scenario_json(path: str | Path | None = None) -> dict:
         return json.load(f)
 
 
-def _to_si(key: str, value: float) -> tuple[str, float]:
+def to_si(key: str, value: float) -> tuple[str, float]:
     if key.endswith("_mm"):
         return key[:-3], value * 1e-3
     if key.endswith("_deg"):
@@ -91,7 +91,7 @@ def _to_si(key: str, value: float) -> tuple[str, float]:
 def puma560_nominal(scenario: Mapping | None = None) -> dict[str, float]:
     """Nominal values (SI: m, rad) keyed by the paper's names, from a scenario dict."""
     sc = scenario if scenario is not None else load_scenario_json()
-    table = dict(_to_si(k, v) for k, v in sc["model"]["nominal"].items())
+    table = dict(to_si(k, v) for k, v in sc["model"]["nominal"].items())
     missing = [n for n in _NOMINAL_NAMES if n not in table]
     if missing:
         raise ValueError(f"scenario nominal table lacks {missing}")
@@ -190,7 +190,7 @@ def puma560(
 def true_errors_si(scenario: Mapping | None = None) -> dict[str, float]:
     """The scenario's "true robot" geometric errors in SI (m, rad), keyed by parameter name."""
     sc = scenario if scenario is not None else load_scenario_json()
-    return dict(_to_si(k, v) for k, v in sc["true_robot"]["errors"].items())
+    return dict(to_si(k, v) for k, v in sc["true_robot"]["errors"].items())
 
 
 __all__.append("true_errors_si")

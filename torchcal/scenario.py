@@ -176,7 +176,7 @@ class Scenario:
     @classmethod
     def from_dict(cls, sc: Mapping, eq25: str | None = None, *, base_dir: str | Path | None = None) -> Scenario:
         """From either file layout (module docstring); relative URDF paths resolve against ``base_dir``."""
-        from .robots import _to_si
+        from .robots import to_si
 
         def boxes(d):
             return {k: Box.from_mm(v, k) for k, v in d.items() if k != "about"}
@@ -193,7 +193,7 @@ class Scenario:
         std = truth.get("error_std")
         common = dict(
             name=sc.get("name", "scenario"), raw=sc,
-            true_errors=dict(_to_si(k, v) for k, v in truth.get("errors", {}).items()),
+            true_errors=dict(to_si(k, v) for k, v in truth.get("errors", {}).items()),
             true_error_std=None if std is None else {"length": std["length_mm"] * 1e-3,
                                                       "angle": math.radians(std["angle_deg"])},
             repeatability=noise.get("measurement_repeatability_mm", 0.05) * 1e-3,

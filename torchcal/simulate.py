@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import torch
 
-from .kinematics import Chain, _tcp
-from .plan import _joint_jacobian
+from .kinematics import Chain
+from . import _kernels as kernels
+from .jacobian import joint_jacobian
 
 __all__ = ["measure", "move", "noise_covariance", "predicted_covariance", "predicted_errors"]
 
@@ -35,19 +36,19 @@ def measure(chain: Chain, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch
     Returns:
         ``(T, n, 3)``.
     """
-    p = _tcp(chain, q + joint_dq, e_true[:, None, None, :]) + instrument
+    p = kernels.tcp(chain, q + joint_dq, e_true[:, None, None, :]) + instrument
     return p.mean(1)
 
 
 def move(chain: Chain, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor) -> torch.Tensor:
     """Actual TCP of the true robot at readings ``q (n, nj)`` with joint errors ``(T, n, nj)`` -> ``(T, n, 3)``."""
-    return _tcp(chain, q + joint_dq, e_true[:, None, :])
+    return kernels.tcp(chain, q + joint_dq, e_true[:, None, :])
 
 
 def noise_covariance(chain: Chain, q: torch.Tensor, joint_std: torch.Tensor, repeatability: float,
                      repeats: int) -> torch.Tensor:
     """Per-point covariance of an averaged measurement at the nominal model, m^2, ``(n, 3, 3)``."""
-    Jq = _joint_jacobian(chain, q, range(chain.n_joints))[1]
+    Jq = joint_jacobian(chain, q)
     C = Jq @ torch.diag_embed(joint_std**2).expand(q.shape[0], -1, -1) @ Jq.transpose(-1, -2)
     C = C + (repeatability**2 / 3.0) * torch.eye(3, dtype=q.dtype)
     return C / repeats

@@ -13,7 +13,8 @@ import math
 
 import torch
 
-from .kinematics import Chain, _apply, _identity
+from .kinematics import Chain
+from . import _kernels as kernels
 
 __all__ = ["chain_to_urdf", "matrix_to_xyz_rpy"]
 
@@ -48,17 +49,17 @@ def chain_to_urdf(chain: Chain, errors: torch.Tensor | None = None, *, robot_nam
         raise ValueError(f"errors must have {chain.n_params} values, got {e.numel()}")
     name = robot_name or chain.name
     lines = ['<?xml version="1.0"?>', f'<robot name="{name}">', f'  <link name="{base_link}"/>']
-    R, p = _identity(torch.Size(), dt, None)
+    R, p = kernels.identity(torch.Size(), dt, None)
     parent, j = base_link, 0
     for el in chain.elementaries:
         v = torch.tensor(el.nominal, dtype=dt)
         if el.error is not None:
             v = v + e[chain.error_names.index(el.error)]
         if el.joint is None:
-            R, p = _apply(R, p, el, v)
+            R, p = kernels.apply(R, p, el, v)
             continue
         # the joint's constant part (offset + error) is a fixed rotation/translation before the joint
-        R, p = _apply(R, p, el, v)
+        R, p = kernels.apply(R, p, el, v)
         xyz, rpy = matrix_to_xyz_rpy(R, p)
         axis = [0, 0, 0]
         axis[el.axis] = el.direction
@@ -76,7 +77,7 @@ def chain_to_urdf(chain: Chain, errors: torch.Tensor | None = None, *, robot_nam
             lines.append(f'    <limit lower="{lo:.17g}" upper="{hi:.17g}" effort="100" velocity="1"/>')
         lines += ["  </joint>", f'  <link name="link{j}"/>']
         parent = f"link{j}"
-        R, p = _identity(torch.Size(), dt, None)
+        R, p = kernels.identity(torch.Size(), dt, None)
     xyz, rpy = matrix_to_xyz_rpy(R, p)
     lines += [
         '  <joint name="tool_fixed" type="fixed">',

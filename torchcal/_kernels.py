@@ -1,0 +1,390 @@
+"""The private kernels of torchcal, in one place: the batched forward model and its autograd Jacobians.
+
+Everything here works on a :class:`~torchcal.kinematics.Chain` without input checks (the public
+functions of :mod:`torchcal.kinematics` and :mod:`torchcal.jacobian` check and then call these); the
+solver's inner loops call them directly. The conventions are those of :mod:`torchcal.kinematics`:
+frames ``(R (..., 3, 3), p (..., 3))`` composed left to right by post-multiplication, values
+``nominal + joint + error`` per elementary, SI units. Modules import this one as ``_kernels`` and
+use its public names; nothing outside imports another module's ``_private`` names.
+"""
+
+from __future__ import annotations
+
+import torch
+
+def rotate(R: torch.Tensor, axis: int, v: torch.Tensor) -> torch.Tensor:
+    """``R @ Rot_axis(v)`` by mixing two columns; R (..., 3, 3), v (...)."""
+    i, j = (axis + 1) % 3, (axis + 2) % 3
+    c, s = torch.cos(v)[..., None], torch.sin(v)[..., None]
+    ci, cj = R[..., :, i], R[..., :, j]
+    new_i = c * ci + s * cj
+    new_j = c * cj - s * ci
+    cols = [None, None, None]
+    cols[axis], cols[i], cols[j] = R[..., :, axis].expand(new_i.shape), new_i, new_j
+    return torch.stack(cols, dim=-1)
+
+
+def apply(R, p, e: Elementary, v):
+    """Post-multiply frame (R, p) by elementary ``e`` with value ``v``."""
+    if e.is_rotation:
+        return rotate(R, e.axis, v), p
+    return R, p + R[..., :, e.axis] * v[..., None]
+
+
+def values(chain: Chain, errors: torch.Tensor | None, dtype, device, batch_shape):
+    """Per-elementary values from nominal + errors, shape ``batch_shape + (K,)``."""
+    nominal, err_of = chain.nominal_tensors(dtype, device)
+    if errors is None or chain.n_params == 0:
+        return nominal.expand(batch_shape + nominal.shape)
+    has = err_of >= 0
+    gathered = errors[..., err_of.clamp(min=0)] * has.to(errors.dtype)
+    return nominal + gathered
+
+
+def identity(batch_shape, dtype, device):
+    R = torch.eye(3, dtype=dtype, device=device).expand(batch_shape + (3, 3))
+    p = torch.zeros(batch_shape + (3,), dtype=dtype, device=device)
+    return R, p
+
+
+def segment_frames(chain: Chain, vals: torch.Tensor, ebatch) -> list:
+    """Products of the fixed elementaries of every segment, on the errors' batch shape.
+
+    Returns one ``(R, p)`` per segment of ``chain.segments`` (the base, then the fixed part
+    after each joint), or None where a segment has no fixed elementaries.
+    """
+    els = chain.elementaries
+    out = []
+    for _, fixed in chain.segments:
+        if not fixed:
+            out.append(None)
+            continue
+        R, p = identity(ebatch, vals.dtype, vals.device)
+        for k in fixed:
+            R, p = apply(R, p, els[k], vals[..., k])
+        out.append((R, p))
+    return out
+
+
+def joint_values(chain: Chain, q: torch.Tensor, vals: torch.Tensor) -> list:
+    """Value of every joint elementary (joint variable + nominal + error), one tensor per joint."""
+    els = chain.elementaries
+    return [signed(q[..., els[k].joint], els[k]) + vals[..., k] for k, _ in chain.segments[1:]]
+
+
+def signed(qj: torch.Tensor, e: Elementary) -> torch.Tensor:
+    return qj if e.direction == 1 else -qj
+
+
+def through_joints(chain: Chain, thetas: list, segs: list, batch, dtype, device):
+    """Compose base, joints and fixed segments: ``S_0 J_1(theta_1) S_1 J_2(theta_2) ...``."""
+    els = chain.elementaries
+    R, p = segs[0] if segs[0] is not None else identity(torch.Size(), dtype, device)
+    for (joint_k, _), theta, F in zip(chain.segments[1:], thetas, segs[1:]):
+        R, p = apply(R, p, els[joint_k], theta)
+        if F is not None:  # einsum: far faster than broadcasting matmul for many 3x3 products
+            p = p + torch.einsum("...ij,...j->...i", R, F[1])
+            R = torch.einsum("...ij,...jk->...ik", R, F[0])
+    return R.expand(batch + (3, 3)), p.expand(batch + (3,))
+
+
+def carry_point(chain: Chain, inputs: list):
+    """TCP by carrying the origin of the last frame back through every elementary, tip to base.
+
+    ``inputs[k]`` is ``(cos, sin)`` of a rotation elementary's value or a translation's value,
+    each broadcastable to the batch. Only scalar fields move: the cheapest graph to reverse.
+    """
+    v = [None, None, None]  # None: exactly zero so far
+    for e, J in zip(reversed(chain.elementaries), reversed(inputs)):
+        a = e.axis
+        if e.is_rotation:
+            i, j = (a + 1) % 3, (a + 2) % 3
+            c, s = J
+            vi, vj = v[i], v[j]
+            if vi is None and vj is None:
+                continue
+            if vi is None:
+                v[i], v[j] = -s * vj, c * vj
+            elif vj is None:
+                v[i], v[j] = c * vi, s * vi
+            else:
+                v[i], v[j] = c * vi - s * vj, s * vi + c * vj
+        else:
+            v[a] = J if v[a] is None else v[a] + J
+    return v
+
+
+def compose(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
+    """End frame ``(R (..., 3, 3), p (..., 3))``.
+
+    Fixed elementaries between two joints depend only on the errors, so they are composed on
+    the errors' batch shape (e.g. ``(B, 1)``) and applied per pose with one 3x3 product.
+    """
+    dtype, device = q.dtype, q.device
+    ebatch = errors.shape[:-1] if errors is not None else torch.Size()
+    vals = values(chain, errors, dtype, device, ebatch)
+    segs = segment_frames(chain, vals, ebatch)
+    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    return through_joints(chain, joint_values(chain, q, vals), segs, batch, dtype, device)
+
+
+def elementary_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
+    """Frames *before* each elementary, unfused: lists of ``R_k (..., 3, 3)``, ``p_k (..., 3)``,
+    plus the end frame. Used by the hand-derived Jacobian."""
+    dtype, device = q.dtype, q.device
+    ebatch = errors.shape[:-1] if errors is not None else torch.Size()
+    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    vals = values(chain, errors, dtype, device, ebatch)
+    R, p = identity(batch, dtype, device)
+    Rs, ps = [], []
+    for k, e in enumerate(chain.elementaries):
+        Rs.append(R)
+        ps.append(p)
+        v = vals[..., k] + (signed(q[..., e.joint], e) if e.joint is not None else 0.0)
+        R, p = apply(R, p, e, v.expand(batch))
+    return Rs, ps, (R, p)
+
+
+def tcp(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None) -> torch.Tensor:
+    """TCP position without input checks (the solver's inner loop): the tool point carried back
+    through every elementary (:func:`_carry_point`), trigonometry of fixed elementaries taken on
+    the errors' batch shape."""
+    ebatch = errors.shape[:-1] if errors is not None else torch.Size()
+    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    return stack_point(carry_point(chain, elementary_inputs(chain, q, errors)), batch, q.dtype, q.device)
+
+
+def elementary_inputs(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None) -> list:
+    """What :func:`_carry_point` takes: per elementary ``(cos, sin)`` of a rotation's value or a
+    translation's value, fixed ones on the errors' batch shape, joints on the poses'."""
+    vals = values(chain, errors, q.dtype, q.device, errors.shape[:-1] if errors is not None else torch.Size())
+    inputs = []
+    for k, e in enumerate(chain.elementaries):
+        v = vals[..., k]
+        if e.joint is not None:
+            v = signed(q[..., e.joint], e) + v
+        inputs.append((torch.cos(v), torch.sin(v)) if e.is_rotation else v)
+    return inputs
+
+
+def stack_point(x: list, batch, dtype, device) -> torch.Tensor:
+    """``[x, y, z]`` from :func:`_carry_point` (None for exact zeros) as one ``batch + (3,)`` tensor."""
+    zero = torch.zeros((), dtype=dtype, device=device)
+    return torch.stack([(zero if c is None else c).expand(batch) for c in x], -1)
+
+
+def orientation_error(R_target: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """Small-angle orientation error of ``R`` w.r.t. ``R_target``, rad, world axes, ``(..., 3)``.
+
+    ``vee(skew(R_target R^T)) = sin(theta) * axis``: first-order equal to the rotation vector,
+    smooth (no 0/0 at zero error) and what the identification residual uses.
+    """
+    D = R_target @ R.transpose(-1, -2)
+    return 0.5 * torch.stack([D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0], D[..., 1, 0] - D[..., 0, 1]], -1)
+
+
+def pose_outputs(R, p, R_ref):
+    # orientation coordinates linearised about the current rotation
+    return torch.cat([p, orientation_error(R, R_ref)], dim=-1)
+
+
+def position_jacobian_autograd(chain: Chain, q, errors, batch, cols=None, with_joints: bool = False,
+                                out_scale: float = 1.0):
+    """Position Jacobian by autograd: per-pose leaves for every elementary that carries an error
+    (its ``(cos, sin)`` or its translation), one forward pass carrying the tool point, and three
+    reverse passes (batched) give every column for every pose. No per-robot derivative and no
+    contraction is needed: ``d p / d e_k`` is ``d p / d v_k``. With ``with_joints`` the Jacobian
+    w.r.t. the joint variables, ``batch + (3, n_joints)``, is returned too. ``out_scale`` multiplies
+    the Jacobians (folded into the cotangents: free)."""
+    dtype, device = q.dtype, q.device
+    wanted = set(chain.error_names if cols is None else (chain.error_names[c] for c in cols))
+    inputs = elementary_inputs(chain, q.detach(), errors.detach())
+    leaves, owner = [], []
+    with torch.enable_grad():
+        for k, e in enumerate(chain.elementaries):
+            if e.error not in wanted and not (with_joints and e.joint is not None):
+                continue
+            # trigonometry was taken on the natural shape (per robot for fixed ones); copy it per pose
+            if e.is_rotation:
+                inputs[k] = tuple(t.expand(batch).clone().requires_grad_(True) for t in inputs[k])
+                leaves += list(inputs[k])
+            else:
+                inputs[k] = inputs[k].expand(batch).clone().requires_grad_(True)
+                leaves.append(inputs[k])
+            owner.append(k)
+        out = stack_point(carry_point(chain, inputs), batch, dtype, device)
+        eye = out_scale * torch.eye(3, dtype=dtype, device=device).reshape((3,) + (1,) * len(batch) + (3,))
+        grads = torch.autograd.grad(out, leaves, grad_outputs=eye.expand((3,) + out.shape), is_grads_batched=True,
+                                    allow_unused=True)
+    grads = iter(torch.zeros((3,) + batch, dtype=dtype, device=device) if g is None else g for g in grads)
+    columns, joint_cols = {}, {}
+    for k in owner:
+        e = chain.elementaries[k]
+        if e.is_rotation:
+            gc, gs = next(grads), next(grads)
+            c, s = inputs[k]
+            col = gs * c.detach() - gc * s.detach()  # d/dv = cos d/dsin - sin d/dcos
+        else:
+            col = next(grads)
+        if e.error in wanted:
+            columns[e.error] = col
+        if with_joints and e.joint is not None:
+            joint_cols[e.joint] = col if e.direction == 1 else -col
+    names = chain.error_names if cols is None else [chain.error_names[c] for c in cols]
+    J = torch.stack([columns[n].movedim(0, -1) for n in names], -1)  # written once, contiguous (..., 3, P)
+    if with_joints:
+        Jq = torch.stack([joint_cols[j].movedim(0, -1) for j in range(chain.n_joints)], -1)
+        return out.detach(), J, Jq
+    return out.detach(), J
+
+
+def pose_jacobian_autograd(chain: Chain, q, errors, batch):
+    """Pose Jacobian (6 rows) by autograd, split where the batch structure allows.
+
+    The fixed segments depend on the errors only (one per robot): their derivatives
+    ``dS_i/de_i`` w.r.t. their own parameters come from forward mode on the errors' batch.
+    Every pose's output depends on its own copy of the segments and joints: these are expanded
+    to one copy per pose and 6 batched reverse passes give ``dy/dS_i`` and ``dy/dtheta_j`` for all
+    poses at once. The chain rule contracts ``dy/dS_i @ dS_i/de_i``. (Positions alone use the
+    cheaper :func:`_autograd_position_jacobian`.)
+
+    Returns ``((R, p), J)``.
+    """
+    from torch.func import jacfwd, vmap
+
+    dtype, device = q.dtype, q.device
+    P = chain.n_params
+    ebatch = errors.shape[:-1]
+    f = 6
+    els = chain.elementaries
+    nominal, _ = chain.nominal_tensors(dtype, device)
+    errors = errors.detach()
+    eflat = errors.reshape(-1, P)
+
+    # per robot: each segment's 12 numbers (R row-major, p) against its own error parameters
+    seg_cols, seg_D = [], []
+    for _, fixed in chain.segments:
+        idx = [chain.error_names.index(els[k].error) for k in fixed if els[k].error is not None]
+        seg_cols.append(idx)
+        if not fixed or not idx:
+            seg_D.append(None)
+            continue
+
+        def seg12(e_own, fixed=fixed):
+            R, p = identity(torch.Size(), dtype, device)
+            n = 0
+            for k in fixed:
+                v = nominal[k]
+                if els[k].error is not None:
+                    v = v + e_own[n]
+                    n += 1
+                R, p = apply(R, p, els[k], v)
+            return torch.cat([R.reshape(9), p])
+
+        seg_D.append(vmap(jacfwd(seg12))(eflat[:, idx]).reshape(ebatch + (12, len(idx))))
+
+    # per pose: reverse passes through the joints with expanded copies of the segments
+    vals = values(chain, errors, dtype, device, ebatch)
+    segs = segment_frames(chain, vals, ebatch)
+    thetas = [t.expand(batch) for t in joint_values(chain, q.detach(), vals)]
+    with torch.enable_grad():
+        leaf_thetas = [t.clone().requires_grad_(True) for t in thetas]
+        leaf_segs = [None if F is None else (F[0].expand(batch + (3, 3)).clone().requires_grad_(True),
+                                             F[1].expand(batch + (3,)).clone().requires_grad_(True)) for F in segs]
+        R, p = through_joints(chain, leaf_thetas, leaf_segs, batch, dtype, device)
+        out = pose_outputs(R, p, R.detach())
+        seg_leaves = [None if F is None else list(F) for F in leaf_segs]
+        joint_leaves = [[t] for t in leaf_thetas]
+        leaves = [t for L in seg_leaves if L is not None for t in L] + [t for L in joint_leaves for t in L]
+        eye = torch.eye(f, dtype=dtype, device=device).reshape((f,) + (1,) * len(batch) + (f,))
+        grads = torch.autograd.grad(out, leaves, grad_outputs=eye.expand((f,) + out.shape),
+                                    is_grads_batched=True, allow_unused=True)
+    grads = iter([torch.zeros((f,) + leaf.shape, dtype=dtype, device=device) if g is None else g
+                  for g, leaf in zip(grads, leaves)])
+
+    blocks, order = [], []  # columns in segment order, permuted once at the end
+    for L, D, idx in zip(seg_leaves, seg_D, seg_cols):
+        if L is None:
+            continue
+        g = [next(grads) for _ in L]
+        if D is None:
+            continue
+        G = torch.cat([g[0].reshape(g[0].shape[:-2] + (9,)), g[1]], -1)
+        blocks.append(torch.einsum("f...s,...sp->...fp", G, D))
+        order += idx
+    # joint elementaries that carry an error (e.g. dq2): d y / d e = d y / d theta
+    for (k, _), L in zip(chain.segments[1:], joint_leaves):
+        g = [next(grads) for _ in L]
+        name = els[k].error
+        if name is None:
+            continue
+        blocks.append(g[0].movedim(0, -1)[..., None])
+        order.append(chain.error_names.index(name))
+    J = torch.cat(blocks, -1)
+    inverse = torch.empty(P, dtype=torch.long, device=device)
+    inverse[torch.tensor(order, device=device)] = torch.arange(P, device=device)
+    J = J[..., inverse]
+    return (R.detach(), p.detach()), J
+
+
+def tcp_and_jacobian_unchecked(chain: Chain, q, errors, cols, method="autograd", pose=False, fd_step=1e-6, out_scale=1.0):
+    """:func:`tcp_and_jacobian` without input checks; ``cols`` are column indices; the Jacobian is
+    multiplied by ``out_scale``."""
+    batch = torch.broadcast_shapes(q.shape[:-1], errors.shape[:-1])
+    if method == "autograd" and not pose:
+        return position_jacobian_autograd(chain, q, errors, batch, cols, out_scale=out_scale)
+    y, J = tcp_and_jacobian_unscaled(chain, q, errors, cols, method, pose, fd_step, batch)
+    return y, (J if out_scale == 1.0 else out_scale * J)
+
+
+def tcp_and_jacobian_unscaled(chain, q, errors, cols, method, pose, fd_step, batch):
+    f = 6 if pose else 3
+    if method == "autograd":
+        y, J = pose_jacobian_autograd(chain, q, errors, batch)
+        return y, J[..., cols]
+    if method == "analytic":
+        Rs, ps, (R, p) = elementary_frames(chain, q, errors)
+        els = chain.elementaries
+        by_name = {e.error: k for k, e in enumerate(els) if e.error is not None}
+        columns = []
+        for c in cols:
+            k = by_name[chain.error_names[c]]
+            axis = Rs[k][..., :, els[k].axis]
+            if els[k].is_rotation:
+                lin = torch.linalg.cross(axis, p - ps[k])
+                ang = axis
+            else:
+                lin, ang = axis, torch.zeros_like(axis)
+            columns.append(torch.cat([lin, ang], -1) if pose else lin)
+        J = torch.stack(columns, dim=-1)
+        return ((R, p) if pose else p), J
+    if method == "central":
+        R0, p0 = compose(chain, q, errors)
+        ebig = errors.expand(batch + errors.shape[-1:])
+        columns = []
+        for c in cols:
+            d = torch.zeros_like(ebig)
+            d[..., c] = fd_step
+            Rp, pp = compose(chain, q, ebig + d)
+            Rm, pm = compose(chain, q, ebig - d)
+            if pose:
+                columns.append(torch.cat([(pp - pm), orientation_error(Rp, Rm)], -1) / (2 * fd_step))
+            else:
+                columns.append((pp - pm) / (2 * fd_step))
+        J = torch.stack(columns, dim=-1)
+        return ((R0, p0) if pose else p0), J
+    # torch.func reference implementations: vmap over a flattened batch
+    from torch.func import jacfwd, jacrev, vmap
+
+    qf = q.expand(batch + q.shape[-1:]).reshape(-1, q.shape[-1])
+    ef = errors.expand(batch + errors.shape[-1:]).reshape(-1, errors.shape[-1])
+
+    def single(e1, q1):
+        R1, p1 = compose(chain, q1, e1)
+        return pose_outputs(R1, p1, R1.detach()) if pose else p1
+
+    jac = jacfwd if method == "jacfwd" else jacrev
+    Jf = vmap(jac(single))(ef, qf)
+    J = Jf.reshape(batch + (f, chain.n_params))[..., cols]
+    R, p = compose(chain, q, errors)
+    return ((R, p) if pose else p), J
