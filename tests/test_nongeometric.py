@@ -7,9 +7,8 @@ import torch
 
 import torchcal as tc
 from torchcal.identifiability import random_joint_configurations
-from torchcal.nongeometric import (DEFAULT_NONGEOMETRIC, GearHarmonics, JointCompliance, ResidualMLP, TermModel,
-                                   gravity_torques, identify_with_terms, puma560_terms, term_identifiability,
-                                   theta_from_dict, PUMA560_MASSES)
+from torchcal.nongeometric import (DEFAULT_NONGEOMETRIC, GearHarmonics, JointCompliance, ResidualMLP,
+                                   gravity_torques, identify_with_terms, puma560_terms, PUMA560_MASSES)
 
 PARAMS = tc.puma560_params("position")
 
@@ -31,18 +30,19 @@ def test_gravity_torque_of_the_stretched_arm_is_the_hand_sum(chain):
 
 def test_noise_free_recovery_of_compliance_and_harmonics(chain, true_errors):
     model = puma560_terms(chain)
-    theta = theta_from_dict(model, DEFAULT_NONGEOMETRIC)
+    x_true = model.vector({**dict(zip(chain.error_names, true_errors.tolist())), **DEFAULT_NONGEOMETRIC})
     q = _q(chain, 80, 80)
-    meas = model.tcp(q, true_errors, theta)[None]
+    meas = model.predict(q, x_true)[:, 0][None]
     fit = identify_with_terms(model, q, meas, PARAMS, ftol=1e-14, xtol=1e-14, gtol=1e-14)
     assert bool(fit.solver.success.all())
-    assert float(((fit.theta[0] - theta) / theta).abs().max()) < 1e-8
+    it = model.param_index(model.term_names)
+    assert float(((fit.x[0, it] - x_true[it]) / x_true[it]).abs().max()) < 1e-8
     idx = chain.param_index(PARAMS)
-    assert float((fit.errors[0, idx] - true_errors[idx]).abs().max()) < 1e-12
+    assert float((fit.x[0, idx] - true_errors[idx]).abs().max()) < 1e-12
 
 
 def test_learned_residual_stays_zero_with_nothing_to_learn(chain, true_errors):
-    model = TermModel(chain, ())
+    model = tc.CalibrationModel(chain)
     q, q_new = _q(chain, 48, 81), _q(chain, 20, 82)
     meas = tc.tcp_position(chain, q, true_errors)[None]
     fit = identify_with_terms(model, q, meas, PARAMS, use_residual=torch.tensor([True]), rounds=2, mlp_steps=100)
@@ -54,7 +54,7 @@ def test_learned_residual_stays_zero_with_nothing_to_learn(chain, true_errors):
 
 
 def test_learned_residual_with_noise_only_is_bounded_by_the_noise(chain, true_errors):
-    model = TermModel(chain, ())
+    model = tc.CalibrationModel(chain)
     q, q_new = _q(chain, 48, 83), _q(chain, 50, 84)
     g = torch.Generator().manual_seed(85)
     sigma = 5e-5 / math.sqrt(3)
@@ -69,11 +69,13 @@ def test_learned_residual_with_noise_only_is_bounded_by_the_noise(chain, true_er
 
 
 def test_identifiability_flags_a_harmonic_that_duplicates_a_joint_offset(chain):
-    model = TermModel(chain, (GearHarmonics(6, joints=(1,), multiples=(0, 1)),))
-    rep = term_identifiability(model, _q(chain, 64, 86), PARAMS)
+    # the one identifiability analysis covers term parameters like any other
+    model = tc.CalibrationModel(chain, terms=(GearHarmonics(6, joints=(1,), multiples=(0, 1)),))
+    rep = tc.identifiability(model, _q(chain, 64, 86), PARAMS + model.term_names, scaling="jac")
     assert ("dq2", "h2c0") in rep.dependencies  # cos(0 q2) = 1: a constant, i.e. the joint-2 offset
     assert ("h2s0",) in rep.dependencies  # sin(0 q2) = 0 never moves anything
-    full = term_identifiability(puma560_terms(chain), _q(chain, 64, 87), PARAMS)
+    full_model = puma560_terms(chain)
+    full = tc.identifiability(full_model, _q(chain, 64, 87), PARAMS + full_model.term_names, scaling="jac")
     assert full.rank == len(PARAMS) + 15  # the default terms are identifiable with the geometry
 
 

@@ -378,12 +378,12 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
     """
     import pandas as pd
 
-    from .nongeometric import DEFAULT_NONGEOMETRIC, identify_with_terms, puma560_terms, theta_from_dict
+    from .nongeometric import DEFAULT_NONGEOMETRIC, identify_with_terms, puma560_terms
 
     chain = scenario.chain()
-    model = puma560_terms(chain)
-    th_true = theta_from_dict(model, truth if truth is not None else DEFAULT_NONGEOMETRIC)
-    e_true = scenario.true_error_vector(chain)
+    model = puma560_terms(chain)  # a CalibrationModel: the PUMA chain + compliance + gear harmonics
+    x_true = model.vector({**dict(zip(chain.error_names, scenario.true_error_vector(chain).tolist())),
+                           **(truth if truth is not None else DEFAULT_NONGEOMETRIC)})
     params = puma560_params("position")
     js = torch.tensor(scenario.joint_noise_std, dtype=torch.float64)
     sigma = scenario.repeatability / math.sqrt(3.0)
@@ -397,17 +397,17 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
         g = torch.Generator().manual_seed(derive_seed(seed, "nongeometric", n, trials))
         dq = torch.randn(trials, n, 6, generator=g, dtype=torch.float64) * js
         noise = torch.randn(trials, n, 3, generator=g, dtype=torch.float64) * sigma
-        meas = model.tcp(plan.q + dq, e_true, th_true) + noise  # (T, n, 3)
+        meas = model.predict(plan.q + dq, x_true)[:, :, 0] + noise  # (T, n, 3)
         t0 = time.perf_counter()
         fit = identify_with_terms(model, plan.q, meas.repeat_interleave(K, 0), params, use_terms=use_terms,
                                   use_residual=use_res, weight_decay=weight_decay, mlp_steps=mlp_steps,
                                   seed=derive_seed(seed, "mlp", n), max_iter=50)
         fit_s = time.perf_counter() - t0
         dqe = torch.randn(trials, ep.n, 6, generator=g, dtype=torch.float64) * js
-        actual = model.tcp(ep.q + dqe, e_true, th_true)  # (T, n_e, 3)
+        actual = model.predict(ep.q + dqe, x_true)[:, :, 0]  # (T, n_e, 3)
         pred = fit.predict(model, ep.q).reshape(trials, K, ep.n, 3)
         after = (actual[:, None] - pred).norm(dim=-1) * 1e3
-        floor = (actual - model.tcp(ep.q, e_true, th_true)).norm(dim=-1) * 1e3
+        floor = (actual - model.predict(ep.q, x_true)[:, 0]).norm(dim=-1) * 1e3
         before = (actual - kernels.tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
         fitted = (meas.repeat_interleave(K, 0) - fit.predict(model, plan.q)).norm(dim=-1).reshape(trials, K, n) * 1e3
         status = fit.solver.status.reshape(trials, K)

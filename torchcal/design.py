@@ -425,7 +425,7 @@ def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = Fa
     (up to ``max_rounds`` times, then a ValueError).
     """
     from .kinematics import random_configurations
-    from .plan import _solve_points, draw_wrist_angles, is_puma_like, plan_poses, plan_poses_generic
+    from .plan import solve_pose_policy, draw_wrist_angles, is_puma_like, plan_poses, plan_poses_generic
 
     if n < 1:
         raise ValueError(f"draw_candidates: n must be >= 1, got {n}")
@@ -443,7 +443,7 @@ def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = Fa
         m = need + need // 4 + 4
         pts = _box_points_inside(box, m, g)
         if is_puma_like(chain):
-            q, found = _solve_points(chain, pts, draw_wrist_angles(m, g))
+            q, found = solve_pose_policy(chain, pts, draw_wrist_angles(m, g))
             q = q[found]
         else:
             from .errors import UnreachableError

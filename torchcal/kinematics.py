@@ -393,8 +393,3 @@ def random_configurations(chain: Chain, n: int, generator: torch.Generator | Non
 
 __all__.append("random_configurations")
 
-
-# plan.py still uses these former names; removed once it imports torchcal._kernels
-Chain._tensors = Chain.nominal_tensors
-Chain._segments = Chain.segments
-_apply, _elementary_frames, _identity, _signed, _tcp = kernels.apply, kernels.elementary_frames, kernels.identity, kernels.signed, kernels.tcp

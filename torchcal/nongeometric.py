@@ -33,7 +33,7 @@ from torch import nn
 from .kinematics import Chain
 from . import _kernels as kernels
 
-__all__ = ["PUMA560_MASSES", "PUMA560_PAYLOAD", "JointCompliance", "GearHarmonics", "ResidualMLP", "TermModel", "gravity_torques"]
+__all__ = ["PUMA560_MASSES", "PUMA560_PAYLOAD", "JointCompliance", "GearHarmonics", "ResidualMLP", "gravity_torques"]
 
 PUMA560_MASSES = (0.0, 17.4, 4.8, 0.82, 0.34, 0.09)  # kg at the end of links 1..6 (after the base link)
 PUMA560_PAYLOAD = 1.0  # kg at the tool point
@@ -152,61 +152,23 @@ class ResidualMLP(nn.Module):
         """Sum of squared weights per problem, ``(B,)`` (the weight-decay penalty)."""
         return sum((w * w).sum((1, 2)) for w in self.weights)
 
-
-@dataclass(frozen=True)
-class TermModel:
-    """The actual robot as geometry plus physical terms: ``tcp(q, errors, theta)``."""
-
-    chain: Chain
-    terms: tuple = ()
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return tuple(n for t in self.terms for n in t.names)
-
-    def split(self, theta: torch.Tensor):
-        out, k = [], 0
-        for t in self.terms:
-            out.append(theta[..., k:k + len(t.names)])
-            k += len(t.names)
-        return out
-
-    def joint_correction(self, q, theta):
-        dq = torch.zeros_like(q)
-        for t, th in zip(self.terms, self.split(theta)):
-            dq = dq + t.correction(q, th)
-        return dq
-
-    def basis(self, q):
-        """``(..., n_joints, P_terms)``."""
-        return torch.cat([t.basis(q) for t in self.terms], -1)
-
-    def tcp(self, q, errors=None, theta=None):
-        from . import _kernels as kernels
-
-        if theta is not None and self.terms:
-            q = q + self.joint_correction(q, theta)
-        return kernels.tcp(self.chain, q, errors)
-
-
 @dataclass(frozen=True)
 class TermIdentification:
-    """Outcome of :func:`identify_with_terms`: geometric errors ``(B, n_params)`` SI, term
-    parameters ``theta (B, P_terms)``, the fitted residual module (or None), and the last LM's
-    :class:`~torchcal.identify.IdentificationResult`-like solver result."""
+    """Outcome of :func:`identify_with_terms`: every parameter of the model ``x (B, n_params)`` SI
+    (geometric errors and term parameters), the fitted residual module (or None), the last LM's
+    :class:`~torchcal.solve.SolverResult`, and the identified names."""
 
-    errors: torch.Tensor
-    theta: torch.Tensor
+    x: torch.Tensor
     residual: ResidualMLP | None
     solver: object
     params: tuple[str, ...]
     term_names: tuple[str, ...]
 
-    def predict(self, model: TermModel, q: torch.Tensor) -> torch.Tensor:
-        """Calibrated TCP at readings ``q (N, n)`` (or ``(B, N, n)``), m, ``(B, N, 3)``."""
-        B = self.errors.shape[0]
+    def predict(self, model, q: torch.Tensor) -> torch.Tensor:
+        """Calibrated point at readings ``q (N, n)`` (or ``(B, N, n)``), m, ``(B, N, 3)``."""
+        B = self.x.shape[0]
         qb = q.expand(B, *q.shape[-2:]) if q.ndim == 2 else q
-        p = model.tcp(qb, self.errors[:, None], self.theta[:, None] if self.theta.shape[-1] else None)
+        p = model.predict(qb, self.x)[:, :, 0]
         if self.residual is not None:
             with torch.no_grad():
                 p = p + self.residual(qb)
@@ -226,79 +188,46 @@ def _fit_residual(mlp: ResidualMLP, q, target, active, *, steps: int, lr: float,
     return mlp
 
 
-def identify_with_terms(model: TermModel, q: torch.Tensor, measured: torch.Tensor, params: Sequence[str], *,
+def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: Sequence[str], *,
                         use_terms: torch.Tensor | None = None, use_residual: torch.Tensor | None = None,
                         rounds: int = 3, mlp_steps: int = 300, mlp_lr: float = 1e-2, weight_decay: float = 1e-3,
                         hidden: int = 32, seed: int = 0, **solver_options) -> TermIdentification:
-    """Geometric + physical parameters by batched LM, and optionally a learned residual, for ``B`` problems.
+    """Geometric + term parameters of a :class:`~torchcal.model.CalibrationModel` by the batched LM
+    (:func:`torchcal.identify.identify`), optionally with a batched learned Cartesian residual, for
+    ``B`` problems -- one MLP per problem, as the Monte Carlo campaigns need.
 
     Args:
-        model: geometry + physical terms. q: readings ``(N, n)`` shared or ``(B, N, n)``.
-        measured: ``(B, N, 3)`` m. params: the geometric columns.
-        use_terms: ``(B,)`` bool, which problems identify the physical terms (others keep them 0).
-        use_residual: ``(B,)`` bool, which problems also fit the learned residual: bi-level, ``rounds``
-            times LM on what the network does not explain, then Adam on what the LM leaves.
+        model: a point-measuring model with joint-space terms. q: readings ``(N, n)`` or ``(B, N, n)``.
+        measured: ``(B, N, 3)`` m. params: the geometric columns (the terms' parameters are added).
+        use_terms: ``(B,)`` bool, which problems identify the terms (others keep them 0).
+        use_residual: ``(B,)`` bool, which problems also fit the learned residual: ``rounds`` times the
+            LM on what the network does not explain, then Adam on what the LM leaves.
         weight_decay: penalty on the network's squared weights (loss in mm^2).
     """
-    from .identify import MM, _full_errors
-    from . import _kernels as kernels
-    from . import _kernels as kernels
-    from .solve import least_squares
+    from .identify import identify
 
-    chain = model.chain
     B, N = measured.shape[:2]
     qb = q.expand(B, N, q.shape[-1]) if q.ndim == 2 else q
-    cols = chain.param_index(params)
-    Pg, Pt = len(cols), len(model.names)
+    names = tuple(params) + model.term_names
+    Pg, Pt = len(params), len(model.term_names)
     use_t = torch.ones(B, dtype=torch.bool) if use_terms is None else use_terms
     use_r = torch.zeros(B, dtype=torch.bool) if use_residual is None else use_residual
     mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool), use_t[:, None].expand(B, Pt)], -1)
-    basis = model.basis(qb) if Pt else None  # (B, N, n, Pt), at the readings
-    idx_cols = torch.tensor(cols)
-
-    e_zero = torch.zeros(chain.n_params, dtype=measured.dtype)
-
-    def split(x):  # solver vector -> (full geometric errors, term parameters)
-        return _full_errors(e_zero, idx_cols, x[:, :Pg]), x[:, Pg:]
-
-    offset = torch.zeros_like(measured)  # what the learned residual explains
-
-    def actual_q(sel, th):  # readings plus the joint-space corrections of the physical terms
-        return qb[sel] + ((basis[sel] @ th[:, None, :, None])[..., 0] if Pt else 0.0)
-
-    def fun(x, idx=None):
-        sel = slice(None) if idx is None else idx
-        e, th = split(x)
-        return MM * (kernels.tcp(chain, actual_q(sel, th), e[:, None]) + offset[sel] - measured[sel]).flatten(-2)
-
-    def jac(x, idx=None):
-        sel = slice(None) if idx is None else idx
-        e, th = split(x)
-        qe = actual_q(sel, th)
-        p, Je, Jq = kernels.position_jacobian_autograd(chain, qe, e[:, None], qe.shape[:-1], cols, with_joints=True,
-                                                out_scale=MM)
-        J = torch.cat([Je, Jq @ basis[sel]], -1) if Pt else Je
-        return MM * (p + offset[sel] - measured[sel]).flatten(-2), J.reshape(x.shape[0], 3 * N, Pg + Pt)
-
-    x0 = torch.zeros(B, Pg + Pt, dtype=measured.dtype)
-    from .identifiability import jacobian_scaling
-
-    scale = jacobian_scaling(jac(x0)[1])
     mlp = ResidualMLP(qb.shape[-1], B, hidden=hidden, generator=torch.Generator().manual_seed(seed),
                       dtype=measured.dtype) if bool(use_r.any()) else None
+    offset = torch.zeros_like(measured)  # what the learned residual explains
     res = None
-    for r in range(rounds if mlp is not None else 1):
-        res = least_squares(fun, x0 if res is None else res.x, jac, scale=scale, mask=mask, **solver_options)
+    for _ in range(rounds if mlp is not None else 1):
+        res = identify(model, qb, measured - offset, names, mask=mask, scaling="jac",
+                       errors0=None if res is None else res.errors, **solver_options)
         if mlp is None:
             break
-        e, th = split(res.x)
-        target = (measured - kernels.tcp(chain, actual_q(slice(None), th), e[:, None])).detach()
+        target = (measured - model.predict(qb, res.errors)[:, :, 0]).detach()
         _fit_residual(mlp, qb, target, use_r, steps=mlp_steps, lr=mlp_lr, weight_decay=weight_decay)
         with torch.no_grad():
             offset = torch.where(use_r[:, None, None], mlp(qb), torch.zeros_like(measured))
-    e, th = split(res.x)
-    return TermIdentification(errors=e, theta=th, residual=mlp if mlp is not None else None, solver=res,
-                              params=tuple(params), term_names=model.names)
+    return TermIdentification(x=res.errors, residual=mlp, solver=res.solver, params=names,
+                              term_names=model.term_names)
 
 
 __all__ += ["TermIdentification", "identify_with_terms"]
@@ -316,43 +245,16 @@ DEFAULT_NONGEOMETRIC = {
 }
 
 
-def puma560_terms(chain: Chain) -> TermModel:
-    """The PUMA-560 with the default physical terms: compliance of joints 2, 3, 5 and harmonics
-    (multiples 1 and 2) of joints 1-3."""
-    return TermModel(chain, (JointCompliance(chain), GearHarmonics(chain.n_joints)))
+def puma560_terms(chain: Chain):
+    """The PUMA-560 as a :class:`~torchcal.model.CalibrationModel` with the default physical terms:
+    compliance of joints 2, 3, 5 and harmonics (multiples 1 and 2) of joints 1-3."""
+    from .model import CalibrationModel
+
+    return CalibrationModel(chain, terms=(JointCompliance(chain), GearHarmonics(chain.n_joints)))
 
 
-def theta_from_dict(model: TermModel, values: dict, dtype=torch.float64) -> torch.Tensor:
-    """Term parameters ``(P_terms,)`` from ``{name: value}`` (SI); unknown names raise, missing are 0."""
-    from .errors import check_names
+__all__ += ["DEFAULT_NONGEOMETRIC", "puma560_terms"]
 
-    check_names("nongeometric", list(values), model.names)
-    return torch.tensor([float(values.get(n, 0.0)) for n in model.names], dtype=dtype)
-
-
-__all__ += ["DEFAULT_NONGEOMETRIC", "puma560_terms", "theta_from_dict"]
-
-
-def term_identifiability(model: TermModel, q: torch.Tensor, params: Sequence[str], *,
-                         errors: torch.Tensor | None = None, theta: torch.Tensor | None = None, threshold: float = 100.0):
-    """The SVD analysis (:func:`torchcal.identifiability.analyze`, Jacobian-norm scaling) of the
-    geometric columns ``params`` and every term parameter together, for the pose set ``q (N, n)``:
-    a term that duplicates a geometric parameter (a constant harmonic and a joint offset) is named
-    in ``dependencies``."""
-    from .identifiability import analyze, jacobian_scaling
-    from . import _kernels as kernels
-
-    chain = model.chain
-    e = torch.zeros(chain.n_params, dtype=q.dtype) if errors is None else errors
-    th = torch.zeros(len(model.names), dtype=q.dtype) if theta is None else theta
-    qe = q + model.joint_correction(q, th)
-    _, Je, Jq = kernels.position_jacobian_autograd(chain, qe, e, q.shape[:-1], chain.param_index(params), with_joints=True)
-    J = torch.cat([Je, Jq @ model.basis(q)], -1).reshape(-1, len(params) + len(model.names))
-    s = jacobian_scaling(J)
-    return analyze(J * s, tuple(params) + model.names, n_poses=q.shape[0], J_unscaled=J, threshold=threshold, scale=s)
-
-
-__all__ += ["term_identifiability"]
 
 
 class GravityCompliance:

@@ -17,6 +17,7 @@ and coordinates; it is never dropped or replaced.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -24,9 +25,11 @@ from dataclasses import dataclass
 import torch
 
 from .errors import UnreachableError
-from .kinematics import Chain, _elementary_frames, _tcp
+from . import _kernels as kernels
+from .kinematics import Chain
 
-__all__ = ["Box", "box_surface_points", "draw_wrist_angles", "solve_position_ik", "Plan", "plan_poses"]
+__all__ = ["Box", "box_surface_points", "draw_wrist_angles", "solve_position_ik", "solve_pose_policy", "Plan", "plan_poses",
+           "is_puma_like"]
 
 
 @dataclass(frozen=True)
@@ -116,21 +119,87 @@ def draw_wrist_angles(n: int, generator: torch.Generator | None = None, dtype=to
     return torch.deg2rad(torch.stack([q4, q5, q6], -1))
 
 
+@contextlib.contextmanager
+def _one_thread():
+    """Run torch on one intra-op thread inside the block (restored after).
+
+    The planning solves are many tiny batched ops (3x3 solves and products on a few hundred rows):
+    threads gain nothing there, and on a machine whose other cores are busy every parallel region
+    can cost a scheduler time slice (~8 ms measured on a loaded 2-core machine, per op). The
+    results do not depend on the thread count (each row is computed by the same kernel).
+    """
+    n = torch.get_num_threads()
+    if n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+def _jacobian_layout(chain: Chain):
+    """Per elementary whether it moves the frame (joints and non-zero fixed values), and the
+    elementary index of every joint."""
+    els = chain.elementaries
+    moves = tuple(e.joint is not None or e.nominal != 0.0 for e in els)
+    index = {e.joint: k for k, e in reversed(list(enumerate(els))) if e.joint is not None}
+    return moves, index
+
+
+def _frames_before(chain: Chain, q: torch.Tensor, ks, end: bool = True):
+    """Frames ``(R, p)`` *before* the elementaries ``ks`` on the nominal chain, and the end frame
+    (None when ``end`` is False: the walk stops after the last of ``ks``).
+
+    The frames of :func:`torchcal._kernels.elementary_frames` (the same operations in the same
+    order), skipping the fixed elementaries of value exactly zero: a rotation by 0 or a
+    translation by 0 leaves a frame unchanged, so the result is the same to the bit (up to the
+    sign of exact zeros) at about half the cost.
+    """
+    moves, _ = _jacobian_layout(chain)
+    els = chain.elementaries
+    dtype, device = q.dtype, q.device
+    nominal, _ = chain.nominal_tensors(dtype, device)
+    batch = q.shape[:-1]
+    want = set(ks)
+    stop = len(els) if end else max(want)
+    R, p = kernels.identity(batch, dtype, device)
+    saved = {}
+    for k in range(stop):
+        if k in want:
+            saved[k] = (R, p)
+        if not moves[k]:
+            continue
+        e = els[k]
+        v = nominal[k] + (kernels.signed(q[..., e.joint], e) if e.joint is not None else 0.0)
+        R, p = kernels.apply(R, p, e, v.expand(batch))
+    if stop in want:
+        saved[stop] = (R, p)
+    return saved, ((R, p) if end else None)
+
+
 def _joint_jacobian(chain: Chain, q: torch.Tensor, joints: Sequence[int]):
-    """TCP position and its Jacobian w.r.t. the given joints, ``(n, 3)``, ``(n, 3, len(joints))``."""
-    Rs, ps, (_, p) = _elementary_frames(chain, q, None)
+    """TCP position and its Jacobian w.r.t. the given joints on the nominal chain, ``(..., 3)``,
+    ``(..., 3, len(joints))`` (frames from :func:`_frames_before`)."""
+    _, index = _jacobian_layout(chain)
+    els = chain.elementaries
+    ks = [index[j] for j in joints]
+    saved, (_, p) = _frames_before(chain, q, ks)
     cols = []
-    for j in joints:
-        k = next(i for i, e in enumerate(chain.elementaries) if e.joint == j)
-        e = chain.elementaries[k]
-        axis = Rs[k][..., :, e.axis] * e.direction
-        cols.append(torch.linalg.cross(axis, p - ps[k]) if e.is_rotation else axis)
+    for k in ks:
+        e = els[k]
+        Rk, pk = saved[k]
+        axis = Rk[..., :, e.axis] * e.direction
+        cols.append(torch.linalg.cross(axis, p - pk) if e.is_rotation else axis)
     return p, torch.stack(cols, -1)
 
 
 def solve_position_ik(chain: Chain, targets: torch.Tensor, q_init: torch.Tensor, joints: Sequence[int] = (0, 1, 2),
                       *, errors: torch.Tensor | None = None, iters: int = 50, tol: float = 1e-12, damping: float = 1e-9):
     """Damped Newton on ``joints`` so that the TCP reaches ``targets``; other joints stay at ``q_init``.
+
+    All rows are solved as one batch; the iteration stops when every row is within ``tol`` (one
+    host sync per iteration) or after ``iters`` steps.
 
     Args:
         targets: m, ``(n, 3)``. q_init: rad, ``(n, n_joints)``.
@@ -141,29 +210,29 @@ def solve_position_ik(chain: Chain, targets: torch.Tensor, q_init: torch.Tensor,
     """
     q = q_init.clone()
     js = list(joints)
+    eye = damping * torch.eye(len(js), dtype=q.dtype, device=q.device)
     for _ in range(iters):
         p, J = _joint_jacobian(chain, q, js)  # the nominal joint Jacobian steers well enough
         if errors is not None:
-            p = _tcp(chain, q, errors)
+            p = kernels.tcp(chain, q, errors)
         r = targets - p
         if float(r.norm(dim=-1).max()) < tol:
             break
-        A = J.transpose(-1, -2) @ J + damping * torch.eye(len(js), dtype=q.dtype)
-        dq = torch.linalg.solve(A, (J.transpose(-1, -2) @ r[..., None]))[..., 0]
+        Jt = J.transpose(-1, -2)
+        dq = torch.linalg.solve(Jt @ J + eye, (Jt @ r[..., None]))[..., 0]
         q[:, js] = q[:, js] + dq.clamp(-0.5, 0.5)
-    p = _tcp(chain, q, errors)
+    p = kernels.tcp(chain, q, errors)
     return q, (targets - p).norm(dim=-1)
 
 
 def _arm_checks(chain: Chain, q: torch.Tensor, targets: torch.Tensor):
     """(elbow_up, facing) for the PUMA-like arm: link ends 1 (shoulder), 2 (elbow), 4 (wrist centre)."""
-    Rs, ps, _ = _elementary_frames(chain, q, None)
-    ends = []
-    k = 0
+    k, ends = 0, []
     for link in chain.links:
         k += len(link.elementaries)
-        ends.append(ps[k] if k < len(ps) else None)
-    shoulder, elbow, wrist = ends[1], ends[2], ends[4]
+        ends.append(k)
+    saved, _ = _frames_before(chain, q, [ends[1], ends[2], ends[4]], end=False)
+    shoulder, elbow, wrist = (saved[ends[i]][1] for i in (1, 2, 4))
     q1 = q[:, 0] + chain.elementaries[[e.joint for e in chain.elementaries].index(0)].nominal
     fwd = torch.stack([torch.cos(q1), torch.sin(q1), torch.zeros_like(q1)], -1)  # x1 direction: the arm's reach
     h = lambda v: (v * fwd).sum(-1)
@@ -196,35 +265,200 @@ class Plan:
 _SEEDS_DEG = [(45, -90), (20, -60), (70, -120), (0, -45), (90, -150), (30, -20), (60, -180)]
 
 
-def _solve_points(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor):
-    """Best valid configuration per point from the elbow-up seeds; NaN rows where none."""
-    m = pts.shape[0]
+def _newton_history(chain: Chain, targets: torch.Tensor, q_init: torch.Tensor, *, iters: int = 30,
+                    tol: float = 1e-12, damping: float = 1e-9):
+    """:func:`solve_position_ik` on joints 1-3 with every iterate kept.
+
+    Returns ``(qs, rn)``: ``qs (L, n, n_joints)`` the iterates (``qs[t]`` after ``t`` steps) and
+    ``rn (K, n)`` the residual norm each convergence check saw (check ``t`` precedes step ``t``).
+    A row solved alone, or in any batch, stops at the first check where its whole batch is within
+    ``tol`` -- so the iterate a batch of the original loop returns can be picked afterwards
+    (:func:`_batch_stop`). Stops early once every row is within ``tol``.
+    """
+    q = q_init.clone()
+    js = [0, 1, 2]
+    eye = damping * torch.eye(3, dtype=q.dtype, device=q.device)
+    qs, rn = [q.clone()], []
+    for _ in range(iters):
+        p, J = _joint_jacobian(chain, q, js)
+        r = targets - p
+        nr = r.norm(dim=-1)
+        rn.append(nr)
+        if float(nr.max()) < tol:
+            break
+        Jt = J.transpose(-1, -2)
+        dq = torch.linalg.solve(Jt @ J + eye, (Jt @ r[..., None]))[..., 0]
+        q[:, js] = q[:, js] + dq.clamp(-0.5, 0.5)
+        qs.append(q.clone())
+    return torch.stack(qs), torch.stack(rn)
+
+
+def _batch_stop(rn: torch.Tensor, tol: float = 1e-12) -> int:
+    """Steps a batch with check residuals ``rn (K, rows)`` takes: the first all-converged check, else all."""
+    conv = (rn < tol).all(-1)
+    return int(conv.to(torch.int8).argmax()) if bool(conv.any()) else rn.shape[0]
+
+
+def _validate(chain: Chain, q: torch.Tensor, pts: torch.Tensor):
+    """Wrap ``q`` (in place) as the pose policy does and say which rows are valid: at the point
+    (1e-9 m), elbow up, facing, inside the limits."""
     lim = chain.limits_tensor()
+    q[:, :3] = torch.atan2(torch.sin(q[:, :3]), torch.cos(q[:, :3]))
+    for j in (1, 2):  # a 2 pi shift may bring q2, q3 inside their (wider than 2 pi) ranges
+        for shift in (2 * math.pi, -2 * math.pi):
+            moved = q[:, j] + shift
+            outside = (q[:, j] < lim[j, 0]) | (q[:, j] > lim[j, 1])
+            q[:, j] = torch.where(outside & (moved >= lim[j, 0]) & (moved <= lim[j, 1]), moved, q[:, j])
+    res = (pts - kernels.tcp(chain, q, None)).norm(dim=-1)
+    up, facing = _arm_checks(chain, q, pts)
+    inside = ((q >= lim[:, 0]) & (q <= lim[:, 1])).all(-1)
+    return (res < 1e-9) & up & facing & inside
+
+
+@dataclass
+class _SeedRuns:
+    """Newton runs of every elbow-up seed for a set of (point, wrist) rows: iterates ``qs (L, S, n, nj)``,
+    check residuals ``rn (K, S, n)``, and the wrapped last iterate ``q_end (S, n, nj)`` with its
+    validity ``ok_end (S, n)``; ``pts (n, 3)``, ``wrist (n, 3)``."""
+
+    qs: torch.Tensor
+    rn: torch.Tensor
+    q_end: torch.Tensor
+    ok_end: torch.Tensor
+    pts: torch.Tensor
+    wrist: torch.Tensor
+
+    def take(self, cols) -> "_SeedRuns":
+        return _SeedRuns(self.qs[:, :, cols], self.rn[:, :, cols], self.q_end[:, cols], self.ok_end[:, cols],
+                         self.pts[cols], self.wrist[cols])
+
+
+def _seed_runs(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor) -> _SeedRuns:
+    """All ``len(_SEEDS_DEG) x n`` Newton starts of the pose policy as one batch."""
+    m = pts.shape[0]
+    S = len(_SEEDS_DEG)
     d = 0.149  # lateral offset of the arm plane: a first guess for q1 only
     r_xy = pts[:, :2].norm(dim=-1).clamp_min(1e-9)
     q1 = torch.atan2(pts[:, 1], pts[:, 0]) - torch.acos((d / r_xy).clamp(-1, 1))
+    arm = torch.deg2rad(torch.tensor(_SEEDS_DEG, dtype=torch.float64))  # (S, 2)
+    q0 = torch.cat([q1.expand(S, m)[..., None], arm[:, None, :].expand(S, m, 2), wrist.expand(S, m, 3)], -1)
+    tgt = pts.expand(S, m, 3).reshape(-1, 3)
+    qs, rn = _newton_history(chain, tgt, q0.reshape(S * m, -1))
+    q_end = qs[-1].clone()
+    ok_end = _validate(chain, q_end, tgt)
+    L, K = qs.shape[0], rn.shape[0]
+    return _SeedRuns(qs.reshape(L, S, m, -1), rn.reshape(K, S, m), q_end.reshape(S, m, -1), ok_end.reshape(S, m),
+                     pts, wrist)
+
+
+def _pick(chain: Chain, runs: _SeedRuns):
+    """Per row the first valid seed, exactly as a loop over the seeds makes it: seed ``s`` runs as
+    one Newton batch on the rows no earlier seed solved, so it stops where that batch stops."""
+    S, m = runs.ok_end.shape
     best = torch.full((m, chain.n_joints), float("nan"), dtype=torch.float64)
     found = torch.zeros(m, dtype=torch.bool)
-    for q2, q3 in _SEEDS_DEG:
+    which = torch.full((m,), -1, dtype=torch.long)
+    last = runs.qs.shape[0] - 1
+    for s in range(S):
         todo = (~found).nonzero()[:, 0]
         if len(todo) == 0:
             break
-        n = len(todo)
-        q0 = torch.cat([q1[todo, None], torch.deg2rad(torch.tensor([[q2, q3]], dtype=torch.float64)).expand(n, 2),
-                        wrist[todo]], -1)
-        q, res = solve_position_ik(chain, pts[todo], q0, iters=30)
-        q[:, :3] = torch.atan2(torch.sin(q[:, :3]), torch.cos(q[:, :3]))
-        for j in (1, 2):  # a 2 pi shift may bring q2, q3 inside their (wider than 2 pi) ranges
-            for shift in (2 * math.pi, -2 * math.pi):
-                moved = q[:, j] + shift
-                outside = (q[:, j] < lim[j, 0]) | (q[:, j] > lim[j, 1])
-                q[:, j] = torch.where(outside & (moved >= lim[j, 0]) & (moved <= lim[j, 1]), moved, q[:, j])
-        up, facing = _arm_checks(chain, q, pts[todo])
-        inside = ((q >= lim[:, 0]) & (q <= lim[:, 1])).all(-1)
-        ok = (res < 1e-9) & up & facing & inside
+        t = _batch_stop(runs.rn[:, s, todo])
+        if t == last:
+            q, ok = runs.q_end[s, todo], runs.ok_end[s, todo]
+        else:  # this batch stopped before the joint run did
+            q = runs.qs[t, s, todo].clone()
+            ok = _validate(chain, q, runs.pts[todo])
         best[todo[ok]] = q[ok]
         found[todo[ok]] = True
+        which[todo[ok]] = s
+    return best, found, which
+
+
+def _solve_points_seeded(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor):
+    """:func:`solve_pose_policy` plus, per point, the index of the accepted seed (-1 where none)."""
+    return _pick(chain, _seed_runs(chain, pts, wrist))
+
+
+@_one_thread()
+def solve_pose_policy(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor):
+    """Best valid configuration per point from the elbow-up seeds; NaN rows where none.
+
+    Per point the first seed of ``_SEEDS_DEG`` whose solution is valid (the result of a loop over
+    the seeds on the points still unsolved), with all seeds of all points solved as one batch.
+    """
+    best, found, _ = _solve_points_seeded(chain, pts, wrist)
     return best, found
+
+
+_LOOKAHEAD_ROWS = 1536  # Newton rows (seeds x candidate draws) worth solving ahead in one batch
+
+
+def _lookahead(chain: Chain, pts: torch.Tensor, miss: list, pos: int, rounds: int, g: torch.Generator):
+    """Solve the wrist draws the next redraw rounds may give the missing points, in one batch.
+
+    Redraw round ``t`` gives the point of rank ``k`` among the ``n_t`` points still missing the
+    wrist row ``off_t + k`` of the generator's stream (``off_t``: rows drawn before it), so a point
+    missing now (rank ``k`` of ``n``) meets, within ``T`` rounds, either row ``pos + k`` (this
+    round) or a row in ``[pos + n, pos + n (T - 1) + k]``. ``T`` is as large as the batch budget
+    allows. The rows come from a copy of the generator; the caller checks them against the real
+    draws. Returns the runs and ``{(point, stream row): column}``.
+    """
+    n = len(miss)
+    S = len(_SEEDS_DEG)
+    T = 1
+    while T < rounds and S * (n + n * n * T) <= _LOOKAHEAD_ROWS:
+        T += 1
+    gs = torch.Generator()
+    gs.set_state(g.get_state())
+    spec = draw_wrist_angles(n * T, gs)
+    pi, rj = [], []
+    for k, i in enumerate(miss):
+        pi.append(i)
+        rj.append(k)
+        for j in range(n, n * (T - 1) + k + 1):
+            pi.append(i)
+            rj.append(j)
+    runs = _seed_runs(chain, pts[pi], spec[rj])
+    return runs, {(i, pos + j): c for c, (i, j) in enumerate(zip(pi, rj))}
+
+
+@_one_thread()
+def _plan_puma(chain: Chain, pts: torch.Tensor, seed: int, max_redraws: int):
+    """The pose policy with wrist redraws (see :func:`plan_poses`).
+
+    Returns ``(q, found, seed_index, redraws)``: per point the configuration (NaN where none), whether
+    one was found, the index of the accepted elbow-up seed and the redraw round it came from (0:
+    the first draw). The wrist draws come from one generator in the order of a loop over the
+    rounds (the first ``m`` rows, then one row per missing point and round, in point order); the
+    Newton solves of the rounds ahead are batched speculatively (:func:`_lookahead`) and every
+    round picks its result as the loop would (:func:`_pick`).
+    """
+    m = pts.shape[0]
+    g = torch.Generator().manual_seed(seed)
+    wrist = draw_wrist_angles(m, g)
+    q, found, which = _solve_points_seeded(chain, pts, wrist)
+    redraws = torch.zeros(m, dtype=torch.long)
+    runs, index = None, {}
+    pos = 0  # rows of the stream drawn by the redraws so far
+    for r in range(max_redraws):
+        if bool(found.all()):
+            break
+        miss = (~found).nonzero()[:, 0]
+        ml = miss.tolist()
+        n = len(ml)
+        keys = [(i, pos + k) for k, i in enumerate(ml)]
+        if not all(key in index for key in keys):
+            runs, index = _lookahead(chain, pts, ml, pos, max_redraws - r, g)
+        new = draw_wrist_angles(n, g)  # the real draw, exactly as a plain loop makes it
+        sub = runs.take([index[key] for key in keys])
+        if not torch.equal(sub.wrist, new):  # the copy of the stream disagrees: solve the real draw
+            runs, index = None, {}
+            sub = _seed_runs(chain, pts[miss], new)
+        q[miss], found[miss], which[miss] = _pick(chain, sub)
+        redraws[miss] = r + 1
+        pos += n
+    return q, found, which, redraws
 
 
 def _unreached(points: torch.Tensor, missing: torch.Tensor):
@@ -254,16 +488,7 @@ def plan_poses(chain: Chain, box: Box, m: int, *, seed: int = 0, layers: int = 4
     pts = box_surface_points(box, m, layers)
     if not is_puma_like(chain):
         return Plan(points=pts, q=plan_poses_generic(chain, pts, seed=seed), box=box, seed=seed)
-    g = torch.Generator().manual_seed(seed)
-    wrist = draw_wrist_angles(m, g)
-    q, found = _solve_points(chain, pts, wrist)
-    for _ in range(max_redraws):
-        if bool(found.all()):
-            break
-        miss = (~found).nonzero()[:, 0]
-        wrist[miss] = draw_wrist_angles(len(miss), g)
-        q_new, f_new = _solve_points(chain, pts[miss], wrist[miss])
-        q[miss], found[miss] = q_new, f_new
+    q, found, _, _ = _plan_puma(chain, pts, seed, max_redraws)
     if not bool(found.all()):
         bad, where = _unreached(pts, ~found)
         raise UnreachableError(f"{len(bad)} of {m} points on box {box.name!r} cannot be reached elbow up, facing, "
@@ -288,7 +513,8 @@ def plan_poses_generic(chain: Chain, targets: torch.Tensor, *, seed: int = 0, re
     q0 = 0.5 * (lim[:, 0] + lim[:, 1]) + 0.8 * (q0 - 0.5 * (lim[:, 0] + lim[:, 1]))  # start away from the limits
     flat = q0.reshape(-1, chain.n_joints)
     tgt = targets.expand(restarts, m, 3).reshape(-1, 3)
-    q, res = solve_position_ik(chain, tgt, flat, joints=range(chain.n_joints), iters=iters, damping=1e-6)
+    with _one_thread():
+        q, res = solve_position_ik(chain, tgt, flat, joints=range(chain.n_joints), iters=iters, damping=1e-6)
     inside = ((q >= lim[:, 0]) & (q <= lim[:, 1])).all(-1)
     ok = ((res < 1e-9) & inside).reshape(restarts, m)
     first = torch.where(ok.any(0), ok.to(torch.int8).argmax(0), torch.zeros(m, dtype=torch.long))
