@@ -31,12 +31,15 @@ def claims(frame):
         Claim(f"physical terms recover the non-geometric part ({top} points)", "(beyond the paper: ~10 % of the error)",
               f"held-out mean error mm -- {text}; floor {mean_of(frame, 'floor_mean'):.3f}",
               acc["geometry+physical"] < acc["geometry"]),
-        Claim("a learned residual: fits the measurements better than it predicts new poses", "(beyond the paper)",
-              f"{top} points: fit {fit['geometry']:.3f} -> {fit['geometry+learned']:.3f} mm, held out "
-              f"{acc['geometry']:.3f} -> {acc['geometry+learned']:.3f} mm; {low} points: held out "
-              f"{acc_low['geometry']:.3f} -> {acc_low['geometry+learned']:.3f} mm",
-              (fit["geometry"] - fit["geometry+learned"]) > (acc["geometry"] - acc["geometry+learned"]),
-              "the network learns the measured box and the noise; the physical terms carry over to new poses"),
+        Claim(f"a learned residual on top of the geometry pays on held-out poses ({top} points)",
+              "Landgraf et al. (CASE 2021): geometry + a neural network beats geometry alone on a real UR10",
+              f"held out {acc['geometry']:.3f} -> {acc['geometry+learned']:.3f} mm ({top} points), "
+              f"{acc_low['geometry']:.3f} -> {acc_low['geometry+learned']:.3f} mm ({low} points); fit "
+              f"{fit['geometry']:.3f} -> {fit['geometry+learned']:.3f} mm",
+              acc["geometry+learned"] < acc["geometry"],
+              "on a few dozen simulated points the per-trial MLP (fixed weight decay, no selection) learns the "
+              "measured box and the noise: it lowers the fit residual, not the held-out error. On the real UR10 "
+              "(real_ur10_hybrid) the selected hybrid does pay: 0.444 -> 0.347 mm held out, C -> B 1.339 -> 0.497 mm"),
     ]
 
 

@@ -575,6 +575,7 @@ def _cmd_calibrate(args) -> int:
         "errors": m.as_dict(cal.x),
         "frames": {"instrument_from_base": frames.get("instrument"), "tool": frames.get("tool")},
         "terms": [type(t).__name__ for t in m.terms],
+        "selection": _selection_summary(getattr(cal, "selection", None)),
         "dependencies": [list(g) for g in cal.reduction.groups] if cal.reduction is not None else [],
         "outliers": {"rows": list(cal.outliers), "rule": "residual > median + 5 x 1.4826 MAD"},
         "warnings": warnings,
@@ -616,6 +617,18 @@ def _cmd_calibrate(args) -> int:
             print(f"torchcal calibrate: error: could not write {f}", file=sys.stderr)
         return 2
     return 0 if result["success"] else 1
+
+
+def _selection_summary(selection) -> dict | None:
+    """What the hybrid model's cross-validated selection kept, as plain JSON (None for other models)."""
+    if not selection:
+        return None
+    keep = ("physical", "learned", "learned_off_reason", "terms", "baseline_cv_mm")
+    out = {k: selection.get(k) for k in keep if k in selection}
+    for k in ("physical_cv", "learned_cv"):
+        if k in selection:
+            out[k] = [{a: (float(b) if isinstance(b, float) else b) for a, b in row.items()} for row in selection[k]]
+    return json.loads(json.dumps(out, default=str))
 
 
 def _chain_for_data(args):
