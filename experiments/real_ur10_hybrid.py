@@ -13,7 +13,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import main  # noqa: E402
 
-from torchcal.reproduce import Claim, Experiment, RealCalibrationCondition  # noqa: E402
+from torchcal.reproduce import Claim, Experiment, RealCalibrationCondition, mean_value  # noqa: E402
 
 ROBOT = "dh:data/real/ipa_ur10/ur10_cb3_dh.json"
 C = "ipa:data/real/ipa_ur10/Series_C/measurements_random_poses.csv"
@@ -34,26 +34,20 @@ def conditions(mode):
     return out
 
 
-def _mean(frame, **where):
-    d = frame[frame.metric == "position_mean_mm"]
-    for k, v in where.items():
-        d = d[d[k] == v]
-    return float(d.value.mean())
-
-
 def claims(frame):
     half = frame[frame.study == "half split"]
     cb = frame[frame.study == "C -> B"]
     lc = frame[frame.study == "learning curve"]
-    h = {m: _mean(half, model=m, eval="held-out") for m in MODELS}
-    b = {m: _mean(cb, model=m, eval=B_KEY) for m in MODELS}
+    h = {m: mean_value(half, model=m, eval="held-out") for m in MODELS}
+    b = {m: mean_value(cb, model=m, eval=B_KEY) for m in MODELS}
     n_min = int(lc.n_train.min())
-    small = {m: _mean(lc, model=m, n_train=n_min, eval="held-out") for m in MODELS}
-    fit = {m: float(half[half.model == m].fit_s.mean()) for m in MODELS}
+    small = {m: mean_value(lc, model=m, n_train=n_min, eval="held-out") for m in MODELS}
+    # fit times live in timings.csv, not results.csv: shown when the frame still carries them
+    fit = {m: float(half[half.model == m].fit_s.mean()) for m in MODELS} if "fit_s" in half else None
     return [
         Claim("UR10, Series C half split: held-out mean position error", f"issue target: hybrid <= {TARGETS['half']} mm",
-              ", ".join(f"{m} {h[m]:.3f}" for m in MODELS) + " mm; fit " +
-              ", ".join(f"{m} {fit[m]:.0f} s" for m in MODELS), h["hybrid"] <= TARGETS["half"],
+              ", ".join(f"{m} {h[m]:.3f}" for m in MODELS) + " mm" +
+              ("; fit " + ", ".join(f"{m} {fit[m]:.0f} s" for m in MODELS) if fit else ""), h["hybrid"] <= TARGETS["half"],
               "hybrid: physical terms and learned residual selected by 5-fold CV on the training half only"),
         Claim("UR10, trained on C, evaluated on B with no refit", f"issue target: hybrid <= {TARGETS['B']} mm",
               ", ".join(f"{m} {b[m]:.3f}" for m in MODELS) + " mm", b["hybrid"] <= TARGETS["B"],
