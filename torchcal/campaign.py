@@ -370,15 +370,21 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
                               meas_volume: str | None = None, eval_region: str = "E2", eval_points: int = 32,
                               truth: dict | None = None, seed: int = 0, weight_decay: float = 1e-3,
                               mlp_steps: int = 300):
-    """Calibrations of a PUMA with geometric and non-geometric errors, four identification models
-    (:data:`NONGEOMETRIC_MODELS`: geometry only, + physical terms, + learned residual, all) in one
-    batch, scored on held-out evaluation poses with fresh joint noise, against the floor.
+    """Calibrations of a PUMA with geometric and non-geometric errors, scored on held-out evaluation
+    poses with fresh joint noise, against the floor: four identification models in one batch
+    (:data:`NONGEOMETRIC_MODELS`: geometry only, + the PUMA's physical terms, + a per-trial learned
+    MLP with a fixed weight decay, all) and, per trial, ``hybrid``: the generic physical terms and
+    learned residual of :mod:`torchcal.learned`, each kept only where 5-fold cross-validation on
+    that trial's measurements shows a gain. Each trial draws from its own generator.
 
     Returns a long-format DataFrame ``trial, n_points, model, metric, value_mm, fit_s``.
     """
     import pandas as pd
 
+    from .learned import fit_hybrid, select
+    from .measurement_setup import MeasurementSetup
     from .nongeometric import DEFAULT_NONGEOMETRIC, identify_with_terms, puma560_terms
+    from .simulate import trial_generators
 
     chain = scenario.chain()
     model = puma560_terms(chain)  # a CalibrationModel: the PUMA chain + compliance + gear harmonics
@@ -394,16 +400,16 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
     for n in n_points:
         plan = plan_poses(chain, scenario.measurement_box(meas_region, meas_volume), n,
                           seed=derive_seed(seed, "plan", meas_region, meas_volume, n))
-        g = torch.Generator().manual_seed(derive_seed(seed, "nongeometric", n, trials))
-        dq = torch.randn(trials, n, 6, generator=g, dtype=torch.float64) * js
-        noise = torch.randn(trials, n, 3, generator=g, dtype=torch.float64) * sigma
+        gens = trial_generators(seed, trials, "nongeometric", n)  # trial t never depends on the trial count
+        dq = torch.stack([torch.randn(n, 6, generator=g, dtype=torch.float64) for g in gens]) * js
+        noise = torch.stack([torch.randn(n, 3, generator=g, dtype=torch.float64) for g in gens]) * sigma
+        dqe = torch.stack([torch.randn(ep.n, 6, generator=g, dtype=torch.float64) for g in gens]) * js
         meas = model.predict(plan.q + dq, x_true)[:, :, 0] + noise  # (T, n, 3)
         t0 = time.perf_counter()
         fit = identify_with_terms(model, plan.q, meas.repeat_interleave(K, 0), params, use_terms=use_terms,
                                   use_residual=use_res, weight_decay=weight_decay, mlp_steps=mlp_steps,
                                   seed=derive_seed(seed, "mlp", n), max_iter=50)
         fit_s = time.perf_counter() - t0
-        dqe = torch.randn(trials, ep.n, 6, generator=g, dtype=torch.float64) * js
         actual = model.predict(ep.q + dqe, x_true)[:, :, 0]  # (T, n_e, 3)
         pred = fit.predict(model, ep.q).reshape(trials, K, ep.n, 3)
         after = (actual[:, None] - pred).norm(dim=-1) * 1e3
@@ -418,4 +424,16 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
                                   ("before_mean", before[t].mean())):
                     rows.append({"trial": t, "n_points": n, "model": m, "metric": metric, "value_mm": float(v),
                                  "status": int(status[t, k]), "fit_s": fit_s})
+            t1 = time.perf_counter()  # the selected hybrid of this trial
+            setup = MeasurementSetup("point")
+            sel = select(chain, setup, plan.q, meas[t], seed=derive_seed(seed, "hybrid", n, t), max_iter=50)
+            hf = fit_hybrid(chain, setup, plan.q, meas[t], sel, max_iter=50, seed=derive_seed(seed, "hybrid", n, t))
+            x = hf.fit.errors[0]
+            err = (actual[t] - hf.model.predict(ep.q, x)[:, 0]).norm(dim=-1) * 1e3
+            fit_err = (meas[t] - hf.model.predict(plan.q, x)[:, 0]).norm(dim=-1) * 1e3
+            kept = "+".join([sel["physical"]] + (["learned"] if sel.get("learned") else []))
+            for metric, v in (("after_mean", err.mean()), ("after_max", err.max()), ("fit_residual_mean", fit_err.mean()),
+                              ("floor_mean", floor[t].mean()), ("before_mean", before[t].mean())):
+                rows.append({"trial": t, "n_points": n, "model": "hybrid", "metric": metric, "value_mm": float(v),
+                             "status": int(hf.fit.status[0]), "fit_s": time.perf_counter() - t1, "kept": kept})
     return pd.DataFrame(rows)
