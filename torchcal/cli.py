@@ -8,8 +8,6 @@ import math
 import sys
 from collections.abc import Sequence
 
-import torch
-
 __all__ = ["main"]
 
 
@@ -47,6 +45,8 @@ def _pose_columns(n_joints: int) -> list[str]:
 def _numeric_rows(df, cols, path, first_row: int = 1) -> torch.Tensor:
     """``df[cols]`` as float64; ValueError naming file, row, line and column of the first bad cell
     (the readers' message; ``first_row`` is the file row of ``df``'s first row, for chunks)."""
+    import torch
+
     from .readers.csv import numeric_columns
 
     try:
@@ -78,6 +78,8 @@ class _PoseChecks:
         limits = None if self.chain is None else self.chain.joint_limits
         if limits is None:
             return
+        import torch
+
         lim = torch.rad2deg(torch.tensor(limits, dtype=torch.float64))
         tol = 1e-9
         bad = (q_deg < lim[:, 0] - tol) | (q_deg > lim[:, 1] + tol)
@@ -104,6 +106,8 @@ def _read_poses(path: str, n_joints: int, chain=None, warnings: list | None = No
 
     Bad cells are refused naming file, row and column; radians in the degree columns and (given
     ``chain``) joints past their limits are warned about (``warnings``: collect instead of print)."""
+    import torch
+
     from .readers.csv import load_table, require_columns
 
     cols = _pose_columns(n_joints)
@@ -119,6 +123,8 @@ def _read_poses(path: str, n_joints: int, chain=None, warnings: list | None = No
 
 def _iter_poses(path: str, chain, chunk_rows: int, warnings: list | None = None):
     """``(first row, q rad (n, n_joints))`` chunk by chunk (at most ``chunk_rows`` rows in memory)."""
+    import torch
+
     import pandas as pd
 
     from .readers.csv import require_columns
@@ -154,6 +160,8 @@ def _json_kind(v) -> str:
 
 def _read_errors(path: str | None, chain) -> torch.Tensor | None:
     """ERRORS.json ``{name: value in m or rad}`` as an error vector; every bad entry is named."""
+    import torch
+
     if path is None:
         return None
     _check_nonempty(path, "a JSON object {name: value in m or rad}")
@@ -247,6 +255,8 @@ def _robot(args):
 
 def _write_xyz_mm(out, p_mm: torch.Tensor) -> None:
     """Rows ``x,y,z`` with 6 decimals (``f"{v:.6f}"``)."""
+    import torch
+
     import numpy as np
 
     np.savetxt(out, p_mm.detach().cpu().numpy(), fmt="%.6f", delimiter=",")
@@ -448,6 +458,8 @@ def _data_spec(spec: str) -> str:
 def _read_data(option: str, spec: str):
     """Measurements of ``spec`` (``FORMAT:PATH``), refused right after reading when they hold NaN/Inf
     (naming the file and rows) and when the file is empty."""
+    import torch
+
     from . import readers
 
     spec = _data_spec(spec)
@@ -475,6 +487,8 @@ def _read_data(option: str, spec: str):
 
 def _check_data_joints(chain, data, q: torch.Tensor, warnings: list) -> None:
     """Radians in the ``*_deg`` columns and joints past their limits of a torchcal CSV (warnings)."""
+    import torch
+
     if not data.source.lower().endswith(".csv") or data.meta.get("prismatic"):
         return
     cols = data.meta.get("columns") or []
@@ -510,6 +524,8 @@ def _large_length_errors(chain, model, names, values) -> list[str]:
 
 
 def _cmd_calibrate(args) -> int:
+    import torch
+
     import io
 
     from .calibrate import calibrate
@@ -641,6 +657,35 @@ def _chain_for_data(args):
     return load_robot(args.robot, tip=args.tip, with_tool=False)
 
 
+def _cmd_design(args) -> int:
+    from .design import cmd_design
+
+    return cmd_design(args)
+
+
+def add_design_parser(subparsers):
+    """Register ``design`` (pose selection, :mod:`torchcal.design`) on an ``argparse`` sub-parsers object."""
+    p = subparsers.add_parser("design", help="select the best K of many candidate poses to measure (D-optimal, ...)")
+    p.add_argument("--robot", default="puma560", help="puma560 (default), dh:FILE.json or urdf:FILE.urdf")
+    p.add_argument("--tip", help="tip link of a URDF robot")
+    p.add_argument("--marker-mm", dest="marker_mm", help="tool / marker point X,Y,Z in mm in the tip frame "
+                   "(drawn candidates)")
+    p.add_argument("--eq25", choices=("z", "y"), default="z", help="reading of eq. 25 for the PUMA (default z)")
+    p.add_argument("--candidates", required=True, help="FORMAT:PATH of a data file (csv, ipa, mocap; a bare path is "
+                   "torchcal's CSV), or N: draw N configurations uniform inside the joint limits")
+    p.add_argument("--select", type=int, required=True, help="K: poses to select")
+    p.add_argument("--criterion", choices=("d", "o1", "o4", "cond", "test"), default="d", help="d (default) | o1 | o4 | cond | test")
+    p.add_argument("--test-poses", dest="test_poses", help="for --criterion test: CSV q1_deg..qn_deg or FORMAT:PATH "
+                   "(default: the candidates)")
+    p.add_argument("--model", choices=("geometric", "physical"), default="geometric",
+                   help="model designed for, data-file candidates (default geometric)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the drawn candidates and the random baseline")
+    p.add_argument("--out", required=True, help="selected poses: the candidates' format, or CSV q1_deg..qn_deg")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_design)
+    return p
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="torchcal", description="Robot kinematic calibration in PyTorch.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -721,9 +766,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--experiments", help="folder of experiment scripts (default: the checkout's experiments/)")
     p.set_defaults(func=_cmd_reproduce)
 
-    from .design import add_parser as design_parser
-
-    design_parser(sub)
+    add_design_parser(sub)
 
     return ap
 

@@ -469,26 +469,11 @@ def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = Fa
 # command line
 # ----------------------------------------------------------------------------------------------
 def add_parser(subparsers):
-    """Register ``design`` on an ``argparse`` sub-parsers object (``set_defaults(func=cmd_design)``)."""
-    p = subparsers.add_parser("design", help="select the best K of many candidate poses to measure (D-optimal, ...)")
-    p.add_argument("--robot", default="puma560", help="puma560 (default), dh:FILE.json or urdf:FILE.urdf")
-    p.add_argument("--tip", help="tip link of a URDF robot")
-    p.add_argument("--marker-mm", dest="marker_mm", help="tool / marker point X,Y,Z in mm in the tip frame "
-                   "(drawn candidates)")
-    p.add_argument("--eq25", choices=("z", "y"), default="z", help="reading of eq. 25 for the PUMA (default z)")
-    p.add_argument("--candidates", required=True, help="FORMAT:PATH of a data file (csv, ipa, mocap; a bare path is "
-                   "torchcal's CSV), or N: draw N configurations uniform inside the joint limits")
-    p.add_argument("--select", type=int, required=True, help="K: poses to select")
-    p.add_argument("--criterion", choices=CRITERIA, default="d", help="d (default) | o1 | o4 | cond | test")
-    p.add_argument("--test-poses", dest="test_poses", help="for --criterion test: CSV q1_deg..qn_deg or FORMAT:PATH "
-                   "(default: the candidates)")
-    p.add_argument("--model", choices=("geometric", "physical"), default="geometric",
-                   help="model designed for, data-file candidates (default geometric)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the drawn candidates and the random baseline")
-    p.add_argument("--out", required=True, help="selected poses: the candidates' format, or CSV q1_deg..qn_deg")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=cmd_design)
-    return p
+    """Register ``design`` on an ``argparse`` sub-parsers object (the definition lives with the rest of
+    the command line, :func:`torchcal.cli.add_design_parser`)."""
+    from .cli import add_design_parser
+
+    return add_design_parser(subparsers)
 
 
 def _marker(args):
