@@ -10,7 +10,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import main  # noqa: E402
 
-from torchcal.reproduce import Claim, Experiment, RealCalibrationCondition  # noqa: E402
+from torchcal.reproduce import Claim, Experiment, RealCalibrationCondition, mean_value  # noqa: E402
 
 ROBOT = "dh:data/real/ipa_ur10/ur10_cb3_dh.json"
 C = "ipa:data/real/ipa_ur10/Series_C/measurements_random_poses.csv"
@@ -30,23 +30,16 @@ def conditions(mode):
     return out
 
 
-def _mean(frame, **where):
-    d = frame[frame.metric == "position_mean_mm"]
-    for k, v in where.items():
-        d = d[d[k] == v]
-    return float(d.value.mean())
-
-
 def claims(frame):
     half = frame[frame.study == "half split"]
     cb = frame[frame.study == "C -> B"]
-    h = {m: _mean(half, model=m, eval="held-out") for m in MODELS}
-    b = {m: _mean(cb, model=m, reregistered=False, eval="Series_B/measurements_joint_configurations.csv")
+    h = {m: mean_value(half, model=m, eval="held-out") for m in MODELS}
+    b = {m: mean_value(cb, model=m, reregistered=False, eval="Series_B/measurements_joint_configurations.csv")
          for m in MODELS}
     lc = frame[frame.study == "learning curve"]
     n_min = int(lc.n_train.min())
-    lc_geo, lc_phys = _mean(lc, model="geometric", n_train=n_min, eval="held-out"), \
-        _mean(lc, model="physical", n_train=n_min, eval="held-out")
+    lc_geo, lc_phys = mean_value(lc, model="geometric", n_train=n_min, eval="held-out"), \
+        mean_value(lc, model="physical", n_train=n_min, eval="held-out")
     text = ", ".join(f"{m} {h[m]:.3f}" for m in MODELS)
     return [
         Claim("UR10, Series C half split: held-out mean position error per model",

@@ -39,7 +39,7 @@ from .errors import check_choice
 
 __all__ = ["Mode", "RealCalibrationCondition", "repository_root", "CampaignCondition", "RobotCampaignCondition", "NonGeometricCondition",
            "IdentifiabilityCondition", "Claim", "Experiment", "run_experiments",
-           "load_experiments", "default_experiments_dir", "standard_scenario", "mean_of",
+           "load_experiments", "default_experiments_dir", "standard_scenario", "mean_of", "mean_value",
            "increasing", "code_fingerprint", "write_report", "OutputFolderError", "OutputNotAFolderError",
            "OutputNotWritableError"]
 
@@ -457,6 +457,17 @@ def increasing(values, min_rank_correlation: float = 0.8) -> bool:
     num = sum((i - mean) * (r - mean) for i, r in enumerate(ranks))
     den = sum((i - mean) ** 2 for i in range(n))
     return v[-1] > v[0] and num / den >= min_rank_correlation
+
+
+def mean_value(frame, metric: str = "position_mean_mm", **where) -> float:
+    """Mean of ``value`` over the rows with ``metric`` and the given column values (real-data frames,
+    whose units are in the metric names)."""
+    d = frame[frame.metric == metric]
+    for k, v in where.items():
+        d = d[d[k] == v]
+    if d.empty:
+        raise ValueError(f"no rows for metric={metric!r} and {where}")
+    return float(d.value.mean())
 
 
 def mean_of(frame, metric: str = "after_mean", **where) -> float:
