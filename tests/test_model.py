@@ -123,3 +123,41 @@ def test_duplicate_names_and_bad_setups_are_refused(ur10):
     ch = dh_chain(UR10_DH, tool=(0.0, 0.0, 0.1))  # the chain has its own tool link ...
     with pytest.raises(ValueError, match="appear more than once"):  # ... and the setup another one
         tc.CalibrationModel(ch, tc.MeasurementSetup("point", tool=torch.zeros(1, 3, dtype=torch.float64)))
+
+
+def test_frames_must_be_rigid():
+    T = torch.eye(4, dtype=torch.float64)
+    T[0, 0], T[0, 1] = 2.0, 0.3
+    with pytest.raises(ValueError, match="not a rigid frame"):
+        tc.MeasurementSetup("pose", tool=T)
+    with pytest.raises(ValueError, match="not a rigid frame"):
+        tc.MeasurementSetup("point", instrument=T, tool=torch.zeros(1, 3, dtype=torch.float64))
+    bottom = torch.eye(4, dtype=torch.float64)
+    bottom[3, 0] = 1.0
+    with pytest.raises(ValueError, match="last row 0 0 0 1"):
+        tc.MeasurementSetup("pose", tool=bottom)
+    with pytest.raises(ValueError, match="NaN"):
+        tc.MeasurementSetup("point", tool=torch.tensor([[float("nan"), 0.0, 0.0]], dtype=torch.float64))
+
+
+def test_identify_takes_what_predict_returns_and_checks_weights(ur10):
+    m = tc.CalibrationModel(ur10, _setups()["point"])
+    q = tc.random_configurations(ur10, 20, torch.Generator().manual_seed(2))
+    y = m.predict(q)  # (N, 1, 3) for a point
+    fit = tc.identify(m, q, y, [n for n in m.names if n.startswith("instrument.")], scaling="jac")
+    assert float(fit.rms_residual[0]) < 1e-12
+    from torchcal.errors import ShapeError
+
+    with pytest.raises(ShapeError, match=r"sample_weights must have shape \(N=20,\)"):
+        tc.identify(m, q, y, ["instrument.x"], scaling="jac", sample_weights=torch.ones(7, dtype=torch.float64))
+
+
+def test_rms_residual_is_the_rms_of_the_point_errors(ur10):
+    # one definition of RMS everywhere: sqrt(mean |e|^2) over samples and points (as evaluate's position_rms_mm)
+    m = tc.CalibrationModel(ur10, _setups()["markers"])
+    q = tc.random_configurations(ur10, 10, torch.Generator().manual_seed(3))
+    y = m.predict(q).clone()
+    e = torch.zeros_like(y)
+    e[..., 0] = 1e-3  # every point off by 1 mm along x
+    fit = tc.identify(m, q, y + e, ["marker1.y"], scaling="jac", max_iter=0)  # no step: the start's residual
+    assert float(fit.rms_residual[0]) == pytest.approx(1e-3, rel=1e-9)

@@ -62,3 +62,20 @@ def test_pruned1_removes_exactly_one_parameter_and_names_it():
     gone = set(res.model_params["27"]) - set(res.model_params["pruned1"])
     assert gone == {"dpz5"}  # the literal eq. 25: dpz5 ~ dpzt exactly, the one the SVD rule must drop
     assert torch.isfinite(res.estimates).all()
+
+
+def test_adding_a_model_or_spelling_out_a_default_never_redraws_the_data():
+    sc = tc.load_scenario()
+    base = dict(trials=3, eval_regions=("E2",))
+    a = tc.run_campaign(sc, tc.CampaignConfig(models=("27",), **base)).summary()
+    b = tc.run_campaign(sc, tc.CampaignConfig(models=("27", "pruned", "27-dpz3"), threshold=50.0, **base)).summary()
+    c = tc.run_campaign(sc, tc.CampaignConfig(models=("27",), repeatability=sc.repeatability, **base)).summary()
+    row = lambda s: s[s.model == "27"].iloc[0]  # noqa: E731
+    assert row(a).after_mean_mm == row(b).after_mean_mm == row(c).after_mean_mm
+
+
+def test_a_scenario_error_names_the_file(tmp_path):
+    p = tmp_path / "short_tool.json"
+    p.write_text(json.dumps({"name": "x", "robot": {"kind": "dh", "rows": [[0, 0.1, 0.2, 0]]}, "tool_mm": [60, 0]}))
+    with pytest.raises(ValueError, match="short_tool.json"):
+        tc.load_scenario(p)

@@ -198,7 +198,7 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     joint_std = torch.tensor(config.joint_noise_std or scenario.joint_noise_std, dtype=torch.float64)
     R = scenario.repeatability if config.repeatability is None else config.repeatability
     sigma = R / math.sqrt(3.0)
-    key = config.key()
+    key = config.simulation_key(scenario)
     seeds = [derive_seed(key, t) for t in range(T)]
     e_true_fixed = scenario.true_error_vector(chain)
     n, r, nj = plan.n, config.repeats, chain.n_joints

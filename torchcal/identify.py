@@ -38,7 +38,9 @@ class IdentificationResult:
         errors: full parameter vectors of the model (identified + fixed), SI, ``(B, n_params)``.
         mask: ``(B, P)`` bool, which of ``params`` were free in each problem.
         scale: column scale used, SI per scaled unit, ``(B, P)``.
-        rms_residual: RMS of the position residual at the solution, m, ``(B,)``.
+        rms_residual: RMS of the measured points' position residuals at the solution,
+            ``sqrt(mean_n |e_n|^2)`` over samples and points (the probe origin for poses), m, ``(B,)``
+            -- the same definition as :meth:`torchcal.evaluate.Evaluation.summary`'s ``position_rms_mm``.
         cost: ``0.5 |r|^2`` at the solution, m^2 (rotation rows weighted as the setup says), ``(B,)``.
         cond_scaled: scaled condition number of the free columns at the solution, ``(B,)``:
             ``S_1 / S_P``, infinite where the free columns are rank deficient.
@@ -154,6 +156,9 @@ def identify(
     params = tuple(check_names("params", params, m.names)) if params is not None else m.names
     P = len(params)
     tail = measurement_shape(m)
+    if m.kind == "point" and measured.ndim >= 3 and measured.shape[-2:] == (1, 3) and measured.ndim in (3, 4) \
+            and (measured.ndim == 4 or q.ndim == 2 and measured.shape[0] == q.shape[0]):
+        measured = measured[..., 0, :]  # what CalibrationModel.predict returns for a point: (.., N, 1, 3)
     if measured.shape[-len(tail):] != tail or measured.ndim < len(tail) + 1:
         raise ShapeError(f"measured must have shape (B, N, {', '.join(map(str, tail))}) for {m.kind} data, "
                          f"got {tuple(measured.shape)}")
@@ -226,7 +231,10 @@ def identify(
     scale = scale.to(dtype).expand(B, P)
     row_w = None
     if sample_weights is not None:
-        w = torch.as_tensor(sample_weights, dtype=dtype).expand(B, N)
+        w = torch.as_tensor(sample_weights, dtype=dtype)
+        if w.shape not in ((N,), (B, N), (1, N)):
+            raise ShapeError(f"sample_weights must have shape (N={N},) or (B={B}, N={N}), got {tuple(w.shape)}")
+        w = w.expand(B, N)
         if not bool((w >= 0).all() & torch.isfinite(w).all()):
             raise ValueError("sample_weights must be finite and >= 0")
         row_w = w.sqrt().repeat_interleave(f, -1)  # (B, rows)
@@ -258,8 +266,8 @@ def identify(
     errors = _full_errors(e0, cols, res.x)
     r = data_rows(res.x, slice(None)) / MM
     rows = r.reshape(B, N, f)
-    pos = rows[..., :3] if m.kind == "pose" else rows
-    rms = pos.pow(2).mean((-1, -2)).sqrt()
+    pos = rows[..., :3] if m.kind == "pose" else rows.reshape(B, N, -1, 3)
+    rms = pos.pow(2).sum(-1).reshape(B, -1).mean(-1).sqrt()
     sv = res.singular_values  # of the scaled free columns
     cond = torch.where(res.rank < res.n_free, torch.full_like(sv[:, 0], float("inf")),
                        condition_number(sv, res.rank))

@@ -53,6 +53,20 @@ def rpy_of(R: torch.Tensor) -> tuple[float, float, float]:
     return 0.0, pitch, math.atan2(-R[0][1], R[1][1])
 
 
+def _check_rigid(name: str, T: torch.Tensor, tol: float = 1e-6) -> None:
+    """A rigid frame: finite, rotation orthonormal with det +1 (to ``tol``), last row ``0 0 0 1``."""
+    T = T.detach().to(torch.float64)
+    if not bool(torch.isfinite(T).all()):
+        raise ValueError(f"{name} holds NaN/Inf")
+    R = T[:3, :3]
+    err = float((R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max())
+    if err > tol or float(torch.linalg.det(R)) < 0:
+        raise ValueError(f"{name} is not a rigid frame: its rotation part is not orthonormal with det +1 "
+                         f"(|R^T R - I| = {err:.2g}, det {float(torch.linalg.det(R)):.4g})")
+    if not torch.allclose(T[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64), rtol=0, atol=tol):
+        raise ValueError(f"{name} must have the last row 0 0 0 1, got {T[3].tolist()}")
+
+
 def _frame_link(name: str, T: torch.Tensor, errors: bool, rotations: bool = True) -> Link:
     """``Tx Ty Tz`` (nominal translation, errors ``name.x .y .z``), the nominal rotation as
     ``Rz Ry Rx``, then small rotations ``name.rx .ry .rz`` about the frame's own axes."""
@@ -93,6 +107,12 @@ class MeasurementSetup:
         check_choice("MeasurementSetup.kind", self.kind, KINDS)
         if self.instrument is not None and tuple(self.instrument.shape) != (4, 4):
             raise ShapeError(f"MeasurementSetup.instrument must be a (4, 4) frame, got {tuple(self.instrument.shape)}")
+        if self.instrument is not None:
+            _check_rigid("MeasurementSetup.instrument", self.instrument)
+        if self.kind == "pose" and self.tool is not None and tuple(self.tool.shape) == (4, 4):
+            _check_rigid("MeasurementSetup.tool", self.tool)
+        if self.tool is not None and not bool(torch.isfinite(self.tool).all()):
+            raise ValueError("MeasurementSetup.tool holds NaN/Inf")
         if self.tool is not None:
             want = (4, 4) if self.kind == "pose" else None
             shape = tuple(self.tool.shape)

@@ -231,7 +231,11 @@ def load_scenario(path: str | Path | None = None, *, eq25: str = "z") -> Scenari
         raw = load_scenario_json(p)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{p}: not valid JSON (line {exc.lineno}, column {exc.colno}): {exc.msg}") from None
-    return Scenario.from_dict(raw, eq25=eq25, base_dir=p.parent)
+    try:
+        return Scenario.from_dict(raw, eq25=eq25, base_dir=p.parent)
+    except (ValueError, TypeError, KeyError, IndexError) as exc:
+        what = f"missing key {exc}" if isinstance(exc, KeyError) else str(exc)
+        raise ValueError(f"scenario {p}: {what}") from None
 
 
 PRUNING_SPECS = {"pruned": None, "pruned1": 1}  # SVD rule until cond < threshold; exactly one step whatever the cond (27 -> 26)
@@ -364,4 +368,17 @@ class CampaignConfig:
         """Seed base of this configuration (excluding ``trials``, so more trials extend a run)."""
         d = self.to_dict()
         d.pop("trials")
+        return derive_seed(d)
+
+    def simulation_key(self, scenario: Scenario) -> int:
+        """Seed base of the simulated measurements: what they depend on -- where and how often one
+        measures, the noise (resolved against ``scenario``, so a default spelled out gives the same
+        draws), the truth and the seed -- but not ``trials`` (more trials extend a run), nor the
+        identification ``models`` or the pruning ``threshold`` (adding a model to a comparison never
+        redraws the others' data)."""
+        d = self.to_dict()
+        for k in ("trials", "models", "threshold"):
+            d.pop(k)
+        d["repeatability"] = scenario.repeatability if self.repeatability is None else self.repeatability
+        d["joint_noise_std"] = list(self.joint_noise_std or scenario.joint_noise_std)
         return derive_seed(d)
