@@ -599,7 +599,11 @@ def _cmd_calibrate(args) -> int:
         "evaluations": [],
     }
     for ev_data, rereg in evals:
-        result["evaluations"].append(evaluate(cal, ev_data, reregister=rereg).summary())
+        ev = evaluate(cal, ev_data, reregister=rereg)
+        entry = ev.summary()
+        if ev_data.kind == "markers":  # each point of the body, in the file's order (e.g. BL, BR, TR, TL)
+            entry["per_point_rms_mm"] = [float(c) * 1e3 for c in ev.position_error.pow(2).mean(0).sqrt()]
+        result["evaluations"].append(entry)
     outputs = []
     if args.predict:
         from .readers import read_csv
