@@ -59,25 +59,9 @@ def claims(frame):
 
 
 def figure(frame):
-    import matplotlib.pyplot as plt
-    import seaborn as sns
+    from torchcal.plotting import held_out_figure
 
-    sns.set_theme(style="whitegrid", context="paper")
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
-    d = frame[(frame.metric == "position_mean_mm") & (frame["eval"] != "training")].copy()
-    bars = d[d.study != "learning curve"].copy()
-    bars["evaluated on"] = bars.study + ": " + bars["eval"].str.replace("/measurements_joint_configurations.csv", "")
-    sns.barplot(data=bars, x="model", y="value", hue="evaluated on", ax=axes[0], order=list(MODELS))
-    axes[0].set_ylabel("held-out mean position error, mm")
-    axes[0].legend(fontsize=6)
-    lc = d[d.study == "learning curve"]
-    sns.lineplot(data=lc, x="n_train", y="value", hue="model", marker="o", ax=axes[1])
-    axes[1].set_xscale("log")
-    axes[1].set_xlabel("training poses (Series C)")
-    axes[1].set_ylabel("held-out mean position error, mm")
-    fig.suptitle("Real UR10 + laser tracker: hybrid model, held-out accuracy")
-    fig.tight_layout()
-    return fig
+    return held_out_figure(frame, MODELS, "Real UR10 + laser tracker: hybrid model, held-out accuracy")
 
 
 EXPERIMENT = Experiment("real_ur10_hybrid", "Real UR10: geometry + physical + learned (held-out)", conditions, figure,

@@ -8,7 +8,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import seaborn as sns  # noqa: E402
 
-__all__ = ["accuracy_figure"]
+__all__ = ["accuracy_figure", "held_out_figure"]
 
 
 def accuracy_figure(frame, x: str, *, hue: str | None = None, col: str | None = None, metric: str = "after_mean",
@@ -52,5 +52,28 @@ def accuracy_figure(frame, x: str, *, hue: str | None = None, col: str | None = 
             ax.set_title(f"{col} = {c}")
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def held_out_figure(frame, models, title: str):
+    """Real-data studies: held-out mean position error per model (bars, one per study / evaluated file)
+    and against the number of training poses (the learning curve), from a
+    :class:`~torchcal.reproduce.RealCalibrationCondition` frame (columns ``study, eval, model, n_train,
+    metric, value``)."""
+    sns.set_theme(style="whitegrid", context="paper")
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    d = frame[(frame.metric == "position_mean_mm") & (frame["eval"] != "training")].copy()
+    bars = d[d.study != "learning curve"].copy()
+    bars["evaluated on"] = bars.study + ": " + bars["eval"].str.replace("/measurements_joint_configurations.csv", "")
+    sns.barplot(data=bars, x="model", y="value", hue="evaluated on", ax=axes[0], order=list(models))
+    axes[0].set_ylabel("held-out mean position error, mm")
+    axes[0].legend(fontsize=6)
+    lc = d[d.study == "learning curve"]
+    sns.lineplot(data=lc, x="n_train", y="value", hue="model", marker="o", ax=axes[1])
+    axes[1].set_xscale("log")
+    axes[1].set_xlabel("training poses")
+    axes[1].set_ylabel("held-out mean position error, mm")
+    fig.suptitle(title)
     fig.tight_layout()
     return fig
