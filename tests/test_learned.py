@@ -187,3 +187,31 @@ def test_a_learned_term_fades_far_from_its_training_data():
     assert float(net.trust(X_far).max()) < 1e-6                  # another part of the workspace: faded out
     raw = LearnedCartesianTerm(ch, W, b, mu, sd, 1e-4)           # the same net without a support set
     assert torch.allclose(net.cartesian_offset(q_far), raw.cartesian_offset(q_far) * net.trust(X_far)[:, None])
+
+
+def test_gravity_compliance_recovered_noise_free_on_a_urdf_robot():
+    # the case: a URDF robot (the UR5 of example-robot-data), a marker, compliance from the chain
+    import glob
+    import sys
+
+    from torchcal.builders import urdf_chain
+
+    hits = [p for p in glob.glob(f"{sys.prefix}/**/ur5_robot.urdf", recursive=True) if "example-robot-data" in p]
+    if not hits:
+        pytest.skip("example-robot-data is not installed (pip install example-robot-data)")
+    ch = urdf_chain(hits[0], "tool0", tool=(0.06, 0.0, 0.05))
+    m = _point_model(ch, (GravityCompliance(ch),))
+    red = identifiable_parameters(m)
+    grav = [n for n in red.kept if n.startswith("grav.")]
+    assert grav  # gravity regressors survive the reduction next to the complete geometric model
+    truth = m.zeros()
+    g = torch.Generator().manual_seed(4)
+    for n in red.kept:
+        truth[m.names.index(n)] = (1e-4 if n.startswith("grav.") else 3e-4) * float(torch.randn(1, generator=g))
+    q, q_new = _q(ch, 80, 5), _q(ch, 40, 6)
+    fit = identify(m, q, m.predict(q, truth)[:, 0], red.kept, scaling="jac", ftol=1e-15, xtol=1e-15, gtol=1e-15,
+                   max_iter=60)
+    x = fit.errors[0]
+    gi = m.param_index(grav)
+    assert float(((x[gi] - truth[gi]) / truth[gi]).abs().max()) < 1e-8
+    assert float((m.predict(q_new, x) - m.predict(q_new, truth)).abs().max()) < 1e-12
