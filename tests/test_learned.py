@@ -215,3 +215,39 @@ def test_gravity_compliance_recovered_noise_free_on_a_urdf_robot():
     gi = m.param_index(grav)
     assert float(((x[gi] - truth[gi]) / truth[gi]).abs().max()) < 1e-8
     assert float((m.predict(q_new, x) - m.predict(q_new, truth)).abs().max()) < 1e-12
+
+
+def test_a_temperature_drift_is_recovered_from_data_that_carry_temperature(ur10):
+    # a scalar measured per sample (temperature) drives joint-offset drifts; recovered noise-free, and
+    # held-out predictions need the held-out samples' own temperatures
+    from dataclasses import replace
+
+    from torchcal.calibrate import calibrate
+    from torchcal.evaluate import evaluate
+    from torchcal.measurements import Measurements
+    from torchcal.nongeometric import ScalarDrift
+
+    g = torch.Generator().manual_seed(9)
+    q = _q(ur10, 120, 10)
+    temp = 20.0 + 5.0 * torch.rand(120, generator=g, dtype=torch.float64)
+    T_ib = torch.eye(4, dtype=torch.float64)
+    T_ib[:3, 3] = torch.tensor([1.0, -2.0, 0.3], dtype=torch.float64)
+    probe = torch.eye(4, dtype=torch.float64)
+    probe[2, 3] = 0.09
+    truth_model = CalibrationModel(ur10, MeasurementSetup("pose", T_ib, probe, rotation_weight=0.1),
+                                   (ScalarDrift(ur10, reference=float(temp[:80].mean())),))
+    x = truth_model.zeros()
+    for j, c in zip((1, 2), (4e-5, -3e-5)):  # rad per K on the shoulder and elbow
+        x[truth_model.names.index(truth_model.term_names[j])] = c
+    poses = truth_model.predict(q, x, {"temperature": temp})
+    names = tuple(f"q{j + 1}" for j in range(6))
+    data = Measurements(names, q, "pose", poses=poses, temperature=temp, source="simulated")
+    train, test = data.subset(range(80)), data.subset(range(80, 120))
+    cal = calibrate(ur10, train, "geometric", scalars=("temperature",))
+    drift = {n: float(cal.x[cal.model.names.index(n)]) for n in cal.model.term_names}
+    assert drift["drift.q2"] == pytest.approx(4e-5, rel=1e-6) and drift["drift.q3"] == pytest.approx(-3e-5, rel=1e-6)
+    assert evaluate(cal, test).summary()["position_max_mm"] < 1e-6
+    plain = calibrate(ur10, train, "geometric")  # without the drift term the temperature effect stays
+    assert evaluate(plain, test).summary()["position_mean_mm"] > 1e-3
+    with pytest.raises(ValueError, match="temperature"):
+        evaluate(cal, replace(test, temperature=None))

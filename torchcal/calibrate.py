@@ -91,10 +91,35 @@ def model_parameters(model: CalibrationModel, name: str, *, reduction: Reduction
     return red.kept
 
 
-def build_model(chain: Chain, setup: MeasurementSetup, name: str) -> CalibrationModel:
-    """The calibration model for a named model: ``physical`` adds gravity-driven deflections."""
+def data_context(model: CalibrationModel, data: Measurements) -> dict | None:
+    """The per-sample measured scalars ``model``'s terms need, from ``data`` (``{"temperature": (N,)}``);
+    None when they need none. A scalar the data lack is a ValueError naming the file."""
+    if not model.context_keys:
+        return None
+    out = {}
+    for k in model.context_keys:
+        v = getattr(data, k, None)
+        if v is None:
+            raise ValueError(f"{data.source or 'data'}: the model needs the per-sample {k!r}, which the data do not hold")
+        out[k] = v
+    return out
+
+
+def build_model(chain: Chain, setup: MeasurementSetup, name: str, scalars: Sequence[str] = (),
+                data: Measurements | None = None) -> CalibrationModel:
+    """The calibration model for a named model: ``physical`` adds gravity-driven deflections; every name
+    in ``scalars`` (e.g. ``"temperature"``) adds joint offsets drifting linearly with that measured
+    scalar (:class:`~torchcal.nongeometric.ScalarDrift`, referred to the mean of ``data``)."""
+    from .nongeometric import ScalarDrift
+
     check_choice("model", name, MODELS)
     terms = (GravityCompliance(chain),) if name == "physical" else ()
+    for k in scalars:
+        check_choice("scalars", k, ("temperature",))
+        v = None if data is None else getattr(data, k, None)
+        if data is not None and v is None:
+            raise ValueError(f"{data.source or 'data'}: no per-sample {k!r} for a drift term")
+        terms = terms + (ScalarDrift(chain, scalar=k, reference=0.0 if v is None else float(v.mean())),)
     if name == "hybrid":  # the richest physical candidate; calibrate() keeps what cross-validation selects
         from .learned import physical_candidates
 
@@ -168,10 +193,12 @@ class Calibration:
         return out
 
 
-def residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor):
+def residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor,
+                    context: dict | None = None):
     """Per-sample position residual norm, m, ``(N,)`` (the probe origin for pose data, the RMS
     over markers for a marker body)."""
-    r = model.residual(q[None], x[None], _samples(model, measured)[None]).reshape(q.shape[0], -1)
+    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).reshape(1, -1) for k, v in context.items()}
+    r = model.residual(q[None], x[None], _samples(model, measured)[None], ctx).reshape(q.shape[0], -1)
     if model.kind == "pose":
         return r[:, :3].norm(dim=-1)
     return r.reshape(q.shape[0], -1, 3).norm(dim=-1).pow(2).mean(-1).sqrt()
@@ -218,7 +245,8 @@ def _parameter_sd(fit: IdentificationResult, dof: int) -> torch.Tensor:
 
 def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, regularization: float | str = 0.0,
               validation: Measurements | None = None, robust: str | None = None, robust_rounds: int = 5,
-              setup: MeasurementSetup | None = None, max_iter: int = 100, folds: int = 5, seed: int = 0) -> Calibration:
+              setup: MeasurementSetup | None = None, max_iter: int = 100, folds: int = 5, seed: int = 0,
+              scalars: Sequence[str] = ()) -> Calibration:
     """Calibrate ``chain`` from measured ``data`` (module docstring).
 
     Args:
@@ -230,6 +258,8 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
         robust: None, ``"huber"`` or ``"cauchy"``.
         setup: the measurement setup (default: from the closed-form registration).
         max_iter: LM iterations. folds, seed: cross-validation folds and their seed.
+        scalars: measured per-sample scalars whose linear drift of the joint offsets is identified too
+            (``("temperature",)``: :class:`~torchcal.nongeometric.ScalarDrift`).
 
     Returns:
         :class:`Calibration`.
@@ -244,10 +274,15 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     q = joint_readings(chain, data)
     setup = setup if setup is not None else register(chain, data, q)
     if model == "hybrid":
+        if scalars:
+            raise ValueError("model='hybrid' does not take scalar drift terms yet; use geometric or physical")
         return _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust, folds, seed, max_iter)
-    m = build_model(chain, setup, model)
+    m = build_model(chain, setup, model, scalars, data)
+    ctx = data_context(m, data)
     reduction = identifiable_parameters(m) if model in ("geometric", "physical") else None
     params = model_parameters(m, model, reduction=reduction)
+    if model in ("registration", "offsets") and scalars:
+        params = params + tuple(n for n in m.term_names if n.startswith("drift."))
     meas = measured_tensor(data)
     cv_table = ()
     if regularization == "cv":
@@ -256,14 +291,14 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     fit = None
     for _ in range(robust_rounds if robust else 1):
         fit = identify(m, q, meas, params, scaling="jac", prior_weight=regularization, sample_weights=weights,
-                       max_iter=max_iter, return_jac=True,
+                       max_iter=max_iter, return_jac=True, context=ctx,
                        errors0=None if fit is None else fit.errors[0])
         if robust is None:
             break
-        res = residual_report(m, q, fit.errors[0], meas)
+        res = residual_report(m, q, fit.errors[0], meas, ctx)
         weights = _robust_weights(res, robust)
     x = fit.errors[0]
-    res = residual_report(m, q, x, meas)
+    res = residual_report(m, q, x, meas, ctx)
     dof = len(data) * setup.rows_per_sample - len(params)
     sd = _parameter_sd(fit, dof)
     flagged = _flag_outliers(res)
@@ -279,11 +314,14 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
     (equal fold sizes, the remainder always in training); all fits in one batch."""
     grid = REGULARIZATION_GRID
     G = len(grid)
+    ctx = data_context(m, data)
     if validation is not None:
         qv = joint_readings(m.chain, validation)
         fit = identify(m, q.expand(G, *q.shape), meas.expand((G,) + meas.shape), params, scaling="jac",
-                       prior_weight=torch.tensor(grid, dtype=q.dtype), max_iter=max_iter)
-        err = [float(residual_report(m, qv, fit.errors[g], measured_tensor(validation)).mean()) for g in range(G)]
+                       prior_weight=torch.tensor(grid, dtype=q.dtype), max_iter=max_iter, context=ctx)
+        cv_ctx = data_context(m, validation)
+        err = [float(residual_report(m, qv, fit.errors[g], measured_tensor(validation), cv_ctx).mean())
+               for g in range(G)]
     else:
         N = q.shape[0]
         g = torch.Generator().manual_seed(seed)
@@ -294,11 +332,14 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
         qs = torch.stack([q[t] for t in train]).repeat_interleave(G, 0)
         ms = torch.stack([meas[t] for t in train]).repeat_interleave(G, 0)
         pw = torch.tensor(grid, dtype=q.dtype).repeat(folds)
-        fit = identify(m, qs, ms, params, scaling="jac", prior_weight=pw, max_iter=max_iter)
+        fctx = None if ctx is None else {k: torch.stack([v[t] for t in train]).repeat_interleave(G, 0)
+                                         for k, v in ctx.items()}
+        fit = identify(m, qs, ms, params, scaling="jac", prior_weight=pw, max_iter=max_iter, context=fctx)
         errs = torch.zeros(folds, G, dtype=q.dtype)
         for k in range(folds):
+            tctx = None if ctx is None else {n: v[test[k]] for n, v in ctx.items()}
             for j in range(G):
-                errs[k, j] = residual_report(m, q[test[k]], fit.errors[k * G + j], meas[test[k]]).mean()
+                errs[k, j] = residual_report(m, q[test[k]], fit.errors[k * G + j], meas[test[k]], tctx).mean()
         err = errs.mean(0).tolist()
     best = min(range(G), key=lambda j: (round(err[j], 12), -grid[j]))
     return grid[best], tuple(zip(grid, err))

@@ -562,7 +562,8 @@ def _cmd_calibrate(args) -> int:
             reg = float(reg)
         except ValueError:
             raise ValueError(f"--regularization must be a weight >= 0 or cv, got {reg!r}") from None
-    cal = calibrate(chain, data, args.model, regularization=reg, validation=validation, robust=args.robust, setup=setup)
+    cal = calibrate(chain, data, args.model, regularization=reg, validation=validation, robust=args.robust, setup=setup,
+                    scalars=tuple(args.drift or ()))
     from .calibrate import joint_readings, measured_tensor
 
     q = joint_readings(chain, data)
@@ -749,6 +750,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--regularization", default=None, help="prior weight toward the nominal, or cv (default 0; "
                    "cv on the --validate data when given)")
     p.add_argument("--robust", choices=("huber", "cauchy"), help="robust loss (iteratively reweighted)")
+    p.add_argument("--drift", action="append", choices=("temperature",),
+                   help="also identify joint offsets drifting linearly with this measured per-sample scalar")
     p.add_argument("--out", required=True, help="result JSON")
     p.add_argument("--predict", help="CSV of joint readings q1_deg..qn_deg to predict the marker at")
     p.add_argument("--predict-out", dest="predict_out", default="predicted.csv")

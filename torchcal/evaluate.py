@@ -52,7 +52,9 @@ class Evaluation:
 
 def position_errors(model, q: torch.Tensor, x: torch.Tensor, data: Measurements):
     """``(position (N, K) m, rotation (N,) rad or None)`` of ``model`` at ``x`` on ``data``."""
-    pred = model.predict(q, x)
+    from .calibrate import data_context
+
+    pred = model.predict(q, x, data_context(model, data))
     if model.kind == "pose":
         Rp, pp = pred[..., :3, :3], pred[..., :3, 3]
         pos = (pp - data.poses[:, :3, 3]).norm(dim=-1)[:, None]
@@ -79,7 +81,9 @@ def evaluate(calibration, data: Measurements, *, reregister: bool = False) -> Ev
         from .registration import kabsch
 
         # closed-form start for a moved instrument: rigid fit of predicted (old frame) to measured positions
-        pred = m.predict(q, x)
+        from .calibrate import data_context
+
+        pred = m.predict(q, x, data_context(m, data))
         P = pred[:, :3, 3] if m.kind == "pose" else pred.reshape(-1, 3)
         Mx = data.poses[:, :3, 3] if m.kind == "pose" else data.points.reshape(-1, 3)
         R, t = kabsch(P, Mx)
@@ -96,7 +100,8 @@ def evaluate(calibration, data: Measurements, *, reregister: bool = False) -> Ev
         m2 = CalibrationModel(m.chain, setup, m.terms)
         x0 = x.clone()
         x0[[m.names.index(n) for n in inst]] = 0.0
-        fit = identify(m2, q, measured_tensor(data), inst, errors0=x0, scaling="jac", max_iter=100)
+        fit = identify(m2, q, measured_tensor(data), inst, errors0=x0, scaling="jac", max_iter=100,
+                       context=data_context(m2, data))
         m, x = m2, fit.errors[0]
     pos, rot = position_errors(m, q, x, data)
     return Evaluation(source=data.source, n=len(data), reregistered=reregister, position_error=pos, rotation_error=rot)

@@ -73,7 +73,7 @@ def random_joint_configurations(chain, n: int, generator: torch.Generator | None
 
 
 def sample_jacobian(model, q: torch.Tensor, params: Sequence[str] | None = None, *, x: torch.Tensor | None = None,
-                    data: str = "position") -> torch.Tensor:
+                    data: str = "position", context: dict | None = None) -> torch.Tensor:
     """Identification Jacobian of one pose set, one block per sample: ``(N, rows, P)``, SI.
 
     Args:
@@ -81,13 +81,23 @@ def sample_jacobian(model, q: torch.Tensor, params: Sequence[str] | None = None,
             with ``data="pose"``, is measured).
         q: poses, rad, ``(N, n_joints)``. params: columns (default all of the model's).
         x: linearise at these parameters, SI ``(n_params,)`` of the model (default nominal).
+        context: the samples' measured scalars ``{name: (N,)}`` for terms that need them (default:
+            drawn uniform in +-1 unit about each term's reference).
     """
     m = as_model(model, data)
     names = m.names if params is None else tuple(check_names("params", params, m.names))
     x = m.zeros(q.dtype) if x is None else x.to(q.dtype)
     qb, xb = q[None], x.reshape(1, -1)
-    measured = m.predict(qb, xb).detach()
-    _, J = m.residual_and_jacobian(qb, xb, measured, m.param_index(names))
+    if context is None and m.context_keys:
+        # no measured scalars given (random poses): draw them uniform in +-1 unit about each term's reference,
+        # enough to tell a drift from a constant offset
+        g = torch.Generator().manual_seed(0)
+        context = {k: torch.rand(q.shape[0], generator=g, dtype=q.dtype) * 2 - 1 +
+                   next(getattr(t, "reference", 0.0) for t in m.terms if k in getattr(t, "context_keys", ()))
+                   for k in m.context_keys}
+    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).reshape(1, -1) for k, v in context.items()}
+    measured = m.predict(qb, xb, ctx).detach()
+    _, J = m.residual_and_jacobian(qb, xb, measured, m.param_index(names), context=ctx)
     return J.reshape(q.shape[0], -1, len(names))
 
 

@@ -111,6 +111,7 @@ def identify(
     scaling_seed: int = 0,
     sample_weights: torch.Tensor | None = None,
     prior_weight: float | torch.Tensor = 0.0,
+    context: dict | None = None,
     **solver_options,
 ) -> IdentificationResult:
     """Identify the parameters of ``B`` calibration problems from measurements.
@@ -137,6 +138,8 @@ def identify(
         prior_weight: Tikhonov / MAP regularisation toward ``errors0``: adds
             ``prior_weight * |(x - x0) / scale|^2`` (mm^2: one scaled unit moves the measurement by
             at most 1 mm) to the cost; a float or one value per problem ``(B,)``.
+        context: per-sample measured scalars ``{name: (N,) or (B, N)}`` for terms that need them
+            (e.g. ``{"temperature": deg C}`` for :class:`~torchcal.nongeometric.ScalarDrift`).
         **solver_options: passed to :func:`torchcal.solve.least_squares` (ftol, xtol, gtol,
             max_iter, damping, factor, history, ...).
 
@@ -203,8 +206,13 @@ def identify(
         q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
         meas_ = torch.where(bad.reshape((B,) + (1,) * (meas_.ndim - 1)), torch.full_like(meas_, float("nan")), meas_)
 
+    ctx = None if context is None else {k: torch.as_tensor(v, dtype=dtype).expand(B, N) for k, v in context.items()}
+
+    def ctx_at(sel):
+        return None if ctx is None else {k: v[sel] for k, v in ctx.items()}
+
     def data_rows(x, sel):
-        return MM * m.residual(q_[sel], _full_errors(e0[sel], cols, x), meas_[sel])
+        return MM * m.residual(q_[sel], _full_errors(e0[sel], cols, x), meas_[sel], ctx_at(sel))
 
     # a bare chain (no setup frames, no terms) takes the chain's own kernels directly
     chain_only = not m.terms and m.wrapped is m.chain and m.kind in ("point", "pose")
@@ -212,7 +220,7 @@ def identify(
     def data_jac(x, sel):
         q_s, m_s, e_s = q_[sel], meas_[sel], _full_errors(e0[sel], cols, x)
         if jacobian == "autograd" and not chain_only:
-            return m.residual_and_jacobian(q_s, e_s, m_s, col_list, out_scale=MM)
+            return m.residual_and_jacobian(q_s, e_s, m_s, col_list, out_scale=MM, context=ctx_at(sel))
         out, J = kernels.tcp_and_jacobian_unchecked(m.chain, q_s, e_s.unsqueeze(-2), col_list, jacobian, m.kind == "pose",
                                    out_scale=MM)
         if m.kind == "pose":

@@ -150,13 +150,14 @@ class CalibrationModel:
         e[..., marker_pos] = m
         return e
 
-    def actual_joints(self, q: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def actual_joints(self, q: torch.Tensor, x: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """Readings plus the joint-space terms' corrections, ``(B, N, n)``; ``x (B, P)``. Terms with a
-        ``joint_offset(q) -> (B, N, n)`` method (fixed learned terms, :mod:`torchcal.learned`) add it."""
+        ``joint_offset(q) -> (B, N, n)`` method (fixed learned terms, :mod:`torchcal.learned`) add it.
+        ``context``: per-sample measured scalars ``{name: (B, N)}`` for terms that need them."""
         if not self.terms:
             return q
         th = x[..., self._layout[4]]
-        qa = q + (self.term_basis(q) @ th[:, None, :, None])[..., 0]
+        qa = q + (self.term_basis(q, context) @ th[:, None, :, None])[..., 0]
         for t in self.terms:
             f = getattr(t, "joint_offset", None)
             if f is not None:
@@ -177,17 +178,29 @@ class CalibrationModel:
             d = d @ self.setup.instrument[:3, :3].to(d.dtype).T
         return d
 
-    def term_basis(self, q: torch.Tensor) -> torch.Tensor:
-        """``(..., n_joints, P_terms)``: joint correction per unit term parameter."""
-        return torch.cat([t.basis(q) for t in self.terms], -1)
+    @cached_property
+    def context_keys(self) -> tuple[str, ...]:
+        """The per-sample measured scalars the terms need (e.g. ``("temperature",)``)."""
+        return tuple(dict.fromkeys(k for t in self.terms for k in getattr(t, "context_keys", ())))
+
+    def term_basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
+        """``(..., n_joints, P_terms)``: joint correction per unit term parameter; terms with
+        ``context_keys`` get ``context`` (their measured scalars, broadcastable to ``q.shape[:-1]``)."""
+        missing = [k for k in self.context_keys if context is None or k not in context]
+        if missing:
+            raise ValueError(f"the model's terms need the per-sample measurement(s) {missing}; pass "
+                             f"context={{{missing[0]!r}: tensor of shape {tuple(q.shape[:-1])}}}")
+        return torch.cat([t.basis(q, context) if getattr(t, "context_keys", ()) else t.basis(q) for t in self.terms],
+                         -1)
 
     # ---- prediction ---------------------------------------------------------------------------
-    def predict(self, q: torch.Tensor, x: torch.Tensor | None = None):
+    def predict(self, q: torch.Tensor, x: torch.Tensor | None = None, context: dict | None = None):
         """What the instrument would measure.
 
         Args:
             q: joint readings, rad (m prismatic), ``(B, N, n)`` or ``(N, n)``.
             x: parameters ``(B, P)`` or ``(P,)``; None = nominal.
+            context: per-sample measured scalars ``{name: (B, N) or (N,)}`` for terms that need them.
 
         Returns:
             points ``(B, N, K, 3)`` m (point: K = 1), or frames ``(B, N, 4, 4)`` for pose data
@@ -198,7 +211,9 @@ class CalibrationModel:
         qb, xb = (q if q.ndim == 3 else q[None]), (x if x.ndim == 2 else x[None])
         B = max(qb.shape[0], xb.shape[0])
         qb, xb = qb.expand(B, *qb.shape[1:]), xb.expand(B, xb.shape[-1])
-        qa = self.actual_joints(qb, xb)
+        ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).expand(qb.shape[:-1])
+                                             for k, v in context.items()}
+        qa = self.actual_joints(qb, xb, ctx)
         e = self.chain_errors(xb)
         if self.kind == "pose":
             R, p = kernels.compose(self.wrapped, qa, e[:, None])
@@ -217,21 +232,22 @@ class CalibrationModel:
                 out = out + d[:, :, None, :]
         return out[0] if squeeze else out
 
-    def residual(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor) -> torch.Tensor:
+    def residual(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor,
+                 context: dict | None = None) -> torch.Tensor:
         """Prediction minus measurement, ``(B, N * rows_per_sample)`` m (module docstring)."""
         if self.kind == "pose":
-            T = self.predict(q, x)
+            T = self.predict(q, x, context)
             return _pose_residual(T[..., :3, :3], T[..., :3, 3], measured, self.setup.rotation_weight)
-        return (self.predict(q, x) - measured).flatten(1)
+        return (self.predict(q, x, context) - measured).flatten(1)
 
     def residual_and_jacobian(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor,
-                              cols: Sequence[int] | None = None, out_scale: float = 1.0):
+                              cols: Sequence[int] | None = None, out_scale: float = 1.0, context: dict | None = None):
         """Residual ``(B, M)`` and its Jacobian ``(B, M, len(cols))`` w.r.t. ``x[:, cols]``, both
         multiplied by ``out_scale``; ``q (B, N, n)``, ``x (B, P)``, ``measured`` as :meth:`predict`."""
         cols = list(range(self.n_params)) if cols is None else list(cols)
         B, N = q.shape[:2]
         frame_idx, frame_pos, marker_pos, marker_idx, term_idx = self._layout
-        qa = self.actual_joints(q, x).detach()
+        qa = self.actual_joints(q, x, context).detach()
         e = self.chain_errors(x).detach()
         Pw = self.wrapped.n_params
         want_frames = [c for c in cols if c in frame_idx]
@@ -276,7 +292,7 @@ class CalibrationModel:
             else:
                 blocks.append(None)
         if with_joints:
-            Bt = self.term_basis(q)  # (B, N, n, Pt)
+            Bt = self.term_basis(q, context)  # (B, N, n, Pt)
             Jt = Jq @ (Bt if self.kind == "pose" else Bt[:, :, None])
             for i, c in enumerate(cols):
                 if blocks[i] is None:

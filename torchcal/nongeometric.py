@@ -375,3 +375,42 @@ class JointHarmonics:
 
 
 __all__ += ["JointHarmonics"]
+
+
+class ScalarDrift:
+    """Joint offsets that drift linearly with a measured scalar (e.g. temperature):
+    ``dq_j = c_j (s - s_0)``, parameters ``drift.<joint>`` in rad per unit of ``s``.
+
+    The scalar comes per sample from the data (``Measurements.temperature`` for ``"temperature"``) through
+    the ``context`` argument of :meth:`torchcal.model.CalibrationModel.predict` and
+    :func:`torchcal.identify.identify`. ``reference`` ``s_0`` is the scalar at which the geometric
+    parameters hold (default 0; :func:`torchcal.calibrate.calibrate` uses the training data's mean).
+
+    Args:
+        chain: the robot chain. joints: 0-based joints that drift (default every joint).
+        scalar: the context key. reference: ``s_0``.
+    """
+
+    def __init__(self, chain: Chain, joints: Sequence[int] | None = None, scalar: str = "temperature",
+                 reference: float = 0.0, joint_names: Sequence[str] | None = None):
+        self.chain = chain
+        self.joints = tuple(range(chain.n_joints) if joints is None else joints)
+        self.scalar = str(scalar)
+        self.reference = float(reference)
+        self.context_keys = (self.scalar,)
+        names = list(joint_names or chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)])
+        self.names = tuple(f"drift.{names[j]}" for j in self.joints)
+
+    def basis(self, q: torch.Tensor, context: dict) -> torch.Tensor:
+        """``(..., n_joints, P)``: joint correction per unit parameter, rad per unit of the scalar."""
+        s = torch.as_tensor(context[self.scalar], dtype=q.dtype).expand(q.shape[:-1]) - self.reference
+        out = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype)
+        for i, j in enumerate(self.joints):
+            out[..., j, i] = s
+        return out
+
+    def __repr__(self) -> str:
+        return f"ScalarDrift({self.scalar!r}, joints={self.joints}, reference={self.reference:g})"
+
+
+__all__ += ["ScalarDrift"]
