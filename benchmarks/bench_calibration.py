@@ -40,7 +40,7 @@ class NumpyModel:
         for e in self.els:
             v = np.full(q.shape[0], e.nominal)
             if e.joint is not None:
-                v = v + q[:, e.joint]
+                v = v + e.direction * q[:, e.joint]
             if e.error in self.err_index:
                 v = v + x[self.err_index[e.error]]
             out.append(v)

@@ -28,6 +28,7 @@ from scipy.optimize import least_squares as scipy_lsq
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine, median_time, table  # noqa: E402
+from bench_calibration import NumpyModel  # noqa: E402
 
 from torchcal.builders import load_robot  # noqa: E402
 from torchcal.calibrate import calibrate, joint_readings, measured_tensor  # noqa: E402
@@ -40,39 +41,17 @@ ROBOT = f"dh:{ROOT / 'data/real/ipa_ur10/ur10_cb3_dh.json'}"
 DATA = f"ipa:{ROOT / 'data/real/ipa_ur10/Series_C/measurements_random_poses.csv'}"
 
 
-class NumpyPoseModel:
-    """The wrapped chain in numpy: per elementary a frame update over all poses; the pose residual
-    of ``torchcal.model`` and its analytic Jacobian w.r.t. the chosen error parameters."""
+class NumpyPoseModel(NumpyModel):
+    """The wrapped chain in numpy (elementary values and frame updates of ``bench_calibration``'s
+    ``NumpyModel``): the pose residual of ``torchcal.model`` and its analytic Jacobian w.r.t. the chosen
+    error parameters."""
 
     def __init__(self, chain, params, rotation_weight):
-        self.els = chain.elementaries
-        self.idx = {n: i for i, n in enumerate(params)}
+        super().__init__(chain, params)
+        self.idx = self.err_index
         self.w = rotation_weight
         missing = set(params) - {e.error for e in self.els}
         assert not missing, f"parameters not on the chain: {missing}"
-
-    def _values(self, q, x):
-        out = []
-        for e in self.els:
-            v = np.full(q.shape[0], e.nominal)
-            if e.joint is not None:
-                v = v + e.direction * q[:, e.joint]
-            if e.error in self.idx:
-                v = v + x[self.idx[e.error]]
-            out.append(v)
-        return out
-
-    @staticmethod
-    def _apply(R, p, e, v):
-        a = e.axis
-        if e.is_rotation:
-            i, j = (a + 1) % 3, (a + 2) % 3
-            c, s = np.cos(v)[:, None], np.sin(v)[:, None]
-            ci, cj = R[:, :, i].copy(), R[:, :, j].copy()
-            R = R.copy()
-            R[:, :, i], R[:, :, j] = c * ci + s * cj, c * cj - s * ci
-            return R, p
-        return R, p + R[:, :, a] * v[:, None]
 
     def frames(self, q, x, keep=False):
         n = q.shape[0]

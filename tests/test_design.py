@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchcal.design import criterion_values, draw_candidates, main, select_from_blocks, select_poses
+from torchcal.cli import main
+from torchcal.design import criterion_values, draw_candidates, select_from_blocks, select_poses
 
 UR10_DH = "data/real/ipa_ur10/ur10_cb3_dh.json"
 SERIES_C = "data/real/ipa_ur10/Series_C/measurements_random_poses.csv"

@@ -30,7 +30,7 @@ import torch
 
 from .errors import check_choice
 from .identifiability import Reduction, identifiable_parameters
-from .identify import IdentificationResult, identify
+from .identify import IdentificationResult, identify, residuals
 from .kinematics import Chain, forward_kinematics
 from .measurement_setup import MeasurementSetup
 from .measurements import Measurements
@@ -198,14 +198,10 @@ def residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, m
     """Per-sample position residual norm, m, ``(N,)`` (the probe origin for pose data, the RMS
     over markers for a marker body)."""
     ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).reshape(1, -1) for k, v in context.items()}
-    r = model.residual(q[None], x[None], _samples(model, measured)[None], ctx).reshape(q.shape[0], -1)
+    r = residuals(model, q[None], measured[None], x[None], context=ctx).reshape(q.shape[0], -1)
     if model.kind == "pose":
         return r[:, :3].norm(dim=-1)
     return r.reshape(q.shape[0], -1, 3).norm(dim=-1).pow(2).mean(-1).sqrt()
-
-
-def _samples(model, measured):
-    return measured.unsqueeze(-2) if model.kind == "point" and measured.ndim == 2 else measured
 
 
 def measured_tensor(data: Measurements) -> torch.Tensor:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .identifiability import analyze, extreme_scaling, identifiable_parameters, prune
+from .identifiability import extreme_scaling, identifiable_parameters, prune, sample_jacobian
 from .identify import identify
 from .kinematics import random_configurations
 from . import _kernels as kernels
@@ -172,7 +172,7 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     scale_all = _scale(scenario, chain, base)
 
     # identification models: masks over the base columns; pruned ones decided on this plan
-    J_plan = _tcp_jacobian_rows(chain, plan.q, base)  # nominal, SI: model choice, conditions, prediction
+    J_plan = sample_jacobian(chain, plan.q, base).reshape(-1, len(base))  # nominal, SI: models, conds, prediction
     model_params = {}
     for spec in config.models:
         names = parse_model(spec, base)
@@ -269,13 +269,6 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
                           cond_plan=cond_plan, truth=truth, wall_time_s=wall)
 
 
-def _tcp_jacobian_rows(chain, q, params, errors=None):
-    from .jacobian import tcp_and_jacobian
-
-    J = tcp_and_jacobian(chain, q, errors, params)[1]
-    return J.reshape(-1, J.shape[-1])
-
-
 def _prediction(chain, config, plan, eval_plans, base, masks, J, est, truth, joint_std, R, evals, status):
     """First-order prediction at the nominal model (``J``: the plan's Jacobian) vs the Monte Carlo spread."""
     import pandas as pd
@@ -301,7 +294,7 @@ def _prediction(chain, config, plan, eval_plans, base, masks, J, est, truth, joi
                          "bias_predicted": float(shift[j]),
                          "bias_observed": float(x[:, j].mean() - true_free[j]) if x.shape[0] else float("nan")})
         for region, ep in eval_plans.items():
-            Je = _tcp_jacobian_rows(chain, ep.q, base).reshape(ep.n, 3, -1)
+            Je = sample_jacobian(chain, ep.q, base)
             # model-structure error at the evaluation points: what the kept columns cannot absorb
             bias = (Je[..., free] @ shift - (Je[..., out] @ e_out if out else 0.0)) if out else \
                 torch.zeros(ep.n, 3, dtype=J.dtype)

@@ -377,7 +377,8 @@ def _cmd_campaign(args) -> int:
     evals = tuple(r for item in (args.eval or ["E1,E2,E3"]) for r in item.split(",") if r)
     cfg = CampaignConfig(meas_region=args.meas, meas_volume=args.volume or None, eval_regions=evals, n_points=points[0],
                          repeats=args.repeats, repeatability=None if args.R_mm is None else args.R_mm * 1e-3,
-                         models=tuple(m for m in args.models.split(",") if m), trials=args.trials, seed=args.seed)
+                         models=tuple(m for m in args.models.split(",") if m) if args.models else
+                         scenario.default_models(), trials=args.trials, seed=args.seed)
     res = run_campaign(scenario, cfg)
     if args.out:
         res.frame.to_csv(args.out, index=False)
@@ -662,10 +663,91 @@ def _chain_for_data(args):
     return load_robot(args.robot, tip=args.tip, with_tool=False)
 
 
-def _cmd_design(args) -> int:
-    from .design import cmd_design
+def _write_drawn(path, q, idx) -> None:
+    """Drawn design candidates: torchcal's CSV ``row, q1_deg..qn_deg`` (1-based candidate rows)."""
+    import pandas as pd
+    import torch
 
-    return cmd_design(args)
+    cols = {"row": [i + 1 for i in idx]}
+    deg = torch.rad2deg(q[idx])
+    for j in range(q.shape[1]):
+        cols[f"q{j + 1}_deg"] = deg[:, j].tolist()
+    pd.DataFrame(cols).to_csv(path, index=False, float_format="%.10g")
+
+
+def _write_selected(fmt, data, idx, path):
+    """The selected rows of a data file, in the file's own format (``calibrate --data`` takes it)."""
+    from dataclasses import replace
+
+    import torch
+
+    from .readers import write_csv, write_ipa, write_mocap
+
+    sub = data.subset(idx)
+    meta = dict(sub.meta)
+    goal = meta.get("goal")
+    if goal is not None and torch.as_tensor(goal).shape[0] == len(data):
+        meta["goal"] = torch.as_tensor(goal)[torch.as_tensor(idx)]
+    sub = replace(sub, meta=meta)
+    {"ipa": write_ipa, "mocap": write_mocap, "csv": write_csv}[fmt](sub, path)
+    return sub
+
+
+def _cmd_design(args) -> int:
+    import time
+
+    from .calibrate import build_model, joint_readings, register
+    from .design import draw_candidates, select_poses
+    from .model import as_model
+    from .readers import read_measurements
+
+    check_output_path("--out", args.out)
+    if args.select < 1:
+        raise ValueError(f"--select must be >= 1, got {args.select}")
+    t0 = time.perf_counter()
+    spec = args.candidates.strip()
+    drawn = spec.isdigit()
+    data = fmt = None
+    if drawn:
+        chain = _robot(args)
+        model = as_model(chain)
+        q = draw_candidates(chain, int(spec), args.seed)
+    else:
+        spec = _data_spec(spec)
+        fmt = spec.partition(":")[0]
+        data = read_measurements(spec)
+        chain = _chain_for_data(args)
+        q = joint_readings(chain, data)
+        model = build_model(chain, register(chain, data, q), args.model)
+    if args.select > q.shape[0]:
+        raise ValueError(f"--select {args.select}: only {q.shape[0]} candidates")
+    test_q = None
+    if args.test_poses:
+        from .readers import FORMATS
+
+        f, sep, _ = args.test_poses.partition(":")
+        test_q = joint_readings(model.chain, read_measurements(args.test_poses)) if sep and f in FORMATS else \
+            _read_poses(args.test_poses, model.chain.n_joints, model.chain)
+    d = select_poses(model, q, args.select, criterion=args.criterion, test_q=test_q, seed=args.seed)
+    idx = list(d.indices)
+    if drawn:
+        _write_drawn(args.out, q, idx)
+        rows = [i + 1 for i in idx]
+    else:
+        rows = list(_write_selected(fmt, data, idx, args.out).rows)
+    seconds = time.perf_counter() - t0
+    result = {"criterion": d.criterion, "k": d.k, "value": d.value, "random_value": d.random_value,
+              "random_sd": d.random_sd, "rows": rows, "seconds": seconds, "greedy_value": d.greedy_value,
+              "n_exchanges": d.n_exchanges, "n_candidates": d.n_candidates, "n_params": len(d.params),
+              "out": str(args.out)}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{d.criterion}: selected {d.k} of {d.n_candidates} candidates for {len(d.params)} parameters: "
+              f"value {d.value:.6g} (greedy {d.greedy_value:.6g}, {d.n_exchanges} exchanges; random "
+              f"{d.random_value:.6g} +- {d.random_sd:.3g}) in {seconds:.2f} s; wrote {args.out}")
+        print("rows: " + " ".join(map(str, rows)))
+    return 0
 
 
 def add_design_parser(subparsers):
@@ -728,7 +810,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--points", default="32", help="points (a comma list for other robots: 32,64)")
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--R-mm", dest="R_mm", type=float, default=None, help="instrument repeatability, mm (0.05)")
-    p.add_argument("--models", default="27,pruned", help="comma list: 27, 24, pruned, 27-dpz3, ...")
+    p.add_argument("--models", default=None, help="comma list: 27, 24, pruned, pruned1, 27-dpz3, identifiable, ... "
+                   "(default: the scenario's: 27,pruned for the paper's PUMA, identifiable otherwise)")
     p.add_argument("--trials", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--box-mm", dest="box_mm", help="other robots: measure on this box, xmin,xmax,ymin,ymax,zmin,zmax mm "

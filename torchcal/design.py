@@ -42,7 +42,7 @@ Algorithm (deterministic; ties go to the lowest candidate index):
 ``random_value`` is the mean (``random_sd`` the standard deviation) of the criterion over
 ``n_random`` random selections of the same size from the same candidates, drawn with ``seed``.
 
-The command ``python -m torchcal design`` (:func:`add_parser`, :func:`cmd_design`) selects poses
+The command ``python -m torchcal design`` (in :mod:`torchcal.cli`) selects poses
 from a data file (the output is the selected rows in the file's own format, ready for
 ``python -m torchcal calibrate --data``) or from drawn configurations (:func:`draw_candidates`).
 :class:`DesignCondition` runs the designed-vs-random experiments of ``experiments/design_*.py``.
@@ -60,7 +60,7 @@ import torch
 from .errors import check_choice
 
 __all__ = ["CRITERIA", "Design", "select_poses", "select_from_blocks", "design_blocks", "criterion_values",
-           "draw_candidates", "add_parser", "cmd_design", "main", "DesignCondition", "RIDGE"]
+           "draw_candidates", "DesignCondition", "RIDGE"]
 
 CRITERIA = ("d", "o1", "o4", "cond", "test")
 RIDGE = 1e-9  # relative ridge of the information matrix (module docstring)
@@ -468,153 +468,6 @@ def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = Fa
 # ----------------------------------------------------------------------------------------------
 # command line
 # ----------------------------------------------------------------------------------------------
-def add_parser(subparsers):
-    """Register ``design`` on an ``argparse`` sub-parsers object (the definition lives with the rest of
-    the command line, :func:`torchcal.cli.add_design_parser`)."""
-    from .cli import add_design_parser
-
-    return add_design_parser(subparsers)
-
-
-def _marker(args):
-    if getattr(args, "marker_mm", None) is None:
-        return None
-    v = [float(x) * 1e-3 for x in args.marker_mm.split(",")]
-    if len(v) != 3:
-        raise ValueError(f"--marker-mm needs X,Y,Z in mm, got {args.marker_mm!r}")
-    return v
-
-
-def _test_q(args, chain):
-    from .calibrate import joint_readings
-    from .readers import FORMATS, read_measurements
-
-    spec = args.test_poses
-    fmt, sep, _ = spec.partition(":")
-    if sep and fmt in FORMATS:
-        return joint_readings(chain, read_measurements(spec))
-    import pandas as pd
-
-    df = pd.read_csv(spec)
-    cols = [f"q{j + 1}_deg" for j in range(chain.n_joints)]
-    missing = [c for c in cols if c not in df.columns]
-    if missing:
-        raise ValueError(f"--test-poses {spec}: missing column(s) {missing}; expected {','.join(cols)}")
-    return torch.deg2rad(torch.tensor(df[cols].to_numpy(dtype=float), dtype=torch.float64))
-
-
-def _write_drawn(path, q, idx):
-    import pandas as pd
-
-    cols = {"row": [i + 1 for i in idx]}
-    deg = torch.rad2deg(q[idx])
-    for j in range(q.shape[1]):
-        cols[f"q{j + 1}_deg"] = deg[:, j].tolist()
-    pd.DataFrame(cols).to_csv(path, index=False, float_format="%.10g")
-
-
-def _write_selected(fmt, data, idx, path):
-    from dataclasses import replace
-
-    from .readers import write_csv, write_ipa, write_mocap
-
-    sub = data.subset(idx)
-    meta = dict(sub.meta)
-    goal = meta.get("goal")
-    if goal is not None and torch.as_tensor(goal).shape[0] == len(data):
-        meta["goal"] = torch.as_tensor(goal)[torch.as_tensor(idx)]
-    sub = replace(sub, meta=meta)
-    {"ipa": write_ipa, "mocap": write_mocap, "csv": write_csv}[fmt](sub, path)
-    return sub
-
-
-def cmd_design(args) -> int:
-    """``python -m torchcal design`` (see :func:`add_parser`); 0 on success, 2 on bad input."""
-    import json
-    import sys
-
-    try:
-        return _cmd_design(args, json, sys)
-    except (ValueError, TypeError, KeyError, FileNotFoundError) as exc:
-        print(f"torchcal design: error: {exc}", file=sys.stderr)
-        return 2
-
-
-def _cmd_design(args, json, sys) -> int:
-    from .builders import load_robot
-    from .cli import check_output_path
-    from .model import as_model
-
-    check_output_path("--out", args.out)
-    if args.select < 1:
-        raise ValueError(f"--select must be >= 1, got {args.select}")
-    t0 = time.perf_counter()
-    spec = args.candidates.strip()
-    drawn = spec.isdigit()
-    data = fmt = None
-    if drawn:
-        n = int(spec)
-        if args.robot == "puma560":
-            from .robots import puma560
-
-            chain = puma560(eq25=args.eq25, tool=_marker(args))
-        else:
-            chain = load_robot(args.robot, tip=args.tip, tool=_marker(args))
-        model = as_model(chain)
-        q = draw_candidates(chain, n, args.seed)
-    else:
-        from .calibrate import build_model, joint_readings, register
-        from .readers import FORMATS, read_measurements
-
-        f, sep, _ = spec.partition(":")
-        spec = spec if sep and f in FORMATS else f"csv:{spec}"
-        fmt = spec.partition(":")[0]
-        data = read_measurements(spec)
-        if args.robot == "puma560":
-            from .robots import puma560
-
-            chain = puma560(eq25=args.eq25, tool="flange")
-        else:
-            chain = load_robot(args.robot, tip=args.tip, with_tool=False)
-        q = joint_readings(chain, data)
-        model = build_model(chain, register(chain, data, q), args.model)
-    if args.select > q.shape[0]:
-        raise ValueError(f"--select {args.select}: only {q.shape[0]} candidates")
-    test_q = _test_q(args, model.chain) if args.test_poses else None
-    d = select_poses(model, q, args.select, criterion=args.criterion, test_q=test_q, seed=args.seed)
-    idx = list(d.indices)
-    if drawn:
-        _write_drawn(args.out, q, idx)
-        rows = [i + 1 for i in idx]
-    else:
-        sub = _write_selected(fmt, data, idx, args.out)
-        rows = list(sub.rows)
-    seconds = time.perf_counter() - t0
-    result = {"criterion": d.criterion, "k": d.k, "value": d.value, "random_value": d.random_value,
-              "random_sd": d.random_sd, "rows": rows, "seconds": seconds, "greedy_value": d.greedy_value,
-              "n_exchanges": d.n_exchanges, "n_candidates": d.n_candidates, "n_params": len(d.params),
-              "out": str(args.out)}
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print(f"{d.criterion}: selected {d.k} of {d.n_candidates} candidates for {len(d.params)} parameters: "
-              f"value {d.value:.6g} (greedy {d.greedy_value:.6g}, {d.n_exchanges} exchanges; random "
-              f"{d.random_value:.6g} +- {d.random_sd:.3g}) in {seconds:.2f} s; wrote {args.out}")
-        print("rows: " + " ".join(map(str, rows)))
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``design`` alone (for tests and before the main CLI wires it): ``main(["design", ...])``."""
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="torchcal")
-    sub = ap.add_subparsers(dest="command")
-    add_parser(sub)
-    args = ap.parse_args(argv)
-    return int(args.func(args))
-
-
 # ----------------------------------------------------------------------------------------------
 # experiments
 # ----------------------------------------------------------------------------------------------

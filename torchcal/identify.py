@@ -82,11 +82,12 @@ def measurement_shape(model: CalibrationModel) -> tuple[int, ...]:
 
 
 def residuals(model, q: torch.Tensor, measured: torch.Tensor, errors: torch.Tensor, *,
-              data: str = "position") -> torch.Tensor:
+              data: str = "position", context: dict | None = None) -> torch.Tensor:
     """Model minus measurement, m (rotation rows weighted by the setup), ``(B, rows N)``:
-    ``q (B, N, n)``, ``errors (B, n_params)``, ``measured`` as :func:`identify` takes it."""
+    ``q (B, N, n)``, ``errors (B, n_params)``, ``measured`` as :func:`identify` takes it (with ``B``),
+    ``context`` the per-sample scalars ``{name: (B, N)}`` of terms that need them."""
     m = as_model(model, data)
-    return m.residual(q, errors, _as_samples(m, measured))
+    return m.residual(q, errors, _as_samples(m, measured), context)
 
 
 def _as_samples(m: CalibrationModel, measured: torch.Tensor) -> torch.Tensor:

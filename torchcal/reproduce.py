@@ -459,25 +459,24 @@ def increasing(values, min_rank_correlation: float = 0.8) -> bool:
     return v[-1] > v[0] and num / den >= min_rank_correlation
 
 
-def mean_value(frame, metric: str = "position_mean_mm", **where) -> float:
-    """Mean of ``value`` over the rows with ``metric`` and the given column values (real-data frames,
-    whose units are in the metric names)."""
+def _rows_where(frame, metric: str, where: dict):
     d = frame[frame.metric == metric]
     for k, v in where.items():
         d = d[d[k] == v]
     if d.empty:
         raise ValueError(f"no rows for metric={metric!r} and {where}")
-    return float(d.value.mean())
+    return d
+
+
+def mean_value(frame, metric: str = "position_mean_mm", **where) -> float:
+    """Mean of ``value`` over the rows with ``metric`` and the given column values (real-data frames,
+    whose units are in the metric names)."""
+    return float(_rows_where(frame, metric, where).value.mean())
 
 
 def mean_of(frame, metric: str = "after_mean", **where) -> float:
     """Mean of ``value_mm`` over the rows with ``metric`` and the given column values."""
-    d = frame[frame.metric == metric]
-    for k, v in where.items():
-        d = d[d[k] == v]
-    if d.empty:
-        raise ValueError(f"no rows for metric={metric!r} and {where}")
-    return float(d.value_mm.mean())
+    return float(_rows_where(frame, metric, where).value_mm.mean())
 
 
 def _map(conditions, n_jobs, backend, scheduler, callback):
