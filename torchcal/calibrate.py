@@ -61,18 +61,21 @@ def joint_readings(chain: Chain, data: Measurements) -> torch.Tensor:
                      f"{list(names) if names else chain.n_joints} joints")
 
 
-def register(chain: Chain, data: Measurements, q: torch.Tensor | None = None) -> MeasurementSetup:
+def register(chain: Chain, data: Measurements, q: torch.Tensor | None = None,
+             tool0: torch.Tensor | None = None) -> MeasurementSetup:
     """The measurement setup of ``data`` with instrument and tool frames from the closed-form
-    registration on the nominal ``chain`` (whose end frame is the flange / tip)."""
+    registration on the nominal ``chain`` (whose end frame is the flange / tip). ``tool0``: a nominal
+    tool to start from -- marker points ``(K, 3)`` m in the tip frame (default: the flange origin), or
+    for pose data a probe frame ``(4, 4)`` (default: the file's nominal probe, ``tool_nominal``)."""
     q = joint_readings(chain, data) if q is None else q
     flange = forward_kinematics(chain, q)
     if data.kind == "pose":
-        T_ib, tool = register_pose(flange, data.poses, data.tool_nominal)
+        T_ib, tool = register_pose(flange, data.poses, data.tool_nominal if tool0 is None else tool0)
         rot = data.meta.get("rotation_weight")
         if rot is None and data.point_std is not None and data.rotation_std is not None:
             rot = float(data.point_std.median() / data.rotation_std.median().clamp_min(1e-12))
         return MeasurementSetup("pose", T_ib, tool, rotation_weight=0.1 if rot is None else min(max(rot, 0.01), 1.0))
-    T_ib, markers = register_points(flange, data.points, None)
+    T_ib, markers = register_points(flange, data.points, tool0)
     return MeasurementSetup(data.kind, T_ib, markers)
 
 

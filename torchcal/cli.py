@@ -548,15 +548,10 @@ def _cmd_calibrate(args) -> int:
 
     _check_data_joints(chain, data, joint_readings(chain, data), warnings)
     setup = None
-    if marker is not None and data.kind == "point":
-        from .calibrate import joint_readings
-        from .kinematics import forward_kinematics
-        from .measurement_setup import MeasurementSetup
-        from .registration import register_points
+    if marker is not None and data.kind == "point":  # the marker the user gave starts the registration
+        from .calibrate import register
 
-        T_ib, pts = register_points(forward_kinematics(chain, joint_readings(chain, data)), data.points,
-                                    torch.tensor([marker], dtype=torch.float64))
-        setup = MeasurementSetup("point", T_ib, pts)
+        setup = register(chain, data, tool0=torch.tensor([marker], dtype=torch.float64))
     reg = args.regularization if args.regularization is not None else ("cv" if validation is not None else "0")
     if reg != "cv":
         try:
