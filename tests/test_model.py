@@ -100,9 +100,12 @@ def test_jacobian_equals_central_differences(ur10, kind, terms):
     Jfd = torch.stack(cols, -1)
     # central differences of smooth functions of O(1) scale: error ~ h^2 + eps / h ~ 1e-10
     assert float((J - Jfd).abs().max()) < 1e-7
-    # a subset of the columns, in any order, is the same columns
+    # a subset of the columns, in any order, is the same columns (to rounding: the batched
+    # products that form them are blocked by the number of columns)
     sub = [m.n_params - 1, 0, 7]
-    assert torch.equal(m.residual_and_jacobian(q, x, measured, sub)[1], J[..., sub])
+    torch.testing.assert_close(m.residual_and_jacobian(q, x, measured, sub)[1], J[..., sub], rtol=0, atol=1e-14)
+    # the reference reverse-mode Jacobian gives the same numbers
+    torch.testing.assert_close(m.residual_and_jacobian(q, x, measured, method="autograd")[1], J, rtol=0, atol=1e-13)
 
 
 def test_a_bare_chain_is_the_chain(ur10):

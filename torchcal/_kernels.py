@@ -117,15 +117,14 @@ def carry_point(chain: Chain, inputs: list):
 def compose(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
     """End frame ``(R (..., 3, 3), p (..., 3))``.
 
-    Fixed elementaries between two joints depend only on the errors, so they are composed on
-    the errors' batch shape (e.g. ``(B, 1)``) and applied per pose with one 3x3 product.
+    Fixed elementaries between two joints depend only on the errors, so they are composed once per
+    robot and applied per pose with one batched 3x3 product (:func:`fused_frames`).
     """
-    dtype, device = q.dtype, q.device
     ebatch = errors.shape[:-1] if errors is not None else torch.Size()
-    vals = values(chain, errors, dtype, device, ebatch)
-    segs = segment_frames(chain, vals, ebatch)
     batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
-    return through_joints(chain, joint_values(chain, q, vals), segs, batch, dtype, device)
+    if errors is None:
+        errors = torch.zeros(chain.n_params, dtype=q.dtype, device=q.device)
+    return fused_frames(chain, q, errors, batch)
 
 
 def elementary_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
@@ -327,10 +326,12 @@ def pose_jacobian_autograd(chain: Chain, q, errors, batch):
     return (R.detach(), p.detach()), J
 
 
-def tcp_and_jacobian_unchecked(chain: Chain, q, errors, cols, method="autograd", pose=False, fd_step=1e-6, out_scale=1.0):
+def tcp_and_jacobian_unchecked(chain: Chain, q, errors, cols, method="fused", pose=False, fd_step=1e-6, out_scale=1.0):
     """:func:`tcp_and_jacobian` without input checks; ``cols`` are column indices; the Jacobian is
     multiplied by ``out_scale``."""
     batch = torch.broadcast_shapes(q.shape[:-1], errors.shape[:-1])
+    if method == "fused":
+        return fused_jacobian(chain, q, errors, batch, cols, pose=pose, out_scale=out_scale)
     if method == "autograd" and not pose:
         return position_jacobian_autograd(chain, q, errors, batch, cols, out_scale=out_scale)
     y, J = tcp_and_jacobian_unscaled(chain, q, errors, cols, method, pose, fd_step, batch)
@@ -388,3 +389,249 @@ def tcp_and_jacobian_unscaled(chain, q, errors, cols, method, pose, fd_step, bat
     J = Jf.reshape(batch + (f, chain.n_params))[..., cols]
     R, p = compose(chain, q, errors)
     return ((R, p) if pose else p), J
+
+
+# ----------------------------------------------------------------------------------------------
+# Fused Jacobian: a few large batched products instead of many small elementwise kernels
+# ----------------------------------------------------------------------------------------------
+#
+# Layout: the batch is brought to (E robots, N poses). Per robot: the fixed part of every segment
+# and the twists of its columns (tensors (E, ...)). Per pose: the frame at the start of every
+# segment as planes -- nine (E, N) rotation entries R[r][k] and three position entries p[r] -- so
+# that every elementwise kernel runs over contiguous (E, N) memory, and the columns of a segment
+# come from one batched matrix product.
+
+
+def _segment_columns(chain: Chain, vals, cos, sin, fixed, joint_k, wanted, with_joints):
+    """Per robot (``vals (E, K)``): the fixed part of one segment and the twist of every column it owns.
+
+    A column is an elementary whose value moves the end point: the joint elementary that opens the
+    segment (if its error is wanted, or ``with_joints``) and every fixed elementary with a wanted
+    error. Each is given in the frame at the start of the segment (after its joint) by its unit
+    axis ``u`` and, for rotations, a point ``o`` on the axis (``(3,)`` constants or ``(E, 3)``).
+
+    Returns ``(S, specs)``: ``S = (R (E, 3, 3), p (E, 3))`` the product of the fixed elementaries
+    (None when there are none) and ``specs`` a list of ``(elementary index, u, o or None)``.
+    """
+    els = chain.elementaries
+    dtype, device = vals.dtype, vals.device
+    E = vals.shape[0]
+
+    def unit(a):
+        u = torch.zeros(3, dtype=dtype, device=device)
+        u[a] = 1.0
+        return u
+
+    specs = []
+    if joint_k is not None and (els[joint_k].error in wanted or with_joints):
+        e = els[joint_k]
+        specs.append((joint_k, unit(e.axis), torch.zeros(3, dtype=dtype, device=device) if e.is_rotation else None))
+    R = p = None  # None: the identity so far
+    for k in fixed:
+        e = els[k]
+        if e.error in wanted:
+            u, o = (unit(e.axis), torch.zeros(3, dtype=dtype, device=device)) if R is None else (R[:, :, e.axis], p)
+            specs.append((k, u, o if e.is_rotation else None))
+        if R is None:
+            R, p = identity((E,), dtype, device)
+        if e.is_rotation:
+            R = rotate_cs(R, e.axis, cos[:, k], sin[:, k])
+        else:
+            p = p + R[:, :, e.axis] * vals[:, k, None]
+    return (None if R is None else (R, p)), specs
+
+
+def rotate_cs(R: torch.Tensor, axis: int, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """:func:`rotate` with the cosine and sine of the angle given, ``(...)`` each."""
+    i, j = (axis + 1) % 3, (axis + 2) % 3
+    c, s = c[..., None], s[..., None]
+    ci, cj = R[..., :, i], R[..., :, j]
+    cols = [None, None, None]
+    cols[i], cols[j] = c * ci + s * cj, c * cj - s * ci
+    cols[axis] = R[..., :, axis].expand(cols[i].shape)
+    return torch.stack(cols, dim=-1)
+
+
+def _twists(specs, E, dtype, device, scale: float):
+    """Per robot, the unit twists ``xi = (u, d) (E, 6, n)`` of a segment's columns in the frame at
+    its start -- a rotation about axis ``u`` through ``o`` is ``(u, o x u)``, a translation along ``u``
+    is ``(0, u)`` -- and the rotations' axes ``U (E, 3, n)`` (zero for translations); times ``scale``."""
+    zero = torch.zeros(3, dtype=dtype, device=device)
+    us = torch.stack([u.expand(E, 3) for _, u, _ in specs], -1)  # (E, 3, n)
+    rot = torch.tensor([o is not None for _, _, o in specs], dtype=dtype, device=device)
+    os_ = torch.stack([(zero if o is None else o).expand(E, 3) for _, _, o in specs], -1)
+    U = us * rot
+    xi = torch.cat([U, torch.linalg.cross(os_, us, dim=-2) * rot + us * (1.0 - rot)], -2)
+    return (xi * scale, U * scale) if scale != 1.0 else (xi, U)
+
+
+def _canonical(q, errors, batch):
+    """Bring the batch to ``(E robots, N poses)``: dims where the errors vary are robots, dims where
+    they broadcast are poses. Returns ``(q (E, N, n), errors (E, P), shape, perm)``: ``shape`` the
+    batch in robot-then-pose order and ``perm`` the permutation back to ``batch`` (None: identity)."""
+    nb = len(batch)
+    eb = (1,) * (nb - (errors.ndim - 1)) + tuple(errors.shape[:-1])
+    robot = [i for i in range(nb) if eb[i] == batch[i]]
+    pose = [i for i in range(nb) if eb[i] != batch[i]]
+    order = robot + pose
+    E = N = 1
+    for i in robot:
+        E *= batch[i]
+    for i in pose:
+        N *= batch[i]
+    qe = q.expand(tuple(batch) + q.shape[-1:])
+    ee = errors.reshape(eb + errors.shape[-1:]).expand(tuple(batch[i] if i in robot else 1 for i in range(nb))
+                                                       + errors.shape[-1:])
+    if order != list(range(nb)):
+        qe = qe.permute(order + [nb])
+        ee = ee.permute(order + [nb])
+        perm = [order.index(i) for i in range(nb)]
+    else:
+        perm = None
+    shape = tuple(batch[i] for i in order)
+    return qe.reshape(E, N, q.shape[-1]), ee.reshape(E, errors.shape[-1]), shape, perm
+
+
+def _restore(t: torch.Tensor, shape, perm, tail: int) -> torch.Tensor:
+    """``t (E, N, *trailing)`` back to the caller's batch (inverse of :func:`_canonical`)."""
+    t = t.reshape(tuple(shape) + t.shape[2:])
+    if perm is None:
+        return t
+    nb = len(shape)
+    return t.permute(perm + list(range(nb, nb + tail)))
+
+
+def _forward(chain: Chain, q, errors, wanted=frozenset(), with_joints: bool = False):
+    """The forward pass of :func:`fused_jacobian` on the canonical batch, ``q (E, N, n)``, ``errors (E, P)``.
+
+    Returns ``(R, p)`` the end frame as planes (``R[r][k]``, ``p[r]``, each ``(E, N)`` or a per-robot
+    ``(E, 1)``), ``starts``: per segment the frame at its start as planes (None for the base), and
+    ``specs`` per segment (:func:`_segment_columns`).
+    """
+    dtype, device = q.dtype, q.device
+    els = chain.elementaries
+    E = q.shape[0]
+    vals = values(chain, errors, dtype, device, (E,))
+    cos, sin = torch.cos(vals), torch.sin(vals)
+    vcol = vals.T.contiguous()[..., None]  # (K, E, 1): contiguous per-robot operands run far faster
+    one, zero = torch.ones(E, 1, dtype=dtype, device=device), torch.zeros(E, 1, dtype=dtype, device=device)
+    R = [[one if r == k else zero for k in range(3)] for r in range(3)]
+    p = [zero, zero, zero]
+    starts, per_segment = [], []
+    for joint_k, fixed in chain.segments:
+        if joint_k is not None:
+            e = els[joint_k]
+            theta = signed(q[..., e.joint], e) + vcol[joint_k]  # (E, N)
+            if e.is_rotation:
+                i, j = (e.axis + 1) % 3, (e.axis + 2) % 3
+                c, s = torch.cos(theta), torch.sin(theta)
+                for row in R:
+                    row[i], row[j] = c * row[i] + s * row[j], c * row[j] - s * row[i]
+            else:
+                p = [p[r] + R[r][e.axis] * theta for r in range(3)]
+        starts.append(None if joint_k is None else ([list(row) for row in R], list(p)))
+        S, specs = _segment_columns(chain, vals, cos, sin, fixed, joint_k, wanted, with_joints)
+        per_segment.append(specs)
+        if S is None:
+            continue
+        Sc = torch.cat([S[0].reshape(E, 9), S[1]], -1).T.contiguous()[..., None]  # (12, E, 1): R[j][k], p[j]
+        p = [torch.addcmul(torch.addcmul(torch.addcmul(p[r], R[r][0], Sc[9]), R[r][1], Sc[10]), R[r][2], Sc[11])
+             for r in range(3)]
+        R = [[torch.addcmul(torch.addcmul(row[0] * Sc[k], row[1], Sc[3 + k]), row[2], Sc[6 + k]) for k in range(3)]
+             for row in R]
+    return (R, p), starts, per_segment
+
+
+def _planes(planes, E: int, N: int) -> torch.Tensor:
+    """Stack planes ``(E, N)`` or ``(E, 1)`` on a last axis: ``(E, N, len(planes))``."""
+    return torch.stack([t.expand(E, N) for t in planes], -1)
+
+
+def fused_frames(chain: Chain, q, errors, batch):
+    """End frame ``(R batch + (3, 3), p batch + (3,))`` by the fused forward pass."""
+    qc, ec, shape, perm = _canonical(q, errors, batch)
+    E, N = qc.shape[:2]
+    (R, p), _, _ = _forward(chain, qc, ec)
+    Rt = _planes([R[r][k] for r in range(3) for k in range(3)], E, N).view(E, N, 3, 3)
+    return _restore(Rt, shape, perm, 2), _restore(_planes(p, E, N), shape, perm, 1)
+
+
+def fused_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool = False, pose: bool = False,
+                   out_scale: float = 1.0):
+    """End point (or frame) and its Jacobian w.r.t. the error parameters, by twists and a few batched
+    products -- the same numbers as :func:`position_jacobian_autograd` / :func:`pose_jacobian_autograd`
+    from far fewer kernels.
+
+    Every column is the twist of one elementary: a rotation about the unit axis ``a`` through the
+    point ``c`` moves the end point ``p`` by ``a x (p - c)`` and turns the frame at the rate ``a``; a
+    translation along ``a`` moves it by ``a``. In the frame ``G`` at the start of the elementary's
+    segment (after its joint) the twist ``xi = (u, o x u)`` (or ``(0, u)``) depends on the errors
+    only: one per robot. The world twist is ``Ad_G xi`` and the position column
+    ``[p_G - p]_x R_G u + R_G d`` is linear in ``xi`` with the pose's ``3 x 6`` matrix
+    ``[[p_G - p]_x R_G, R_G]``: one batched product per segment gives all of its columns for all
+    poses -- no per-column kernel, no stacking, no reverse pass.
+
+    Args:
+        q: ``(..., n_joints)``; errors: ``(..., n_params)`` (e.g. ``(B, 1, P)`` for ``B`` robots whose
+            poses are on the next axis); batch: the broadcast batch shape.
+        cols: error columns wanted (default all), in any order.
+        with_joints: also return the Jacobian w.r.t. the joint variables, ``batch + (f, n_joints)``.
+        pose: 6 rows (position, then the angular rate about world axes) instead of 3.
+        out_scale: multiplies the Jacobians.
+
+    Returns:
+        ``(p, J[, Jq])`` for positions, ``((R, p), J[, Jq])`` for poses; ``J batch + (f, len(cols))``.
+    """
+    dtype, device = q.dtype, q.device
+    els = chain.elementaries
+    names = chain.error_names
+    cols = list(range(len(names))) if cols is None else list(cols)
+    qc, ec, shape, perm = _canonical(q, errors, batch)
+    E, N = qc.shape[:2]
+    (R, p), starts, per_segment = _forward(chain, qc, ec, {names[c] for c in cols}, with_joints)
+    f = 6 if pose else 3
+    zero = torch.zeros((), dtype=dtype, device=device).expand(E, N)
+
+    # one product per segment: a twist (a, m) in the world moves the end point by a x p + m; with
+    # (a, m) = Ad_G (u, d) the column is [p_G - p]_x R_G u + R_G d (angular rows: R_G u). Row r of
+    # the pose's matrix is [([r] x R_G)[r, :], R_G[r, :]] (and [R_G[r, :], 0] for angular rows).
+    blocks, order = [], []
+    for start, specs in zip(starts, per_segment):
+        if not specs:
+            continue
+        xi, _ = _twists(specs, E, dtype, device, out_scale)
+        if start is None:  # G is the robot's base frame
+            one = torch.ones((), dtype=dtype, device=device).expand(E, N)
+            RG = [[one if r == k else zero for k in range(3)] for r in range(3)]
+            rv = [-t for t in p]
+        else:
+            RG, pG = start
+            rv = [pG[r] - p[r] for r in range(3)]
+        rows = []
+        for r in range(3):
+            a, b = (r + 1) % 3, (r + 2) % 3  # (rv x col_k)_r = rv_a R[b][k] - rv_b R[a][k]
+            rows += [rv[a] * RG[b][k] - rv[b] * RG[a][k] for k in range(3)] + RG[r]
+        if pose:
+            for r in range(3):
+                rows += RG[r] + [zero, zero, zero]
+        phi = _planes(rows, E, N).view(E, N * f, 6)
+        blocks.append(torch.bmm(phi, xi))  # (E, N f, n)
+        order += [k for k, _, _ in specs]
+    J_all = torch.cat(blocks, -1) if len(blocks) > 1 else blocks[0] if blocks else p[0].new_zeros(E, N * f, 0)
+    J_all = J_all.view(E, N, f, -1)
+    where = {els[k].error: i for i, k in enumerate(order) if els[k].error is not None}
+    pick = [where[names[c]] for c in cols]
+    J = J_all if pick == list(range(J_all.shape[-1])) else J_all[..., pick]
+    J = _restore(J, shape, perm, 2)
+    pw = _restore(_planes(p, E, N), shape, perm, 1)
+    if pose:
+        Rt = _planes([R[r][k] for r in range(3) for k in range(3)], E, N).view(E, N, 3, 3)
+        out = (_restore(Rt, shape, perm, 2), pw)
+    else:
+        out = pw
+    if with_joints:
+        jpos = {els[k].joint: i for i, k in enumerate(order) if els[k].joint is not None}
+        sign = torch.tensor([els[order[jpos[j]]].direction for j in range(chain.n_joints)], dtype=dtype, device=device)
+        Jq = _restore(J_all[..., [jpos[j] for j in range(chain.n_joints)]] * sign, shape, perm, 2)
+        return out, J, Jq
+    return out, J

@@ -128,9 +128,15 @@ def extreme_scaling(model, params: Sequence[str], *, q: torch.Tensor | None = No
 
 
 def jacobian_scaling(J: torch.Tensor) -> torch.Tensor:
-    """SciPy's ``x_scale="jac"``: inverse column norms of ``J (..., M, P)`` -> ``(..., P)``."""
+    """SciPy's ``x_scale="jac"``: inverse column norms of ``J (..., M, P)`` -> ``(..., P)``.
+
+    A column at rounding level -- norm at most ``max(M, P) eps`` times the largest of its problem
+    (numpy's rank tolerance), e.g. a rotation about an axis through the measured point -- is a zero
+    column, scale 1 (as SciPy does for exact zeros): ``1 / norm`` would blow rounding noise up to a
+    unit column and let the solver take arbitrary steps along it."""
     n = J.norm(dim=-2)
-    return torch.where(n > 0, 1.0 / n.clamp_min(torch.finfo(J.dtype).tiny), torch.ones_like(n))
+    floor = n.amax(-1, keepdim=True) * max(J.shape[-2:]) * torch.finfo(J.dtype).eps
+    return torch.where(n > floor, 1.0 / n.clamp_min(torch.finfo(J.dtype).tiny), torch.ones_like(n))
 
 
 def column_scale(model, params: Sequence[str], scaling: str, *, J: torch.Tensor | None = None, data: str = "position",

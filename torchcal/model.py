@@ -14,8 +14,8 @@
 
 The residual of a sample is ``prediction - measurement``: ``3 K`` rows of m for points, or
 ``(p - p_meas, w * rot(R R_meas^T))`` for poses (``w = setup.rotation_weight`` m/rad). Jacobians
-come from the batched autograd kernels of :mod:`torchcal.jacobian`; joint-space terms add their
-columns through the joint Jacobian, ``J_theta = J_q B(q)``.
+come from the batched kernels of :mod:`torchcal.jacobian` (``"fused"`` twists by default, ``"autograd"``
+as the reference); joint-space terms add their columns through the joint Jacobian, ``J_theta = J_q B(q)``.
 
 Shapes: ``q (B, N, n_joints)``; ``x (B, P)``; residuals ``(B, N * rows_per_sample)``.
 """
@@ -32,7 +32,6 @@ from .errors import check_last_dim, check_names
 from .jacobian import joint_jacobian, orientation_error
 from . import _kernels as kernels
 from .kinematics import Chain
-from . import _kernels as kernels
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup
 
 __all__ = ["CalibrationModel", "as_model"]
@@ -241,9 +240,14 @@ class CalibrationModel:
         return (self.predict(q, x, context) - measured).flatten(1)
 
     def residual_and_jacobian(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor,
-                              cols: Sequence[int] | None = None, out_scale: float = 1.0, context: dict | None = None):
+                              cols: Sequence[int] | None = None, out_scale: float = 1.0, context: dict | None = None,
+                              method: str = "fused"):
         """Residual ``(B, M)`` and its Jacobian ``(B, M, len(cols))`` w.r.t. ``x[:, cols]``, both
-        multiplied by ``out_scale``; ``q (B, N, n)``, ``x (B, P)``, ``measured`` as :meth:`predict`."""
+        multiplied by ``out_scale``; ``q (B, N, n)``, ``x (B, P)``, ``measured`` as :meth:`predict`.
+        ``method``: ``"fused"`` (twists, :func:`torchcal._kernels.fused_jacobian`) or ``"autograd"``
+        (the reference: reverse passes); the two agree to rounding."""
+        if method not in ("fused", "autograd"):
+            raise ValueError(f"method must be 'fused' or 'autograd', got {method!r}")
         cols = list(range(self.n_params)) if cols is None else list(cols)
         B, N = q.shape[:2]
         frame_idx, frame_pos, marker_pos, marker_idx, term_idx = self._layout
@@ -255,22 +259,33 @@ class CalibrationModel:
                        (set(marker_pos) if any(c in marker_idx for c in cols) else set()))
         with_joints = any(c in term_idx for c in cols)
         if self.kind == "pose":
-            (R, p), Jw = kernels.pose_jacobian_autograd(self.wrapped, qa, e[:, None], (B, N))
             w = self.setup.rotation_weight
+            Jq = None
+            if method == "fused":
+                outs = kernels.fused_jacobian(self.wrapped, qa, e[:, None], (B, N), with_joints=with_joints, pose=True)
+                (R, p), Jw = outs[0], outs[1]
+                if with_joints:
+                    Jq = outs[2]
+            else:
+                (R, p), Jw = kernels.pose_jacobian_autograd(self.wrapped, qa, e[:, None], (B, N))
+                if with_joints:
+                    Jq = joint_jacobian(self.wrapped, qa, e[:, None], pose=True)
             Jw = torch.cat([Jw[..., :3, :], w * Jw[..., 3:, :]], -2) * out_scale  # (B, N, 6, Pw)
             d = self.cartesian_offset(q)
             r = out_scale * _pose_residual(R, p if d is None else p + d, measured, w)
-            Jq = None
-            if with_joints:
-                Jq = joint_jacobian(self.wrapped, qa, e[:, None], pose=True)
+            if Jq is not None:
                 Jq = torch.cat([Jq[..., :3, :], w * Jq[..., 3:, :]], -2) * out_scale
             Jw_full = Jw
         else:
             K = self.setup.n_markers
             qk = qa[:, :, None, :]
             ek = e[:, None] if self.kind == "markers" else e[:, None, None, :]
-            outs = kernels.position_jacobian_autograd(self.wrapped, qk, ek, (B, N, K), wcols or None, with_joints=with_joints,
-                                               out_scale=out_scale)
+            if method == "fused":
+                outs = kernels.fused_jacobian(self.wrapped, qk, ek, (B, N, K), wcols, with_joints=with_joints,
+                                              out_scale=out_scale)
+            else:
+                outs = kernels.position_jacobian_autograd(self.wrapped, qk, ek, (B, N, K), wcols or None,
+                                                          with_joints=with_joints, out_scale=out_scale)
             y, Jsub = outs[0], outs[1]
             Jq = outs[2] if with_joints else None  # (B, N, K, 3, n)
             d = self.cartesian_offset(q)
