@@ -1,6 +1,7 @@
-"""Identification Jacobian, 1000 robots x 32 poses x 27 parameters: autograd (torchcal's default,
-errors expanded per pose + 3 reverse passes), torch.func jacfwd / jacrev with vmap, the
-hand-derived geometric Jacobian and central differences. Run: python benchmarks/bench_jacobian.py"""
+"""Identification Jacobian, 1000 robots x 32 poses x 27 parameters: fused twists (torchcal's default:
+one batched product per segment), autograd (the reference: errors expanded per pose + 3 reverse
+passes), torch.func jacfwd / jacrev with vmap, the hand-derived geometric Jacobian (elementary
+frames) and central differences. Run: python benchmarks/bench_jacobian.py"""
 
 import sys
 from pathlib import Path
@@ -23,14 +24,14 @@ def main(B=1000, N=32):
     ref = tc.position_jacobian(chain, q, E, params, method="analytic")
     rows = []
     times = {}
-    for m in ("autograd", "analytic", "jacfwd", "jacrev", "central"):
+    for m in ("fused", "autograd", "analytic", "jacfwd", "jacrev", "central"):
         t = median_time(lambda: tc.position_jacobian(chain, q, E, params, method=m), repeats=5, warmup=1)
         err = float((tc.position_jacobian(chain, q, E, params, method=m) - ref).abs().max())
         times[m] = t
         rows.append((m, f"{t * 1e3:.1f}", f"{err:.1e}"))
-    rows = [r + (f"{times[r[0]] / times['autograd']:.2f}",) for r in rows]
+    rows = [r + (f"{times[r[0]] / times['fused']:.2f}",) for r in rows]
     print(f"Identification Jacobian, {B} robots x {N} poses x {len(params)} params, float64 ({machine()})")
-    print(table(rows, ["method", "median ms", "max |J - analytic|", "time / autograd"]))
+    print(table(rows, ["method", "median ms", "max |J - analytic|", "time / fused"]))
 
 
 if __name__ == "__main__":

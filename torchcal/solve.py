@@ -159,14 +159,25 @@ def _takes_idx(f) -> bool:
         return False
 
 
-def singular_values(J: torch.Tensor) -> torch.Tensor:
+def _finite_rows(J: torch.Tensor) -> torch.Tensor:
+    """``(B,)``: True where problem ``b``'s ``J[b]`` has no NaN/Inf. A NaN/Inf makes the sum non-finite;
+    only problems whose sum is not finite (or overflowed from huge finite entries) are checked entry by entry."""
+    ok = torch.isfinite(J.sum(tuple(range(1, J.ndim))))
+    if not bool(ok.all()):
+        ok = ok.clone()
+        ok[~ok] = torch.isfinite(J[~ok]).flatten(1).all(-1)
+    return ok
+
+
+def singular_values(J: torch.Tensor, gram: torch.Tensor | None = None) -> torch.Tensor:
     """Singular values of ``J (..., M, P)``, descending, ``(..., P)``.
 
     From the eigenvalues of ``J^T J`` (several times faster than an SVD for many small
-    problems), accurate while ``s_min / s_max > 1e-6``; where it is not, an SVD recomputes them,
-    so exact rank deficiencies are still resolved to ``eps``.
+    problems; pass ``gram = J^T J`` when it is at hand), accurate while ``s_min / s_max > 1e-6``;
+    where it is not, an SVD of ``J`` recomputes them, so exact rank deficiencies are still
+    resolved to ``eps``.
     """
-    lam = torch.linalg.eigvalsh(J.transpose(-1, -2) @ J).flip(-1)
+    lam = torch.linalg.eigvalsh(J.transpose(-1, -2) @ J if gram is None else gram).flip(-1)
     s = lam.clamp_min(0).sqrt()
     weak = s[..., -1] <= 1e-6 * s[..., 0]
     if bool(weak.any()):
@@ -271,7 +282,7 @@ def least_squares(
 
     cost = 0.5 * (r * r).sum(-1)
     status = torch.full((B,), int(Status.MAX_ITER), dtype=torch.long, device=device)
-    finite = torch.isfinite(cost) & torch.isfinite(J).flatten(1).all(-1)
+    finite = torch.isfinite(cost) & _finite_rows(J)
     status[~finite] = int(Status.NONFINITE)
     active = finite.clone()
     mu = torch.full((B,), mu0, dtype=dtype, device=device)
@@ -296,7 +307,8 @@ def least_squares(
         r_full, J_full = jac(x.index_copy(0, a, xa))
         return r_full[a], J_full[a]
 
-    J0, r0 = torch.nan_to_num(J), torch.nan_to_num(r)  # failed problems never become active
+    all_finite = bool(finite.all())
+    J0, r0 = (J, r) if all_finite else (torch.nan_to_num(J), torch.nan_to_num(r))  # failed ones never run
     JtJr = (J0.transpose(1, 2) @ J0, (J0.transpose(1, 2) @ r0[..., None])[..., 0])
     for it in range(max_iter):
         a = active.nonzero()[:, 0]  # only the active problems are computed
@@ -324,12 +336,14 @@ def least_squares(
             break
         n = a.numel()
         if method == "lm":
-            A = JtJ
-            D = torch.diag_embed(torch.diagonal(A, dim1=1, dim2=2).clamp_min(1e-300)) if damping == "marquardt" else eyeP
-            A = A + mu[a, None, None] * D * fa[:, None, :] * fa[:, :, None] + eyeP * (1.0 - fa)[:, None, :]
+            # (J^T J + mu D) on the free block, 1 on the diagonal of fixed parameters (D is diagonal)
+            d = torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(1e-300) if damping == "marquardt" else 1.0
+            A = JtJ.clone()
+            A.diagonal(dim1=1, dim2=2).add_(mu[a, None] * d * fa + (1.0 - fa))
             L, info = torch.linalg.cholesky_ex(A)
             ok = info == 0
-            L = torch.where(ok[:, None, None], L, eyeP.expand(n, P, P))
+            if not bool(ok.all()):
+                L = torch.where(ok[:, None, None], L, eyeP.expand(n, P, P))
             dz = -torch.cholesky_solve(g[..., None], L)[..., 0]
         else:
             Jz = J[a] * sf[:, None, :]
@@ -411,8 +425,7 @@ def least_squares(
             J[acc] = J_new
             JtJr[0][acc] = J_new.transpose(1, 2) @ J_new
             JtJr[1][acc] = (J_new.transpose(1, 2) @ r_new[..., None])[..., 0]
-            # any NaN/Inf makes the sum non-finite
-            bad = acc[~(torch.isfinite(J_new.sum((1, 2))) & torch.isfinite(r_new.sum(-1)))]
+            bad = acc[~(_finite_rows(J_new) & torch.isfinite(r_new.sum(-1)))]
             status[bad] = int(Status.NONFINITE)
             active[bad] = False
         if hist is not None:
@@ -422,7 +435,13 @@ def least_squares(
         log.debug("iteration %d: %d active, mean cost %.3e", it, int(active.sum()), float(cost.mean()))
 
     converged = status > 0
-    sv = singular_values(torch.where(torch.isfinite(J), J, torch.zeros_like(J)) * (s * freef)[:, None, :])
+    # singular values of the scaled free columns, from the cached J^T J of the last linearisation
+    # point (exactly what the solver used; a NaN/Inf problem's J is zeroed first)
+    sf = s * freef
+    if all_finite and not bool((status == int(Status.NONFINITE)).any()):
+        sv = singular_values(J * sf[:, None, :], gram=JtJr[0] * sf[:, :, None] * sf[:, None, :])
+    else:
+        sv = singular_values(torch.where(torch.isfinite(J), J, torch.zeros_like(J)) * sf[:, None, :])
     rank = numerical_rank(sv, J.shape[-2:], rank_rtol)
     deficient = converged & (rank < n_free)
     status[deficient] = int(Status.RANK_DEFICIENT)
