@@ -9,7 +9,7 @@ import torch
 import torchcal as tc
 from torchcal import _kernels as kernels
 from torchcal.builders import dh_chain
-from torchcal.identifiability import identifiable_parameters
+from torchcal.identifiability import column_scale, identifiable_parameters
 from torchcal.jacobian import joint_jacobian
 from torchcal.kinematics import Chain, Elementary as E, Link
 
@@ -100,10 +100,10 @@ def test_identify_is_the_same_with_and_without_the_fused_path(chain, data):
     truth = chain.errors_from_dict(tc.true_errors_si())
     g = torch.Generator().manual_seed(5)
     if data == "position":
-        meas = tc.tcp_position(chain, q, truth) + 5e-5 * torch.randn(6, 32, 3, generator=g, dtype=torch.float64)
+        meas = tc.tcp_position(chain, q, truth) + 5e-5 * torch.randn(3, 32, 3, generator=g, dtype=torch.float64)
     else:
-        T = tc.forward_kinematics(chain, q, truth).expand(6, 32, 4, 4).clone()
-        T[..., :3, 3] += 5e-5 * torch.randn(6, 32, 3, generator=g, dtype=torch.float64)
+        T = tc.forward_kinematics(chain, q, truth).expand(3, 32, 4, 4).clone()
+        T[..., :3, 3] += 5e-5 * torch.randn(3, 32, 3, generator=g, dtype=torch.float64)
         meas = T
     runs = {}
     for jac in ("fused", "autograd"):
@@ -133,7 +133,8 @@ def test_models_with_terms_and_markers_identify_the_same(chain):
     q = random_q(chain, 24, seed=7)
     meas = m.predict(q, x_true) + 3e-5 * torch.randn(24, 3, 3, generator=g, dtype=torch.float64)
     params = list(identifiable_parameters(m).kept)
-    a = tc.identify(m, q, meas, params, jacobian="fused", ftol=0, xtol=0, gtol=0, max_iter=3)
-    b = tc.identify(m, q, meas, params, jacobian="autograd", ftol=0, xtol=0, gtol=0, max_iter=3)
+    scale = column_scale(m, params, "extreme", n_poses=2000)  # eq. 33 units, fewer poses than identify's
+    a = tc.identify(m, q, meas, params, jacobian="fused", scale=scale, ftol=0, xtol=0, gtol=0, max_iter=3)
+    b = tc.identify(m, q, meas, params, jacobian="autograd", scale=scale, ftol=0, xtol=0, gtol=0, max_iter=3)
     za, zb = a.x / a.scale, b.x / b.scale
     assert float((za - zb).abs().max() / zb.abs().max()) < 1e-12

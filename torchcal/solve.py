@@ -296,14 +296,14 @@ def least_squares(
     subset = _takes_idx(fun) and _takes_idx(jac)
     details = [""] * B
 
-    def f_at(xa, a):  # residuals of problems ``a`` at ``xa``
+    def f_at(xa, a):  # residuals of problems ``a`` (sorted) at ``xa``; all of them: no gather
         if subset:
-            return fun(xa, idx=a)
+            return fun(xa, idx=None if a.numel() == B else a)
         return fun(x.index_copy(0, a, xa))[a]
 
     def j_at(xa, a):
         if subset:
-            return jac(xa, idx=a)
+            return jac(xa, idx=None if a.numel() == B else a)
         r_full, J_full = jac(x.index_copy(0, a, xa))
         return r_full[a], J_full[a]
 
