@@ -9,8 +9,15 @@ wrist draws come from the same generator in the same order. This script times bo
 process (interleaved, medians), checks that they give the same plan (same accepted seed and
 redraw round per point, q to 1e-12 rad), and times ``plan_poses_generic`` on a UR10 DH chain
 against the original Newton loop. The new code runs its tiny batched ops on one intra-op thread
-(``torchcal.plan._one_thread``); the column "original 1 thread" runs the old loop the same way,
+(``torchcal.plan.one_thread``); the column "original 1 thread" runs the old loop the same way,
 so it isolates the gain of the batching from that of avoiding thread stalls on a busy machine.
+
+A campaign needs several plans (the measurement box and every evaluation box):
+``torchcal.plan.plan_many`` runs their pose-policy rounds in lockstep, one Newton batch per round
+for all of them; the second table times the default campaign's four plans that way against one
+``plan_poses`` call each and the original loop, checks the plans are the same to the bit, and
+times a repeated request (the per-process plan cache). Every torchcal timing clears that cache
+first, so it measures planning.
 
 Run: python benchmarks/bench_plan.py [--m 32] [--repeats 7]
 """
@@ -31,8 +38,10 @@ from _timing import machine, table  # noqa: E402
 import torchcal as tc  # noqa: E402
 from torchcal.builders import dh_chain  # noqa: E402
 from torchcal import _kernels as kernels  # noqa: E402
-from torchcal.plan import (_SEEDS_DEG, Box, _one_thread, _plan_puma, box_surface_points, draw_wrist_angles,  # noqa: E402
-                           plan_poses, plan_poses_generic)
+from torchcal.campaign import campaign_plans  # noqa: E402
+from torchcal.plan import (_SEEDS_DEG, Box, _plan_puma, box_surface_points, clear_plan_cache,  # noqa: E402
+                           draw_wrist_angles, one_thread, plan_many, plan_poses, plan_poses_generic)
+from torchcal.scenario import CampaignConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -149,7 +158,7 @@ def old_generic(chain, targets, seed=0, restarts=16, iters=60):
 
 def old_plan_1(chain, pts, seed=0):
     """The original loop on one intra-op thread (what the new code runs on): isolates the batching gain."""
-    with _one_thread():
+    with one_thread():
         return old_plan(chain, pts, seed)
 
 
@@ -159,6 +168,44 @@ def ur10_chain():
 
 
 UR10_BOX = Box((0.45, -0.35, 0.1), (0.85, 0.35, 0.6), "UR10 front")
+
+
+def uncached(fn):
+    """``fn`` with the per-process plan cache cleared before every call (times planning, not the cache)."""
+    def run():
+        clear_plan_cache()
+        return fn()
+    return run
+
+
+def campaign_requests(sc, cfg):
+    """The ``(box, m, seed)`` of a campaign's plans, the measurement box first (as ``campaign_plans``
+    derives them), checked against ``campaign_plans`` itself."""
+    plan, evals = campaign_plans(sc, cfg)
+    reqs = [(plan.box, plan.n, plan.seed)] + [(ep.box, ep.n, ep.seed) for ep in evals.values()]
+    return reqs, [plan.q] + [ep.q for ep in evals.values()]
+
+
+def campaign_rows(sc, chain, repeats):
+    """Rows of the campaign-plans table: the default campaign's plans planned together, one by one, and
+    by the original loop; whether they are the same to the bit; a repeated (cached) request."""
+    cfg = CampaignConfig(trials=1)
+    reqs, q_campaign = campaign_requests(sc, cfg)
+    clear_plan_cache()
+    together = [p.q for p in plan_many(chain, reqs, layers=sc.layers)]
+    clear_plan_cache()
+    alone = [plan_poses(chain, box, m, seed=seed, layers=sc.layers).q for box, m, seed in reqs]
+    originals = [old_plan(chain, box_surface_points(box, m, sc.layers), seed)[0] for box, m, seed in reqs]
+    same = all(torch.equal(a, b) and torch.equal(a, c) for a, b, c in zip(together, alone, q_campaign))
+    dq = max(float((a - o).abs().max()) for a, o in zip(together, originals))
+    t_old, t_alone, t_many, t_hit = interleaved(
+        [lambda: [old_plan(chain, box_surface_points(box, m, sc.layers), seed) for box, m, seed in reqs],
+         uncached(lambda: [plan_poses(chain, box, m, seed=seed, layers=sc.layers) for box, m, seed in reqs]),
+         uncached(lambda: plan_many(chain, reqs, layers=sc.layers)),
+         lambda: plan_many(chain, reqs, layers=sc.layers)], repeats)
+    names = " + ".join(f"{box.name} {m}" for box, m, _ in reqs)
+    return [(names, f"{t_old:.3f}", f"{t_alone:.3f}", f"{t_many:.3f}", f"{t_old / t_many:.1f}",
+             f"{t_alone / t_many:.1f}", f"{t_hit * 1e3:.2f}", "yes" if same else "NO", f"{dq:.1e}")]
 
 
 def interleaved(fns, repeats):
@@ -192,8 +239,8 @@ def main():
             same_choice = torch.equal(f_old, f_new) and torch.equal(w_old, w_new) and torch.equal(r_old, r_new)
             dq = float((q_old - q_new).abs().max())
             t_old, t_old1, t_new = interleaved([lambda: old_plan(chain, pts, seed), lambda: old_plan_1(chain, pts, seed),
-                                                lambda: plan_poses(chain, box, a.m, seed=seed, layers=sc.layers)],
-                                               a.repeats)
+                                                uncached(lambda: plan_poses(chain, box, a.m, seed=seed,
+                                                                            layers=sc.layers))], a.repeats)
             rows.append((f"PUMA {box.name} seed {seed}", f"{t_old:.3f}", f"{t_old1:.3f}", f"{t_new:.3f}",
                          f"{t_old / t_new:.1f}", f"{t_old1 / t_new:.1f}", "yes" if same_choice else "NO", f"{dq:.1e}",
                          int(r_old.max())))
@@ -207,6 +254,13 @@ def main():
     print(f"plan of {a.m} points, medians of {a.repeats} interleaved runs ({machine()})")
     print(table(rows, ["plan", "original s", "original 1 thread s", "torchcal s", "speed-up", "speed-up vs 1 thread",
                        "same seed+redraw", "max |dq| rad", "redraw rounds"]))
+    print()
+    print(f"the default campaign's plans (CampaignConfig(): measurement + evaluation boxes), medians of {a.repeats} "
+          "interleaved runs")
+    print(table(campaign_rows(sc, chain, a.repeats),
+                ["plans", "original s", "plan_poses each s", "plan_many s", "speed-up", "vs plan_poses each",
+                 "cached ms", "same bits", "max |dq| vs original rad"]))
+    print()
     print(f"plan_poses_generic, UR10 DH chain, {a.m} points on {UR10_BOX.lo}-{UR10_BOX.hi} m, 16 batched restarts: "
           f"{t_gen:.3f} s (original {t_gen_old:.3f} s, {t_gen_old / t_gen:.1f}x), max TCP miss {reach:.1e} m, "
           f"max |q - original| {float((q - q_old).abs().max()):.1e} rad")

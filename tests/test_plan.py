@@ -95,3 +95,94 @@ def test_plan_poses_works_for_a_seven_joint_chain():
     plan = tc.plan_poses(panda_like, box, 12, seed=3)
     assert plan.q.shape == (12, 7)
     assert float((tc.tcp_position(panda_like, plan.q) - plan.points).norm(dim=-1).max()) < 1e-9
+
+
+# ---- several plans in one batch, the per-process plan cache (issue 16) ------------------------
+from torchcal.plan import (_batch_stop, _plan_puma, _seed_runs, _seed_runs_many, _pick, _validate,  # noqa: E402
+                           clear_plan_cache, plan_many)
+
+
+def _campaign_requests(scenario, m=32):
+    """Boxes of the default campaign (measurement S2V1, evaluation E1..E3) with distinct seeds."""
+    boxes = [scenario.measurement_box("S2", "V1")] + [scenario.evaluation_box(r) for r in ("E1", "E2", "E3")]
+    return [(box, m, 11 + k) for k, box in enumerate(boxes)]
+
+
+def test_plan_many_gives_each_plan_to_the_bit(scenario):
+    chain = scenario.chain()
+    reqs = _campaign_requests(scenario) + [(scenario.measurement_box("S1", "V1"), 13, 3)]  # 13: ragged batch rows
+    clear_plan_cache()
+    together = plan_many(chain, reqs, layers=scenario.layers)
+    for (box, m, seed), plan in zip(reqs, together):
+        q, found, _, _ = _plan_puma(chain, box_surface_points(box, m, scenario.layers), seed, 20)  # alone, uncached
+        assert bool(found.all())
+        assert torch.equal(plan.q, q), f"{box.name}: plan_many differs from the plan solved alone"
+        assert plan.box == box and plan.seed == seed and plan.n == m
+
+
+def test_seed_runs_of_several_requests_equal_each_alone(scenario):
+    chain = scenario.chain()
+    g = torch.Generator().manual_seed(4)
+    reqs = [(box_surface_points(box, m, scenario.layers), draw_wrist_angles(m, g))
+            for box, m, _ in _campaign_requests(scenario, 7)]
+    for many, (pts, wrist) in zip(_seed_runs_many(chain, reqs), reqs):
+        alone = _seed_runs(chain, pts, wrist)
+        assert torch.equal(many.q_end, alone.q_end) and torch.equal(many.ok_end, alone.ok_end)
+        steps = alone.qs.shape[0]  # the joint batch may run longer: the lone run's iterates are its prefix
+        assert torch.equal(many.qs[:steps], alone.qs) and torch.equal(many.rn[:alone.rn.shape[0]], alone.rn)
+
+
+def _pick_loop(chain, runs):
+    """The seed loop of the pose policy, one validation per seed (the reference for the scheduled pick)."""
+    S, m = runs.ok_end.shape
+    best = torch.full((m, chain.n_joints), float("nan"), dtype=torch.float64)
+    found = torch.zeros(m, dtype=torch.bool)
+    which = torch.full((m,), -1, dtype=torch.long)
+    for s in range(S):
+        todo = (~found).nonzero()[:, 0]
+        if len(todo) == 0:
+            break
+        t = _batch_stop(runs.rn[:, s, todo])
+        q = runs.qs[t, s, todo].clone()
+        ok = _validate(chain, q, runs.pts[todo])
+        best[todo[ok]], found[todo[ok]], which[todo[ok]] = q[ok], True, s
+    return best, found, which
+
+
+@pytest.mark.parametrize("region, seed", [("S1", 0), ("S2", 5), ("S3", 9)])
+def test_scheduled_pick_equals_the_seed_loop(scenario, region, seed):
+    chain = scenario.chain()
+    pts = box_surface_points(scenario.measurement_box(region, "V1"), 24, scenario.layers)
+    runs = _seed_runs(chain, pts, draw_wrist_angles(24, torch.Generator().manual_seed(seed)))
+    for got, want in zip(_pick(chain, runs), _pick_loop(chain, runs)):
+        assert torch.equal(got.nan_to_num(7.0), want.nan_to_num(7.0))
+
+
+def test_plans_are_cached_by_their_configuration_and_returned_as_copies(scenario):
+    chain = scenario.chain()
+    box = scenario.measurement_box("S2", "V1")
+    clear_plan_cache()
+    a = plan_poses(chain, box, 16, seed=2)
+    a.q.add_(1.0)  # a caller modifying its plan must not change the next one
+    b = plan_poses(chain, box, 16, seed=2)
+    assert torch.equal(b.q + 1.0, a.q)
+    clear_plan_cache()
+    assert torch.equal(plan_poses(chain, box, 16, seed=2).q, b.q)
+    assert not torch.equal(plan_poses(chain, box, 16, seed=3).q, b.q)  # another seed, another plan
+    assert plan_poses(chain, box, 16, seed=2, layers=2).points.shape == (16, 3)
+    assert not torch.equal(plan_poses(chain, box, 16, seed=2, layers=2).points, b.points)
+
+
+def test_the_plan_cache_tells_chains_apart_by_value(scenario):
+    chain = scenario.chain()
+    box = scenario.measurement_box("S2", "V1")
+    links = list(chain.links)
+    e = links[-1].elementaries
+    moved = tc.Chain(tuple(links[:-1]) + (tc.Link(links[-1].name, tuple(
+        tc.Elementary(x.kind, x.nominal + (0.01 if x.joint is None and x.nominal != 0 else 0.0), x.joint, x.error,
+                      x.direction) for x in e)),), joint_limits=chain.joint_limits, name=chain.name)
+    clear_plan_cache()
+    a = plan_poses(chain, box, 8, seed=1)
+    b = plan_poses(moved, box, 8, seed=1)  # same name, other tool: planned anew, reaches the points
+    assert not torch.equal(a.q, b.q)
+    assert float((tc.tcp_position(moved, b.q) - b.points).norm(dim=-1).max()) < 1e-9

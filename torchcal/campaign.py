@@ -30,7 +30,7 @@ from .identifiability import extreme_scaling, identifiable_parameters, prune, sa
 from .identify import identify
 from .kinematics import random_configurations
 from . import _kernels as kernels
-from .plan import Plan, plan_poses
+from .plan import Plan, one_thread, plan_many, plan_poses
 from .robots import puma560_params
 from .scenario import PRUNING_SPECS, RANDOM, CampaignConfig, Scenario, derive_seed, parse_model
 from .simulate import measure, move, noise_covariance, predicted_covariance, predicted_errors
@@ -104,35 +104,42 @@ def _scale(scenario: Scenario, chain, params):
     key = ("scale", chain.name, tuple(params))
     cache = scenario._cache
     if key not in cache:
-        cache[key] = extreme_scaling(chain, params, n_poses=scenario.scaling_poses, seed=0)
+        with one_thread():  # thousands of poses, but per-pose arithmetic: the same numbers, no thread stalls
+            cache[key] = extreme_scaling(chain, params, n_poses=scenario.scaling_poses, seed=0)
     return cache[key]
 
 
 def campaign_plans(scenario: Scenario, config: CampaignConfig, chain=None):
     """The measurement plan and the evaluation plans of a configuration (cached per scenario): the
     plans a user inspects are the plans :func:`run_campaign` uses. Box regions are planned by
-    :func:`torchcal.plan.plan_poses` (the PUMA's pose policy, the generic IK for other robots);
-    the region ``"random"`` draws configurations uniform inside the joint limits."""
+    :func:`torchcal.plan.plan_many` (the PUMA's pose policy, all boxes in one batch; the generic
+    IK for other robots); the region ``"random"`` draws configurations uniform inside the joint
+    limits."""
     chain = chain if chain is not None else scenario.chain(config.target)
-    cache = scenario._cache
-
-    def get(box, name, m, seed):
-        key = ("plan", chain.name, box, name, m, seed)
-        if key not in cache:
-            if box is None:
-                q = random_configurations(chain, m, torch.Generator().manual_seed(seed))
-                cache[key] = Plan(points=kernels.tcp(chain, q, None), q=q, box=None, seed=seed)
-            else:
-                cache[key] = plan_poses(chain, box, m, seed=seed, layers=scenario.layers)
-        return cache[key]
-
     volume = config.meas_volume if config.meas_region != RANDOM else None
     box = scenario.measurement_box(config.meas_region, volume)
     name = box.name if box is not None else RANDOM
-    plan = get(box, name, config.n_points, derive_seed(config.seed, "plan", name, config.n_points))
-    evals = {r: get(scenario.evaluation_box(r), r, config.eval_points,
-                    derive_seed(config.seed, "eval", r, config.eval_points)) for r in config.eval_regions}
-    return plan, evals
+    wanted = [(box, name, config.n_points, derive_seed(config.seed, "plan", name, config.n_points))]
+    wanted += [(scenario.evaluation_box(r), r, config.eval_points, derive_seed(config.seed, "eval", r, config.eval_points))
+               for r in config.eval_regions]
+    plans = _cached_plans(scenario, chain, wanted)
+    return plans[0], dict(zip(config.eval_regions, plans[1:]))
+
+
+def _cached_plans(scenario: Scenario, chain, wanted: list) -> list:
+    """Plans of ``(box or None, name, m, seed)`` from the scenario's cache, the missing box plans
+    planned together (:func:`torchcal.plan.plan_many`), the random ones drawn."""
+    cache = scenario._cache
+    keys = [("plan", chain.name, box, name, m, seed) for box, name, m, seed in wanted]
+    boxes = [(k, (box, m, seed)) for k, (box, _, m, seed) in zip(keys, wanted) if box is not None and k not in cache]
+    boxes = list(dict(boxes).items())  # a region asked twice is planned once
+    for k, plan in zip([k for k, _ in boxes], plan_many(chain, [r for _, r in boxes], layers=scenario.layers)):
+        cache[k] = plan
+    for k, (box, _, m, seed) in zip(keys, wanted):
+        if box is None and k not in cache:
+            q = random_configurations(chain, m, torch.Generator().manual_seed(seed))
+            cache[k] = Plan(points=kernels.tcp(chain, q, None), q=q, box=None, seed=seed)
+    return [cache[k] for k in keys]
 
 
 def campaign_parameters(scenario: Scenario, config: CampaignConfig, chain=None) -> tuple[str, ...]:
@@ -157,9 +164,69 @@ def _progress(enabled, total, desc):
     return tqdm(total=total, desc=desc, leave=False)
 
 
+def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, eval_plans: dict, seeds: list,
+                 joint_std: torch.Tensor, sigma: float):
+    """The random numbers of every trial, each from its own generator seeded with ``seeds[t]`` (its
+    numbers never depend on the batch): joint errors at the measurements ``(T, r, n, nj)`` rad,
+    instrument noise ``(T, r, n, 3)`` m (``sigma`` per axis), joint errors at the evaluation poses
+    ``{region: (T, n_e, nj)}`` rad, and the true errors ``(T, n_params)`` SI (the scenario's, or
+    drawn per trial)."""
+    T, n, r, nj = len(seeds), plan.n, config.repeats, chain.n_joints
+    dq_meas = torch.empty(T, r, n, nj, dtype=torch.float64)
+    noise = torch.empty(T, r, n, 3, dtype=torch.float64)
+    dq_eval = {k: torch.empty(T, p.n, nj, dtype=torch.float64) for k, p in eval_plans.items()}
+    truth = scenario.true_error_vector(chain).expand(T, -1).clone()
+    kinds = torch.tensor(chain.param_is_rotation)
+    draw = config.true_error_std if config.true_errors == "random" else scenario.true_error_std
+    # position data cannot see the tool orientation: its true errors stay zero
+    unseen = [i for i, nm in enumerate(chain.error_names) if nm in ("dgt", "dbt", "dat", "tool.yaw", "tool.pitch",
+                                                                     "tool.roll")]
+    for t, sd in enumerate(seeds):
+        g = torch.Generator().manual_seed(sd)
+        dq_meas[t] = torch.randn(r, n, nj, generator=g, dtype=torch.float64) * joint_std
+        noise[t] = torch.randn(r, n, 3, generator=g, dtype=torch.float64) * sigma
+        for k in eval_plans:
+            dq_eval[k][t] = torch.randn(eval_plans[k].n, nj, generator=g, dtype=torch.float64) * joint_std
+        if draw is not None:
+            std = torch.where(kinds, draw["angle"], draw["length"])
+            truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64) * std
+            truth[t, unseen] = 0.0
+    return dq_meas, noise, dq_eval, truth
+
+
+def _evaluate(chain, eval_plans: dict, truth: torch.Tensor, dq_eval: dict, est: torch.Tensor):
+    """Errors at the evaluation poses, mm: per region the calibrated errors ``(T, K, n_e)`` (the
+    actual robot, moved with its joint errors, against the prediction of ``est (T, K, n_params)``)
+    and the :data:`METRICS` as nested lists ``[t][k]`` (before: the nominal model; floor: the true
+    parameters, joint noise only)."""
+    T, K = est.shape[:2]
+    evals, metrics = {}, {}
+    for region, ep in eval_plans.items():
+        actual = move(chain, ep.q, truth, dq_eval[region])  # (T, n_e, 3)
+        pred = kernels.tcp(chain, ep.q, est[:, :, None, :])  # (T, K, n_e, 3)
+        after = (actual[:, None] - pred).norm(dim=-1) * 1e3
+        before = (actual - kernels.tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
+        floor = (actual - kernels.tcp(chain, ep.q, truth[:, None, :])).norm(dim=-1) * 1e3
+        evals[region] = after
+        vals = {
+            "after_mean": after.mean(-1), "after_max": after.amax(-1), "after_rms": after.pow(2).mean(-1).sqrt(),
+            "before_mean": before.mean(-1)[:, None].expand(T, K), "before_max": before.amax(-1)[:, None].expand(T, K),
+            "floor_mean": floor.mean(-1)[:, None].expand(T, K), "floor_max": floor.amax(-1)[:, None].expand(T, K),
+        }
+        metrics[region] = {m: v.tolist() for m, v in vals.items()}
+    return evals, metrics
+
+
+@one_thread()
 def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool | None = None,
                  max_iter: int = 50) -> CampaignResult:
     """Run a simulated calibration campaign on any scenario (module docstring).
+
+    Runs on one intra-op thread (:func:`torchcal.plan.one_thread`): its tensors are small (a few
+    hundred to a few thousand rows), so a second thread gains little, and on a machine whose cores
+    are busy every threaded op (an SVD of the plan's Jacobian, a batched solve) can stall for a
+    scheduler time slice or more -- measured up to 0.45 s per 96 x 27 SVD on a loaded 2-core
+    machine. The numbers are those of a one-thread run on any machine.
 
     Returns :class:`CampaignResult`; its frame has the one schema of every campaign."""
     import pandas as pd
@@ -197,32 +264,12 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     t0 = time.perf_counter()
     joint_std = torch.tensor(config.joint_noise_std or scenario.joint_noise_std, dtype=torch.float64)
     R = scenario.repeatability if config.repeatability is None else config.repeatability
-    sigma = R / math.sqrt(3.0)
     key = config.simulation_key(scenario)
     seeds = [derive_seed(key, t) for t in range(T)]
-    e_true_fixed = scenario.true_error_vector(chain)
-    n, r, nj = plan.n, config.repeats, chain.n_joints
-    dq_meas = torch.empty(T, r, n, nj, dtype=torch.float64)
-    noise = torch.empty(T, r, n, 3, dtype=torch.float64)
-    dq_eval = {k: torch.empty(T, p.n, nj, dtype=torch.float64) for k, p in eval_plans.items()}
-    truth = e_true_fixed.expand(T, -1).clone()
-    kinds = torch.tensor(chain.param_is_rotation)
-    draw = config.true_error_std if config.true_errors == "random" else scenario.true_error_std
-    # position data cannot see the tool orientation: its true errors stay zero
-    unseen = [i for i, nm in enumerate(chain.error_names) if nm in ("dgt", "dbt", "dat", "tool.yaw", "tool.pitch",
-                                                                     "tool.roll")]
-    for t, sd in enumerate(seeds):  # one generator per trial: its numbers never depend on the batch
-        g = torch.Generator().manual_seed(sd)
-        dq_meas[t] = torch.randn(r, n, nj, generator=g, dtype=torch.float64) * joint_std
-        noise[t] = torch.randn(r, n, 3, generator=g, dtype=torch.float64) * sigma
-        for k in eval_plans:
-            dq_eval[k][t] = torch.randn(eval_plans[k].n, nj, generator=g, dtype=torch.float64) * joint_std
-        if draw is not None:
-            std = torch.where(kinds, draw["angle"], draw["length"])
-            truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64) * std
-            truth[t, unseen] = 0.0
+    n = plan.n
+    dq_meas, noise, dq_eval, truth = _draw_trials(scenario, config, chain, plan, eval_plans, seeds, joint_std,
+                                                  R / math.sqrt(3.0))
     measured = measure(chain, plan.q, truth, dq_meas, noise)  # (T, n, 3)
-
     bar = _progress(progress, max_iter, f"campaign {config.meas_region}{config.meas_volume or ''} x{T * K}")
     cb = (lambda it, x, cost, active: bar.update(1)) if bar is not None else None
     meas_b = measured[:, None].expand(T, K, n, 3).reshape(T * K, n, 3)
@@ -231,32 +278,18 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     if bar is not None:
         bar.close()
     est = res.errors.reshape(T, K, -1)
+    evals, metrics = _evaluate(chain, eval_plans, truth, dq_eval, est)
 
     rows = []
-    R_mm = R * 1e3
     status = res.status.reshape(T, K)
-    n_iter = res.solver.n_iter.reshape(T, K)
-    cond = res.cond_scaled.reshape(T, K)
-    evals = {}
-    for region, ep in eval_plans.items():
-        actual = move(chain, ep.q, truth, dq_eval[region])  # (T, n_e, 3)
-        pred = kernels.tcp(chain, ep.q, est[:, :, None, :])  # (T, K, n_e, 3)
-        after = (actual[:, None] - pred).norm(dim=-1) * 1e3
-        before = (actual - kernels.tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
-        floor = (actual - kernels.tcp(chain, ep.q, truth[:, None, :])).norm(dim=-1) * 1e3
-        evals[region] = after
-        vals = {
-            "after_mean": after.mean(-1), "after_max": after.amax(-1), "after_rms": after.pow(2).mean(-1).sqrt(),
-            "before_mean": before.mean(-1)[:, None].expand(T, K), "before_max": before.amax(-1)[:, None].expand(T, K),
-            "floor_mean": floor.mean(-1)[:, None].expand(T, K), "floor_max": floor.amax(-1)[:, None].expand(T, K),
-        }
-        vals = {m: v.tolist() for m, v in vals.items()}
-        st, ni, cd = status.tolist(), n_iter.tolist(), cond.tolist()
+    st, ni, cd = status.tolist(), res.solver.n_iter.reshape(T, K).tolist(), res.cond_scaled.reshape(T, K).tolist()
+    for region in eval_plans:
+        vals = metrics[region]
         for t in range(T):
             for k, spec in enumerate(config.models):
                 common = {"trial": t, "seed": seeds[t], "model": spec, "n_params": len(model_params[spec]),
                           "meas_region": config.meas_region, "meas_volume": config.meas_volume or "",
-                          "eval_region": region, "n_points": n, "repeats": r, "R_mm": R_mm,
+                          "eval_region": region, "n_points": n, "repeats": config.repeats, "R_mm": R * 1e3,
                           "cond_scaled": cd[t][k], "status": st[t][k], "n_iter": ni[t][k]}
                 for m in METRICS:
                     rows.append({**common, "metric": m, "value_mm": vals[m][t][k]})
@@ -277,6 +310,9 @@ def _prediction(chain, config, plan, eval_plans, base, masks, J, est, truth, joi
     C = noise_covariance(chain, plan.q, joint_std, R, config.repeats)
     idx_base = chain.param_index(base)
     e_true = truth[0]
+    # per evaluation region, shared by every model: the identification Jacobian and the joint-noise covariance
+    at_eval = {region: (sample_jacobian(chain, ep.q, base), noise_covariance(chain, ep.q, joint_std, 0.0, 1))
+               for region, ep in eval_plans.items()}
     for k, spec in enumerate(config.models):
         free = [i for i in range(len(base)) if bool(masks[k, i])]
         out = [i for i in range(len(base)) if not bool(masks[k, i])]
@@ -294,11 +330,10 @@ def _prediction(chain, config, plan, eval_plans, base, masks, J, est, truth, joi
                          "bias_predicted": float(shift[j]),
                          "bias_observed": float(x[:, j].mean() - true_free[j]) if x.shape[0] else float("nan")})
         for region, ep in eval_plans.items():
-            Je = sample_jacobian(chain, ep.q, base)
+            Je, Ce = at_eval[region]
             # model-structure error at the evaluation points: what the kept columns cannot absorb
             bias = (Je[..., free] @ shift - (Je[..., out] @ e_out if out else 0.0)) if out else \
                 torch.zeros(ep.n, 3, dtype=J.dtype)
-            Ce = noise_covariance(chain, ep.q, joint_std, 0.0, 1)
             pred_rms = predicted_errors(Je[..., free], cov, bias, Ce).pow(2).mean().sqrt() * 1e3
             obs_rms = evals[region][ok, k].pow(2).mean().sqrt() if bool(ok.any()) else float("nan")
             rows.append({"model": spec, "kind": "rms_mm", "name": "after_rms", "eval_region": region,

@@ -18,7 +18,9 @@ and coordinates; it is never dropped or replaced.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -29,7 +31,7 @@ from . import _kernels as kernels
 from .kinematics import Chain
 
 __all__ = ["Box", "box_surface_points", "draw_wrist_angles", "solve_position_ik", "solve_pose_policy", "Plan", "plan_poses",
-           "is_puma_like"]
+           "plan_many", "clear_plan_cache", "is_puma_like"]
 
 
 @dataclass(frozen=True)
@@ -120,8 +122,8 @@ def draw_wrist_angles(n: int, generator: torch.Generator | None = None, dtype=to
 
 
 @contextlib.contextmanager
-def _one_thread():
-    """Run torch on one intra-op thread inside the block (restored after).
+def one_thread():
+    """Run torch on one intra-op thread inside the block (restored after); also a decorator.
 
     The planning solves are many tiny batched ops (3x3 solves and products on a few hundred rows):
     threads gain nothing there, and on a machine whose other cores are busy every parallel region
@@ -138,6 +140,9 @@ def _one_thread():
     finally:
         torch.set_num_threads(n)
 
+
+
+
 def _jacobian_layout(chain: Chain):
     """Per elementary whether it moves the frame (joints and non-zero fixed values), and the
     elementary index of every joint."""
@@ -147,35 +152,82 @@ def _jacobian_layout(chain: Chain):
     return moves, index
 
 
+@dataclass(frozen=True)
+class _Step:
+    """One frame-moving elementary of the nominal walk: ``axis`` (0, 1, 2) and, for a rotation, the
+    two columns it mixes ``(i, j)``; a joint's index and sign, or the fixed value's ``(cos, sin)``
+    (rotation) or value (translation) as 0-dim tensors, computed once."""
+
+    rotation: bool
+    axis: int
+    mix: tuple[int, int]
+    joint: int | None
+    direction: int
+    nominal: torch.Tensor
+    fixed: tuple | torch.Tensor | None
+
+
+@functools.lru_cache(maxsize=64)
+def _walk_steps(chain: Chain, dtype: torch.dtype, device: torch.device) -> tuple:
+    """Per elementary of ``chain`` its :class:`_Step`, or None where it leaves the frame unchanged
+    (a fixed value of exactly zero); cached per chain (by value), dtype and device."""
+    moves, _ = _jacobian_layout(chain)
+    nominal, _ = chain.nominal_tensors(dtype, device)
+    steps = []
+    for k, e in enumerate(chain.elementaries):
+        if not moves[k]:
+            steps.append(None)
+            continue
+        fixed = None
+        if e.joint is None:
+            fixed = (torch.cos(nominal[k]), torch.sin(nominal[k])) if e.is_rotation else nominal[k]
+        steps.append(_Step(e.is_rotation, e.axis, ((e.axis + 1) % 3, (e.axis + 2) % 3), e.joint, e.direction,
+                           nominal[k], fixed))
+    return tuple(steps)
+
+
 def _frames_before(chain: Chain, q: torch.Tensor, ks, end: bool = True):
-    """Frames ``(R, p)`` *before* the elementaries ``ks`` on the nominal chain, and the end frame
-    (None when ``end`` is False: the walk stops after the last of ``ks``).
+    """Frames ``(columns, p)`` *before* the elementaries ``ks`` on the nominal chain (the rotation as
+    its three columns, each ``(..., 3)``, and the origin ``(..., 3)``), and the end frame (None when
+    ``end`` is False: the walk stops after the last of ``ks``).
 
     The frames of :func:`torchcal._kernels.elementary_frames` (the same operations in the same
     order), skipping the fixed elementaries of value exactly zero: a rotation by 0 or a
     translation by 0 leaves a frame unchanged, so the result is the same to the bit (up to the
-    sign of exact zeros) at about half the cost.
+    sign of exact zeros) at about half the cost. Every column comes from the same products and
+    sums as :func:`torchcal._kernels.rotate` and :func:`torchcal._kernels.apply` form (IEEE
+    products and sums are exact-rounded, so the same bits), but the columns are kept apart (no
+    stacking), a fixed value's cosine and sine are taken once per chain, and the frames before the
+    first joint stay unbatched.
     """
-    moves, _ = _jacobian_layout(chain)
-    els = chain.elementaries
-    dtype, device = q.dtype, q.device
-    nominal, _ = chain.nominal_tensors(dtype, device)
+    steps = _walk_steps(chain, q.dtype, q.device)
     batch = q.shape[:-1]
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    cols, p = [eye[:, 0], eye[:, 1], eye[:, 2]], torch.zeros(3, dtype=q.dtype, device=q.device)
     want = set(ks)
-    stop = len(els) if end else max(want)
-    R, p = kernels.identity(batch, dtype, device)
+    stop = len(steps) if end else max(want)
+    shape = batch + (3,)
     saved = {}
     for k in range(stop):
         if k in want:
-            saved[k] = (R, p)
-        if not moves[k]:
+            saved[k] = ([c.expand(shape) for c in cols], p.expand(shape))
+        st = steps[k]
+        if st is None:
             continue
-        e = els[k]
-        v = nominal[k] + (kernels.signed(q[..., e.joint], e) if e.joint is not None else 0.0)
-        R, p = kernels.apply(R, p, e, v.expand(batch))
+        if st.joint is not None:
+            v = st.nominal + (q[..., st.joint] if st.direction == 1 else -q[..., st.joint])
+        if st.rotation:
+            c, s = st.fixed if st.joint is None else (torch.cos(v)[..., None], torch.sin(v)[..., None])
+            i, j = st.mix
+            ci, cj = cols[i], cols[j]
+            cols = list(cols)
+            cols[i], cols[j] = c * ci + s * cj, c * cj - s * ci
+        else:
+            p = p + cols[st.axis] * (st.fixed if st.joint is None else v[..., None])
+    frame = ([c.expand(shape) for c in cols], p.expand(shape))
     if stop in want:
-        saved[stop] = (R, p)
-    return saved, ((R, p) if end else None)
+        saved[stop] = frame
+    return saved, (frame if end else None)
 
 
 def _joint_jacobian(chain: Chain, q: torch.Tensor, joints: Sequence[int]):
@@ -189,7 +241,7 @@ def _joint_jacobian(chain: Chain, q: torch.Tensor, joints: Sequence[int]):
     for k in ks:
         e = els[k]
         Rk, pk = saved[k]
-        axis = Rk[..., :, e.axis] * e.direction
+        axis = Rk[e.axis] * e.direction
         cols.append(torch.linalg.cross(axis, p - pk) if e.is_rotation else axis)
     return p, torch.stack(cols, -1)
 
@@ -299,20 +351,38 @@ def _batch_stop(rn: torch.Tensor, tol: float = 1e-12) -> int:
     return int(conv.to(torch.int8).argmax()) if bool(conv.any()) else rn.shape[0]
 
 
-def _validate(chain: Chain, q: torch.Tensor, pts: torch.Tensor):
-    """Wrap ``q`` (in place) as the pose policy does and say which rows are valid: at the point
-    (1e-9 m), elbow up, facing, inside the limits."""
+def _wrap(chain: Chain, q: torch.Tensor) -> None:
+    """Wrap ``q (n, n_joints)`` in place as the pose policy does: ``q1..q3`` into ``(-pi, pi]``, then
+    ``q2``, ``q3`` shifted by 2 pi where that brings them inside their (wider than 2 pi) ranges.
+
+    The one step whose bits depend on the batch layout: ``atan2`` takes its vectorised path on the
+    body of a tensor and its scalar one on the tail (they can differ in the last bit), so callers
+    wrap exactly the tensors the plain seed loop wraps (one seed's rows, or one batch's last
+    iterates) and may batch everything else.
+    """
     lim = chain.limits_tensor()
     q[:, :3] = torch.atan2(torch.sin(q[:, :3]), torch.cos(q[:, :3]))
-    for j in (1, 2):  # a 2 pi shift may bring q2, q3 inside their (wider than 2 pi) ranges
+    for j in (1, 2):
         for shift in (2 * math.pi, -2 * math.pi):
             moved = q[:, j] + shift
             outside = (q[:, j] < lim[j, 0]) | (q[:, j] > lim[j, 1])
             q[:, j] = torch.where(outside & (moved >= lim[j, 0]) & (moved <= lim[j, 1]), moved, q[:, j])
+
+
+def _valid(chain: Chain, q: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    """Which rows of wrapped ``q (n, n_joints)`` are valid for the targets ``pts (n, 3)``: at the point
+    (1e-9 m), elbow up, facing, inside the limits, ``(n,)`` (row by row: any batch gives the same)."""
+    lim = chain.limits_tensor()
     res = (pts - kernels.tcp(chain, q, None)).norm(dim=-1)
     up, facing = _arm_checks(chain, q, pts)
     inside = ((q >= lim[:, 0]) & (q <= lim[:, 1])).all(-1)
     return (res < 1e-9) & up & facing & inside
+
+
+def _validate(chain: Chain, q: torch.Tensor, pts: torch.Tensor):
+    """Wrap ``q`` (in place, :func:`_wrap`) and say which rows are valid (:func:`_valid`)."""
+    _wrap(chain, q)
+    return _valid(chain, q, pts)
 
 
 @dataclass
@@ -333,8 +403,9 @@ class _SeedRuns:
                          self.pts[cols], self.wrist[cols])
 
 
-def _seed_runs(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor) -> _SeedRuns:
-    """All ``len(_SEEDS_DEG) x n`` Newton starts of the pose policy as one batch."""
+def _seed_starts(pts: torch.Tensor, wrist: torch.Tensor):
+    """The ``S = len(_SEEDS_DEG)`` Newton starts of every point, seed-major: ``(S n, n_joints)`` rad,
+    and their targets ``(S n, 3)`` m (``q1`` aimed at the point, ``q2, q3`` the seed, the wrist drawn)."""
     m = pts.shape[0]
     S = len(_SEEDS_DEG)
     d = 0.149  # lateral offset of the arm plane: a first guess for q1 only
@@ -342,33 +413,100 @@ def _seed_runs(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor) -> _SeedRun
     q1 = torch.atan2(pts[:, 1], pts[:, 0]) - torch.acos((d / r_xy).clamp(-1, 1))
     arm = torch.deg2rad(torch.tensor(_SEEDS_DEG, dtype=torch.float64))  # (S, 2)
     q0 = torch.cat([q1.expand(S, m)[..., None], arm[:, None, :].expand(S, m, 2), wrist.expand(S, m, 3)], -1)
-    tgt = pts.expand(S, m, 3).reshape(-1, 3)
-    qs, rn = _newton_history(chain, tgt, q0.reshape(S * m, -1))
-    q_end = qs[-1].clone()
-    ok_end = _validate(chain, q_end, tgt)
+    return q0.reshape(S * m, -1), pts.expand(S, m, 3).reshape(-1, 3)
+
+
+def _seed_runs_many(chain: Chain, requests: list) -> list:
+    """The Newton runs of every seed of every ``(pts (n_i, 3), wrist (n_i, 3))`` request as one batch:
+    one :class:`_SeedRuns` per request, each the same to the bit as the request solved alone (a
+    row's iterates do not depend on the batch; the starts and the last iterates are computed and
+    wrapped per request, in the layout of a lone batch)."""
+    S = len(_SEEDS_DEG)
+    starts = [_seed_starts(pts, wrist) for pts, wrist in requests]
+    qs, rn = _newton_history(chain, torch.cat([t for _, t in starts]), torch.cat([q0 for q0, _ in starts]))
     L, K = qs.shape[0], rn.shape[0]
-    return _SeedRuns(qs.reshape(L, S, m, -1), rn.reshape(K, S, m), q_end.reshape(S, m, -1), ok_end.reshape(S, m),
-                     pts, wrist)
+    out, start = [], 0
+    for (pts, wrist), (_, tgt) in zip(requests, starts):
+        m, rows = pts.shape[0], slice(start, start + tgt.shape[0])
+        start += tgt.shape[0]
+        q_end = qs[-1, rows].clone()
+        ok_end = _validate(chain, q_end, tgt)
+        out.append(_SeedRuns(qs[:, rows].reshape(L, S, m, -1), rn[:, rows].reshape(K, S, m), q_end.reshape(S, m, -1),
+                             ok_end.reshape(S, m), pts, wrist))
+    return out
+
+
+def _seed_runs(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor) -> _SeedRuns:
+    """All ``len(_SEEDS_DEG) x n`` Newton starts of the pose policy as one batch."""
+    return _seed_runs_many(chain, [(pts, wrist)])[0]
+
+
+def _seed_schedule(runs: _SeedRuns, ok: torch.Tensor) -> list:
+    """The loop of :func:`_pick` with validity ``ok (S, n)`` assumed: per seed ``(rows still unsolved,
+    the step their batch stops at)``, until every row is solved or the seeds run out."""
+    S, m = ok.shape
+    found = torch.zeros(m, dtype=torch.bool)
+    out = []
+    for s in range(S):
+        todo = (~found).nonzero()[:, 0]
+        if len(todo) == 0:
+            break
+        out.append((todo, _batch_stop(runs.rn[:, s, todo])))
+        found[todo[ok[s, todo]]] = True
+    return out
+
+
+def _validate_schedule(chain: Chain, runs: _SeedRuns, schedule: list) -> list:
+    """Per seed of ``schedule`` the wrapped iterate its batch returns and its validity, ``(q (n_s, nj),
+    ok (n_s,))``: the last iterates from the runs; the others each wrapped alone (:func:`_wrap`)
+    and checked together in one batch (:func:`_valid` works row by row)."""
+    last = runs.qs.shape[0] - 1
+    out = [(runs.q_end[s, todo], runs.ok_end[s, todo]) for s, (todo, _) in enumerate(schedule)]
+    early = [s for s, (_, t) in enumerate(schedule) if t != last]
+    if not early:
+        return out
+    qs = []
+    for s in early:
+        todo, t = schedule[s]
+        q = runs.qs[t, s, todo].clone()
+        _wrap(chain, q)
+        qs.append(q)
+    ok = _valid(chain, torch.cat(qs), torch.cat([runs.pts[schedule[s][0]] for s in early]))
+    for s, q, oks in zip(early, qs, ok.split([q.shape[0] for q in qs])):
+        out[s] = (q, oks)
+    return out
 
 
 def _pick(chain: Chain, runs: _SeedRuns):
     """Per row the first valid seed, exactly as a loop over the seeds makes it: seed ``s`` runs as
-    one Newton batch on the rows no earlier seed solved, so it stops where that batch stops."""
+    one Newton batch on the rows no earlier seed solved, so it stops where that batch stops.
+
+    The rows each seed sees depend on the validity found for the earlier ones; they are scheduled
+    with the validity of the last iterates (:func:`_seed_schedule`), all scheduled iterates are
+    validated in one batch, and the loop then takes them wherever its rows are the scheduled ones
+    (the same iterate, so the same validity), validating one seed at a time only past a seed
+    where the schedule guessed wrong.
+    """
     S, m = runs.ok_end.shape
     best = torch.full((m, chain.n_joints), float("nan"), dtype=torch.float64)
     found = torch.zeros(m, dtype=torch.bool)
     which = torch.full((m,), -1, dtype=torch.long)
     last = runs.qs.shape[0] - 1
+    schedule = _seed_schedule(runs, runs.ok_end)
+    checked = _validate_schedule(chain, runs, schedule)
     for s in range(S):
         todo = (~found).nonzero()[:, 0]
         if len(todo) == 0:
             break
-        t = _batch_stop(runs.rn[:, s, todo])
-        if t == last:
-            q, ok = runs.q_end[s, todo], runs.ok_end[s, todo]
-        else:  # this batch stopped before the joint run did
-            q = runs.qs[t, s, todo].clone()
-            ok = _validate(chain, q, runs.pts[todo])
+        if s < len(schedule) and torch.equal(todo, schedule[s][0]):
+            q, ok = checked[s]
+        else:
+            t = _batch_stop(runs.rn[:, s, todo])
+            if t == last:
+                q, ok = runs.q_end[s, todo], runs.ok_end[s, todo]
+            else:  # this batch stopped before the joint run did
+                q = runs.qs[t, s, todo].clone()
+                ok = _validate(chain, q, runs.pts[todo])
         best[todo[ok]] = q[ok]
         found[todo[ok]] = True
         which[todo[ok]] = s
@@ -380,7 +518,7 @@ def _solve_points_seeded(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor):
     return _pick(chain, _seed_runs(chain, pts, wrist))
 
 
-@_one_thread()
+@one_thread()
 def solve_pose_policy(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor):
     """Best valid configuration per point from the elbow-up seeds; NaN rows where none.
 
@@ -394,15 +532,16 @@ def solve_pose_policy(chain: Chain, pts: torch.Tensor, wrist: torch.Tensor):
 _LOOKAHEAD_ROWS = 1536  # Newton rows (seeds x candidate draws) worth solving ahead in one batch
 
 
-def _lookahead(chain: Chain, pts: torch.Tensor, miss: list, pos: int, rounds: int, g: torch.Generator):
-    """Solve the wrist draws the next redraw rounds may give the missing points, in one batch.
+def _lookahead_rows(pts: torch.Tensor, miss: list, pos: int, rounds: int, g: torch.Generator):
+    """The (point, wrist) rows the next redraw rounds may give the missing points, to solve in one batch.
 
     Redraw round ``t`` gives the point of rank ``k`` among the ``n_t`` points still missing the
     wrist row ``off_t + k`` of the generator's stream (``off_t``: rows drawn before it), so a point
     missing now (rank ``k`` of ``n``) meets, within ``T`` rounds, either row ``pos + k`` (this
     round) or a row in ``[pos + n, pos + n (T - 1) + k]``. ``T`` is as large as the batch budget
     allows. The rows come from a copy of the generator; the caller checks them against the real
-    draws. Returns the runs and ``{(point, stream row): column}``.
+    draws. Returns the points ``(rows, 3)`` m, the wrists ``(rows, 3)`` rad and
+    ``{(point, stream row): row}``.
     """
     n = len(miss)
     S = len(_SEEDS_DEG)
@@ -419,25 +558,26 @@ def _lookahead(chain: Chain, pts: torch.Tensor, miss: list, pos: int, rounds: in
         for j in range(n, n * (T - 1) + k + 1):
             pi.append(i)
             rj.append(j)
-    runs = _seed_runs(chain, pts[pi], spec[rj])
-    return runs, {(i, pos + j): c for c, (i, j) in enumerate(zip(pi, rj))}
+    return pts[pi], spec[rj], {(i, pos + j): c for c, (i, j) in enumerate(zip(pi, rj))}
 
 
-@_one_thread()
-def _plan_puma(chain: Chain, pts: torch.Tensor, seed: int, max_redraws: int):
-    """The pose policy with wrist redraws (see :func:`plan_poses`).
+def _policy_rounds(chain: Chain, pts: torch.Tensor, seed: int, max_redraws: int):
+    """The pose policy with wrist redraws (see :func:`plan_poses`) as a coroutine.
 
-    Returns ``(q, found, seed_index, redraws)``: per point the configuration (NaN where none), whether
-    one was found, the index of the accepted elbow-up seed and the redraw round it came from (0:
-    the first draw). The wrist draws come from one generator in the order of a loop over the
-    rounds (the first ``m`` rows, then one row per missing point and round, in point order); the
-    Newton solves of the rounds ahead are batched speculatively (:func:`_lookahead`) and every
+    It yields the ``(points (n, 3) m, wrists (n, 3) rad)`` rows it needs solved and is sent their
+    :class:`_SeedRuns` (from any batch: a row's Newton run does not depend on the other rows),
+    so :func:`_run_policies` can solve the rows of several plans in one batch. Returns ``(q, found,
+    seed_index, redraws)``: per point the configuration (NaN where none), whether one was found,
+    the index of the accepted elbow-up seed and the redraw round it came from (0: the first
+    draw). The wrist draws come from one generator in the order of a loop over the rounds (the
+    first ``m`` rows, then one row per missing point and round, in point order); the Newton
+    solves of the rounds ahead are requested speculatively (:func:`_lookahead_rows`) and every
     round picks its result as the loop would (:func:`_pick`).
     """
     m = pts.shape[0]
     g = torch.Generator().manual_seed(seed)
     wrist = draw_wrist_angles(m, g)
-    q, found, which = _solve_points_seeded(chain, pts, wrist)
+    q, found, which = _pick(chain, (yield pts, wrist))
     redraws = torch.zeros(m, dtype=torch.long)
     runs, index = None, {}
     pos = 0  # rows of the stream drawn by the redraws so far
@@ -449,16 +589,43 @@ def _plan_puma(chain: Chain, pts: torch.Tensor, seed: int, max_redraws: int):
         n = len(ml)
         keys = [(i, pos + k) for k, i in enumerate(ml)]
         if not all(key in index for key in keys):
-            runs, index = _lookahead(chain, pts, ml, pos, max_redraws - r, g)
+            rows_pts, rows_wrist, index = _lookahead_rows(pts, ml, pos, max_redraws - r, g)
+            runs = yield rows_pts, rows_wrist
         new = draw_wrist_angles(n, g)  # the real draw, exactly as a plain loop makes it
         sub = runs.take([index[key] for key in keys])
         if not torch.equal(sub.wrist, new):  # the copy of the stream disagrees: solve the real draw
             runs, index = None, {}
-            sub = _seed_runs(chain, pts[miss], new)
+            sub = yield pts[miss], new
         q[miss], found[miss], which[miss] = _pick(chain, sub)
         redraws[miss] = r + 1
         pos += n
     return q, found, which, redraws
+
+
+def _run_policies(chain: Chain, policies: list) -> list:
+    """Drive :func:`_policy_rounds` coroutines in lockstep: every step solves the rows all waiting
+    ones asked for as one Newton batch (:func:`_seed_runs_many`) and sends each its runs; returns
+    their results in order."""
+    requests = [next(c) for c in policies]
+    results = [None] * len(policies)
+    active = list(range(len(policies)))
+    while active:
+        waiting = []
+        for i, runs in zip(active, _seed_runs_many(chain, [requests[i] for i in active])):
+            try:
+                requests[i] = policies[i].send(runs)
+                waiting.append(i)
+            except StopIteration as done:
+                results[i] = done.value
+        active = waiting
+    return results
+
+
+@one_thread()
+def _plan_puma(chain: Chain, pts: torch.Tensor, seed: int, max_redraws: int):
+    """The pose policy with wrist redraws on one set of points (:func:`_policy_rounds`): ``(q, found,
+    seed_index, redraws)``."""
+    return _run_policies(chain, [_policy_rounds(chain, pts, seed, max_redraws)])[0]
 
 
 def _unreached(points: torch.Tensor, missing: torch.Tensor):
@@ -472,6 +639,48 @@ def is_puma_like(chain: Chain) -> bool:
     return chain.n_joints == 6 and chain.name.startswith("puma560")
 
 
+def _raise_unreached(pts: torch.Tensor, found: torch.Tensor, box: Box, max_redraws: int) -> None:
+    """UnreachableError listing (up to ten) points of ``box`` the pose policy found no configuration for."""
+    if bool(found.all()):
+        return
+    bad, where = _unreached(pts, ~found)
+    raise UnreachableError(f"{len(bad)} of {pts.shape[0]} points on box {box.name!r} cannot be reached elbow up, facing, "
+                           f"inside the joint limits (after {max_redraws} wrist redraws): {where}"
+                           f"{' ...' if len(bad) > 10 else ''}; move or shrink the box")
+
+
+_PLAN_CACHE_SIZE = 256  # plans kept per process (each a few kB: m points and configurations)
+_plan_cache: OrderedDict = OrderedDict()
+
+
+def _plan_key(chain: Chain, box: Box, m: int, seed: int, layers: int, max_redraws: int) -> tuple:
+    """Everything a plan depends on: the chain by value (links, limits, name; frozen, hashable), the box
+    (bounds and name), the point count, the seed, the layers and the redraw budget."""
+    return chain, box, int(m), int(seed), int(layers), int(max_redraws)
+
+
+def _cached(key: tuple) -> Plan | None:
+    """A copy of the cached plan of ``key`` (its tensors cloned: a caller may modify them), or None."""
+    plan = _plan_cache.get(key)
+    if plan is None:
+        return None
+    _plan_cache.move_to_end(key)
+    return Plan(points=plan.points.clone(), q=plan.q.clone(), box=plan.box, seed=plan.seed)
+
+
+def _remember(key: tuple, plan: Plan) -> Plan:
+    """Store a copy of ``plan`` under ``key`` (least recently used plans dropped) and return ``plan``."""
+    _plan_cache[key] = Plan(points=plan.points.clone(), q=plan.q.clone(), box=plan.box, seed=plan.seed)
+    while len(_plan_cache) > _PLAN_CACHE_SIZE:
+        _plan_cache.popitem(last=False)
+    return plan
+
+
+def clear_plan_cache() -> None:
+    """Forget every plan :func:`plan_poses` and :func:`plan_many` remembered in this process."""
+    _plan_cache.clear()
+
+
 def plan_poses(chain: Chain, box: Box, m: int, *, seed: int = 0, layers: int = 4, max_redraws: int = 20) -> Plan:
     """Points on ``box`` (see :func:`box_surface_points`) and joint configurations reaching them.
 
@@ -480,21 +689,41 @@ def plan_poses(chain: Chain, box: Box, m: int, *, seed: int = 0, layers: int = 4
 
     A point whose drawn wrist angles admit no valid arm configuration gets new wrist angles, up
     to ``max_redraws`` times (the point itself never moves); all draws come from one generator
-    seeded with ``seed``, so the plan is reproducible.
+    seeded with ``seed``, so the plan is reproducible. Plans are remembered per process, keyed by
+    all of the above (:func:`clear_plan_cache`); a repeated call returns a copy of the same plan.
 
     Raises:
         UnreachableError: listing every point (index, mm) still without a valid configuration.
     """
-    pts = box_surface_points(box, m, layers)
+    return plan_many(chain, [(box, m, seed)], layers=layers, max_redraws=max_redraws)[0]
+
+
+def plan_many(chain: Chain, requests: Sequence[tuple[Box, int, int]], *, layers: int = 4,
+              max_redraws: int = 20) -> list[Plan]:
+    """:func:`plan_poses` for several ``(box, m, seed)`` at once: the same plans, to the bit.
+
+    For the PUMA the pose-policy rounds of all plans not yet remembered run in lockstep, the
+    Newton solves of every round of every plan in one batch (:func:`_run_policies`); other chains
+    are planned one by one. Raises the UnreachableError of the first request (in order) with
+    unreached points.
+    """
+    keys = [_plan_key(chain, box, m, seed, layers, max_redraws) for box, m, seed in requests]
+    plans = [_cached(k) for k in keys]
+    todo = [i for i, p in enumerate(plans) if p is None]
     if not is_puma_like(chain):
-        return Plan(points=pts, q=plan_poses_generic(chain, pts, seed=seed), box=box, seed=seed)
-    q, found, _, _ = _plan_puma(chain, pts, seed, max_redraws)
-    if not bool(found.all()):
-        bad, where = _unreached(pts, ~found)
-        raise UnreachableError(f"{len(bad)} of {m} points on box {box.name!r} cannot be reached elbow up, facing, "
-                               f"inside the joint limits (after {max_redraws} wrist redraws): {where}"
-                               f"{' ...' if len(bad) > 10 else ''}; move or shrink the box")
-    return Plan(points=pts, q=q, box=box, seed=seed)
+        for i in todo:
+            box, m, seed = requests[i]
+            pts = box_surface_points(box, m, layers)
+            plans[i] = _remember(keys[i], Plan(points=pts, q=plan_poses_generic(chain, pts, seed=seed), box=box, seed=seed))
+        return plans
+    points = {i: box_surface_points(requests[i][0], requests[i][1], layers) for i in todo}
+    with one_thread():
+        solved = _run_policies(chain, [_policy_rounds(chain, points[i], requests[i][2], max_redraws) for i in todo])
+    for i, (q, found, _, _) in zip(todo, solved):
+        box, _, seed = requests[i]
+        _raise_unreached(points[i], found, box, max_redraws)
+        plans[i] = _remember(keys[i], Plan(points=points[i], q=q, box=box, seed=seed))
+    return plans
 
 
 def plan_poses_generic(chain: Chain, targets: torch.Tensor, *, seed: int = 0, restarts: int = 16,
@@ -513,7 +742,7 @@ def plan_poses_generic(chain: Chain, targets: torch.Tensor, *, seed: int = 0, re
     q0 = 0.5 * (lim[:, 0] + lim[:, 1]) + 0.8 * (q0 - 0.5 * (lim[:, 0] + lim[:, 1]))  # start away from the limits
     flat = q0.reshape(-1, chain.n_joints)
     tgt = targets.expand(restarts, m, 3).reshape(-1, 3)
-    with _one_thread():
+    with one_thread():
         q, res = solve_position_ik(chain, tgt, flat, joints=range(chain.n_joints), iters=iters, damping=1e-6)
     inside = ((q >= lim[:, 0]) & (q <= lim[:, 1])).all(-1)
     ok = ((res < 1e-9) & inside).reshape(restarts, m)
