@@ -12,6 +12,21 @@ from __future__ import annotations
 
 import torch
 
+
+def broadcast_shapes(*shapes) -> torch.Size:
+    """``torch.broadcast_shapes`` in plain Python: the torch function imports sympy on its first call
+    (~0.4 s of every process's start-up); this one raises the same way on incompatible shapes."""
+    n = max((len(s) for s in shapes), default=0)
+    out = [1] * n
+    for s in shapes:
+        for i, d in enumerate(s, n - len(s)):
+            if d != 1:
+                if out[i] not in (1, d):
+                    raise RuntimeError(f"shapes {[tuple(t) for t in shapes]} cannot be broadcast together")
+                out[i] = d
+    return torch.Size(out)
+
+
 def rotate(R: torch.Tensor, axis: int, v: torch.Tensor) -> torch.Tensor:
     """``R @ Rot_axis(v)`` by mixing two columns; R (..., 3, 3), v (...)."""
     i, j = (axis + 1) % 3, (axis + 2) % 3
@@ -121,7 +136,7 @@ def compose(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
     robot and applied per pose with one batched 3x3 product (:func:`fused_frames`).
     """
     ebatch = errors.shape[:-1] if errors is not None else torch.Size()
-    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    batch = broadcast_shapes(q.shape[:-1], ebatch)
     if errors is None:
         errors = torch.zeros(chain.n_params, dtype=q.dtype, device=q.device)
     return fused_frames(chain, q, errors, batch)
@@ -132,7 +147,7 @@ def elementary_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None
     plus the end frame. Used by the hand-derived Jacobian."""
     dtype, device = q.dtype, q.device
     ebatch = errors.shape[:-1] if errors is not None else torch.Size()
-    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    batch = broadcast_shapes(q.shape[:-1], ebatch)
     vals = values(chain, errors, dtype, device, ebatch)
     R, p = identity(batch, dtype, device)
     Rs, ps = [], []
@@ -149,7 +164,7 @@ def tcp(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None) -> torch.Ten
     through every elementary (:func:`_carry_point`), trigonometry of fixed elementaries taken on
     the errors' batch shape."""
     ebatch = errors.shape[:-1] if errors is not None else torch.Size()
-    batch = torch.broadcast_shapes(q.shape[:-1], ebatch)
+    batch = broadcast_shapes(q.shape[:-1], ebatch)
     return stack_point(carry_point(chain, elementary_inputs(chain, q, errors)), batch, q.dtype, q.device)
 
 
@@ -329,7 +344,7 @@ def pose_jacobian_autograd(chain: Chain, q, errors, batch):
 def tcp_and_jacobian_unchecked(chain: Chain, q, errors, cols, method="fused", pose=False, fd_step=1e-6, out_scale=1.0):
     """:func:`tcp_and_jacobian` without input checks; ``cols`` are column indices; the Jacobian is
     multiplied by ``out_scale``."""
-    batch = torch.broadcast_shapes(q.shape[:-1], errors.shape[:-1])
+    batch = broadcast_shapes(q.shape[:-1], errors.shape[:-1])
     if method == "fused":
         return fused_jacobian(chain, q, errors, batch, cols, pose=pose, out_scale=out_scale)
     if method == "autograd" and not pose:

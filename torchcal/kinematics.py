@@ -311,7 +311,7 @@ def check_inputs(chain: Chain, q, errors, enforce_limits: bool):
         check_finite("errors", errors)
         check_same_dtype(("q", "errors"), q, errors)
         try:
-            torch.broadcast_shapes(q.shape[:-1], errors.shape[:-1])
+            kernels.broadcast_shapes(q.shape[:-1], errors.shape[:-1])
         except RuntimeError:
             raise ShapeError(
                 f"batch shapes of q {tuple(q.shape)} and errors {tuple(errors.shape)} do not broadcast"
