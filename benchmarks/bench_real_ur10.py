@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine, median_time, table  # noqa: E402
 from bench_calibration import NumpyModel  # noqa: E402
 
+import torchcal.calibrate as calibrate_module  # noqa: E402
 from torchcal.builders import load_robot  # noqa: E402
 from torchcal.calibrate import calibrate, joint_readings, measured_tensor  # noqa: E402
 from torchcal.evaluate import evaluate  # noqa: E402
@@ -108,8 +109,12 @@ def main():
     h = (len(data) + 1) // 2  # 1,387 of 2,773 for training
     train, test = data.subset(perm[:h]), data.subset(perm[h:])
 
-    cal = calibrate(chain, train, "geometric")
-    t_cal = median_time(lambda: calibrate(chain, train, "geometric"), repeats=a.repeats, warmup=0)
+    def cold_calibrate():  # every timed call reduces the model afresh (no reduction memo from the last call)
+        getattr(calibrate_module, "_REDUCTIONS", {}).clear()
+        return calibrate(chain, train, "geometric")
+
+    cal = cold_calibrate()
+    t_cal = median_time(cold_calibrate, repeats=a.repeats, warmup=0)
     m = cal.model
     q_tr, meas_tr = joint_readings(chain, train), measured_tensor(train)
     t_id = median_time(lambda: identify(m, q_tr, meas_tr, cal.params, scaling="jac", max_iter=100, return_jac=True),

@@ -391,3 +391,39 @@ def test_cli_calibrate_writes_result_json(ur10, series_c, tmp_path, capsys):
     assert e0["position_rms_mm"] == pytest.approx(float(mine.pow(2).mean().sqrt()), abs=1e-6)
     assert e0["position_max_mm"] == pytest.approx(float(mine.max()), abs=1e-6)
     assert 0.5 < e0["position_mean_mm"] < 1.5 and 0.5 < e1["position_mean_mm"] < 1.5
+
+
+# ---------------------------------------------------------------------------------------------
+# batched and memoised paths equal the plain ones
+# ---------------------------------------------------------------------------------------------
+
+def test_batched_residual_report_equals_one_problem_at_a_time(tiago, tiago_data):
+    from torchcal.calibrate import (_batched_residual_report, build_model, joint_readings, measured_tensor, register,
+                                    residual_report)
+
+    train = tiago_data[0]
+    q = joint_readings(tiago, train)
+    m = build_model(tiago, register(tiago, train, q), "geometric")
+    meas = measured_tensor(train)
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(5, m.n_params, generator=g, dtype=DT) * 1e-3
+    idx = torch.stack([torch.randperm(len(train), generator=g)[:20] for _ in range(5)])  # (5, 20) sample sets
+    batched = _batched_residual_report(m, q[idx], x, meas[idx])
+    for b in range(5):
+        assert torch.equal(batched[b], residual_report(m, q[idx[b]], x[b], meas[idx[b]]))
+
+
+def test_reduction_memo_returns_the_plain_reduction_and_tells_setups_apart(ur10, c_subsets):
+    from dataclasses import replace
+
+    from torchcal.calibrate import build_model, reduction_of, register
+    from torchcal.identifiability import identifiable_parameters
+
+    setup = register(ur10, c_subsets[0])
+    red = reduction_of(build_model(ur10, setup, "physical"))
+    assert red == identifiable_parameters(build_model(ur10, setup, "physical"))
+    assert reduction_of(build_model(ur10, setup, "physical")) is red  # an equal model built anew: memo hit
+    moved = replace(setup, rotation_weight=setup.rotation_weight * 2)
+    other = reduction_of(build_model(ur10, moved, "physical"))
+    assert other is not red and other == identifiable_parameters(build_model(ur10, moved, "physical"))
+    assert reduction_of(build_model(ur10, setup, "geometric")) is not red  # other terms, other key

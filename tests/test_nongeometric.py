@@ -91,3 +91,26 @@ def test_gradients_of_every_term_are_finite_at_zero(chain):
     assert float(out.detach().abs().max()) == 0.0  # the untrained residual changes nothing
     grads = torch.autograd.grad(out.sum(), list(mlp.parameters()) + [q])
     assert all(torch.isfinite(g).all() for g in grads)
+
+
+def test_gravity_basis_memo_equals_a_fresh_computation(chain):
+    """The memoised regressor is bit-identical to a computation from scratch, follows a changed
+    (or in-place edited) q, and is bypassed where gradients flow."""
+    from torchcal.nongeometric import GravityCompliance
+
+    term = GravityCompliance(chain)
+    q = random_joint_configurations(chain, 40, torch.Generator().manual_seed(1))
+    fresh = term._basis(q)
+    assert torch.equal(term.basis(q), fresh)
+    assert torch.equal(term.basis(q.clone()), fresh)  # an equal copy (the solver's q[active])
+    q2 = q.clone()
+    q2[3, 1] += 0.1
+    assert torch.equal(term.basis(q2), term._basis(q2))
+    assert not torch.equal(term.basis(q2), fresh)
+    q[0, 0] += 0.2  # in place: the memo keeps its own copy of the readings
+    assert torch.equal(term.basis(q), term._basis(q))
+    qg = q.clone().requires_grad_(True)
+    b = term.basis(qg)
+    assert b.requires_grad
+    b.sum().backward()
+    assert qg.grad is not None and torch.isfinite(qg.grad).all()

@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import pandas as pd
+import torch
 import pytest
 
 from torchcal.cli import main
@@ -93,3 +94,25 @@ def test_results_csv_is_byte_identical_across_forced_runs(tmp_path):
     assert "wall_time_s" in res["fig11_eval_volumes"]["frame"]  # still in the table returned
     timings = pd.read_csv(tmp_path / "fig11_eval_volumes" / "timings.csv")
     assert len(timings) == 1 and timings.wall_time_s[0] > 0
+
+
+def test_real_data_files_are_read_once_per_file_version(tmp_path):
+    """The conditions share one read of a data file; an edited file (size / mtime) is read again."""
+    import os
+
+    from torchcal.readers import read_measurements
+    from torchcal.reproduce import _read_cached
+
+    src = Path(__file__).resolve().parents[1] / "data/real/tiago_mocap/qualisys_2021-11-30_static_postures.csv"
+    f = tmp_path / "postures.csv"
+    f.write_bytes(src.read_bytes())
+    spec = f"mocap:{f}"
+    a = _read_cached(spec)
+    assert _read_cached(spec) is a
+    assert torch.equal(a.points, read_measurements(spec).points)
+    lines = src.read_text().splitlines(keepends=True)
+    f.write_text("".join(lines[:-1]))  # one sample fewer
+    st = f.stat()
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    b = _read_cached(spec)
+    assert b is not a and len(b) == len(a) - 1

@@ -79,6 +79,78 @@ def register(chain: Chain, data: Measurements, q: torch.Tensor | None = None,
     return MeasurementSetup(data.kind, T_ib, markers)
 
 
+_REDUCTIONS: dict = {}  # reduction memo: key -> (chain, Reduction); see reduction_of
+_REDUCTIONS_SIZE = 64
+
+
+def _tensor_key(t: torch.Tensor | None):
+    return None if t is None else (str(t.dtype), tuple(t.shape), t.detach().cpu().contiguous().numpy().tobytes())
+
+
+def _plain_key(v):
+    """A hashable copy of a term attribute made of numbers, strings, None and sequences of them;
+    None (not memoisable) for anything else (tensors, modules, ...)."""
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    if isinstance(v, (tuple, list)):
+        items = tuple(_plain_key(x) for x in v)
+        return None if any(x is None and y is not None for x, y in zip(items, v)) else ("seq", items)
+    if isinstance(v, dict):
+        items = tuple((k, _plain_key(x)) for k, x in sorted(v.items(), key=lambda kv: str(kv[0])))
+        return None if any(x is None and y is not None for (_, x), y in zip(items, [v[k] for k, _ in items])) \
+            else ("map", items)
+    return None
+
+
+def _term_key(term, chain):
+    """What a physical term's regressors depend on: its class and its plain attributes (the chain
+    must be the model's own). None for a term that holds anything else (a learned network)."""
+    out = []
+    for k, v in sorted(vars(term).items()):
+        if k == "chain":
+            if v is not chain:
+                return None
+            continue
+        if k == "_memo":
+            continue
+        pk = _plain_key(v)
+        if pk is None and v is not None:
+            return None
+        out.append((k, pk))
+    return (type(term).__module__, type(term).__qualname__, tuple(out))
+
+
+def _reduction_key(model: CalibrationModel, params: Sequence[str] | None):
+    """Everything :func:`~torchcal.identifiability.identifiable_parameters` reads of ``model``
+    (its chain by identity, the setup's frames by value, the terms' definitions); None when a term
+    cannot be keyed."""
+    s = model.setup
+    terms = tuple(_term_key(t, model.chain) for t in model.terms)
+    if any(t is None for t in terms):
+        return None
+    return (id(model.chain), model.chain.error_names, s.kind, _tensor_key(s.instrument), _tensor_key(s.tool),
+            s.identify_instrument, s.identify_tool, float(s.rotation_weight), terms, model.names,
+            None if params is None else tuple(params))
+
+
+def reduction_of(model: CalibrationModel, params: Sequence[str] | None = None) -> Reduction:
+    """:func:`~torchcal.identifiability.identifiable_parameters` of ``model`` (over ``params``), computed
+    once per process for equal models: the reduction draws its own seeded poses, so it depends on the
+    model only, and one calibration study builds the same model many times (every model name of a
+    condition, the hybrid's candidates and its final fit). The same :class:`Reduction` object is returned."""
+    key = _reduction_key(model, params)
+    if key is None:
+        return identifiable_parameters(model, params=params)
+    hit = _REDUCTIONS.get(key)
+    if hit is not None and hit[0] is model.chain:
+        return hit[1]
+    red = identifiable_parameters(model, params=params)
+    _REDUCTIONS[key] = (model.chain, red)
+    while len(_REDUCTIONS) > _REDUCTIONS_SIZE:
+        del _REDUCTIONS[next(iter(_REDUCTIONS))]
+    return red
+
+
 def model_parameters(model: CalibrationModel, name: str, *, reduction: Reduction | None = None) -> tuple[str, ...]:
     """The parameters a named model identifies (:data:`MODELS`); ``geometric`` and ``physical``
     take the kept set of ``reduction`` (computed when not given)."""
@@ -88,9 +160,9 @@ def model_parameters(model: CalibrationModel, name: str, *, reduction: Reduction
         return tuple(frames)
     if name == "offsets":
         offsets = [e.error for e in model.chain.elementaries if e.joint is not None and e.error is not None]
-        red = identifiable_parameters(model, params=frames + offsets)
+        red = reduction_of(model, params=frames + offsets)
         return red.kept
-    red = reduction or identifiable_parameters(model)
+    red = reduction or reduction_of(model)
     return red.kept
 
 
@@ -207,6 +279,25 @@ def residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, m
     return r.reshape(q.shape[0], -1, 3).norm(dim=-1).pow(2).mean(-1).sqrt()
 
 
+def _batched_residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor,
+                             context: dict | None = None) -> torch.Tensor:
+    """:func:`residual_report` of ``B`` problems at once: ``q (B, N, n)``, ``x (B, n_params)``,
+    ``measured (B, N, ...)`` as :func:`measured_tensor` gives it with a leading ``B``, ``context``
+    ``{name: (B, N)}``; per-sample position residual norms, m, ``(B, N)`` (row ``b`` equals
+    ``residual_report`` of problem ``b``)."""
+    B, N = q.shape[:2]
+    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).reshape(B, N) for k, v in context.items()}
+    r = residuals(model, q, measured, x, context=ctx).reshape(B, N, -1)
+    if model.kind == "pose":
+        return r[..., :3].norm(dim=-1)
+    return r.reshape(B, N, -1, 3).norm(dim=-1).pow(2).mean(-1).sqrt()
+
+
+def _expand(t: torch.Tensor, B: int) -> torch.Tensor:
+    """``t`` with a leading batch axis of size ``B`` (a view)."""
+    return t.expand((B,) + t.shape)
+
+
 def measured_tensor(data: Measurements) -> torch.Tensor:
     """What :func:`~torchcal.identify.identify` takes: ``(N, 4, 4)`` poses or ``(N, K, 3)`` points."""
     if data.kind == "pose":
@@ -278,7 +369,7 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
         return _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust, folds, seed, max_iter)
     m = build_model(chain, setup, model, scalars, data)
     ctx = data_context(m, data)
-    reduction = identifiable_parameters(m) if model in ("geometric", "physical") else None
+    reduction = reduction_of(m) if model in ("geometric", "physical") else None
     params = model_parameters(m, model, reduction=reduction)
     if model in ("registration", "offsets") and scalars:
         params = params + tuple(n for n in m.term_names if n.startswith("drift."))
@@ -319,8 +410,9 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
         fit = identify(m, q.expand(G, *q.shape), meas.expand((G,) + meas.shape), params, scaling="jac",
                        prior_weight=torch.tensor(grid, dtype=q.dtype), max_iter=max_iter, context=ctx)
         cv_ctx = data_context(m, validation)
-        err = [float(residual_report(m, qv, fit.errors[g], measured_tensor(validation), cv_ctx).mean())
-               for g in range(G)]
+        res = _batched_residual_report(m, qv.expand(G, *qv.shape), fit.errors, _expand(measured_tensor(validation), G),
+                                       None if cv_ctx is None else {k: v.expand(G, -1) for k, v in cv_ctx.items()})
+        err = [float(res[g].mean()) for g in range(G)]
     else:
         N = q.shape[0]
         g = torch.Generator().manual_seed(seed)
@@ -334,11 +426,14 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
         fctx = None if ctx is None else {k: torch.stack([v[t] for t in train]).repeat_interleave(G, 0)
                                          for k, v in ctx.items()}
         fit = identify(m, qs, ms, params, scaling="jac", prior_weight=pw, max_iter=max_iter, context=fctx)
+        # every (fold, weight) fit on its fold's held-out samples in one residual evaluation
+        tidx = torch.stack(test).repeat_interleave(G, 0)  # (folds * G, size), fold-major like the fits
+        tctx = None if ctx is None else {n: v[tidx] for n, v in ctx.items()}
+        res = _batched_residual_report(m, q[tidx], fit.errors, meas[tidx], tctx)
         errs = torch.zeros(folds, G, dtype=q.dtype)
         for k in range(folds):
-            tctx = None if ctx is None else {n: v[test[k]] for n, v in ctx.items()}
             for j in range(G):
-                errs[k, j] = residual_report(m, q[test[k]], fit.errors[k * G + j], meas[test[k]], tctx).mean()
+                errs[k, j] = res[k * G + j].mean()
         err = errs.mean(0).tolist()
     best = min(range(G), key=lambda j: (round(err[j], 12), -grid[j]))
     return grid[best], tuple(zip(grid, err))
@@ -358,7 +453,7 @@ def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust,
     cv_table = ()
     if regularization == "cv":
         m = CalibrationModel(chain, setup, physical_candidates(chain, (sel["physical"],), q)[sel["physical"]])
-        params = identifiable_parameters(m).kept
+        params = reduction_of(m).kept
         reg, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter)
     hf = fit_hybrid(chain, setup, q, meas, sel, prior_weight=reg, max_iter=max_iter, seed=seed)
     sel = {**sel, "history": hf.history, "terms": [type(t).__name__ for t in hf.model.terms]}

@@ -254,7 +254,7 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
     (``None`` or ``{"kind", "hidden", "weight_decay"}``), ``learned_off_reason``, and the CV tables
     ``physical_cv`` / ``learned_cv`` (mean held-out position error, mm, per candidate; gains and their
     standard errors)."""
-    from .identifiability import identifiable_parameters
+    from .calibrate import reduction_of
     from .identify import identify
 
     nets = NET_GRID if nets is None else nets
@@ -271,7 +271,7 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
     fits, errs = {}, {}
     for name, terms in sets.items():
         m = CalibrationModel(chain, setup, terms)
-        params = identifiable_parameters(m).kept
+        params = reduction_of(m).kept
         # every fold starts from the fit on all training samples (a start only: each fold converges to its
         # own optimum, its held-out samples weighted 0) -- a few LM iterations instead of a dozen
         full = identify(m, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter)
@@ -404,12 +404,12 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
     """Fit the selected model on all of ``q, meas``: LM; then (with a learned term) alternately the
     network on the linearised residual the LM leaves and the LM with the network as a fixed offset,
     until the cost falls by less than ``rtol`` (relative) or after ``rounds`` rounds."""
-    from .identifiability import identifiable_parameters
+    from .calibrate import reduction_of
     from .identify import identify
 
     terms = physical_candidates(chain, (selection["physical"],), q)[selection["physical"]]
     m0 = CalibrationModel(chain, setup, terms)
-    reduction = identifiable_parameters(m0)
+    reduction = reduction_of(m0)
     params = reduction.kept
     fit = identify(m0, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter, return_jac=True)
     history = [float(fit.cost[0])]

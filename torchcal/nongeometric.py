@@ -257,6 +257,41 @@ __all__ += ["DEFAULT_NONGEOMETRIC", "puma560_terms"]
 
 
 
+class _BasisMemo:
+    """The last few ``basis(q)`` results of a term, looked up by the *value* of ``q``.
+
+    The LM evaluates the residual many times at the same joint readings (only the parameters
+    change), and a gravity regressor costs a forward kinematics pass; the solver hands the model a
+    fresh gather ``q[active]`` each time, so the lookup compares values (``torch.equal``), not
+    identities. ``q`` is kept as a clone, so later in-place edits of the caller's tensor cannot
+    alias an entry; the stored basis is read-only by contract (callers combine it, never write
+    into it). Tensors that carry autograd or functorch state are never memoised."""
+
+    def __init__(self, size: int = 4):
+        self.size = size
+        self.entries: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    @staticmethod
+    def plain(q: torch.Tensor) -> bool:
+        """``q`` is an ordinary tensor (no gradient, no vmap / jvp wrapper)."""
+        return not q.requires_grad and not torch._C._functorch.is_functorch_wrapped_tensor(q)
+
+    def get(self, q: torch.Tensor, compute):
+        """``compute(q)`` (``(..., n_joints, P)``), or the stored result for equal readings ``q (..., n)``."""
+        if not self.plain(q):
+            return compute(q)
+        for i, (k, v) in enumerate(self.entries):
+            if k.shape == q.shape and k.dtype == q.dtype and k.device == q.device and torch.equal(k, q):
+                if i:
+                    self.entries.insert(0, self.entries.pop(i))
+                return v
+        out = compute(q)
+        if self.plain(out):
+            self.entries.insert(0, (q.detach().clone(), out))
+            del self.entries[self.size:]
+        return out
+
+
 class GravityCompliance:
     """Gravity-driven joint deflections for any serial chain: ``dq_j = sum_c k_jc tau_jc(q)``.
 
@@ -319,7 +354,13 @@ class GravityCompliance:
         return float(tau.abs().max()) <= rtol * max(float(lever.norm(dim=-1).max()), 1e-12)
 
     def basis(self, q: torch.Tensor) -> torch.Tensor:
-        """``(..., n_joints, P)``: joint deflection per unit parameter, rad."""
+        """``(..., n_joints, P)``: joint deflection per unit parameter, rad (memoised by the value of
+        ``q (..., n)``: the solver asks again at the same readings every iteration)."""
+        memo = self.__dict__.setdefault("_memo", _BasisMemo())
+        return memo.get(q, self._basis)
+
+    def _basis(self, q: torch.Tensor) -> torch.Tensor:
+        """:meth:`basis`, computed."""
         Rs, ps, (_, p_end) = kernels.elementary_frames(self.chain, q, None)
         g = torch.tensor(self.gravity, dtype=q.dtype)
         els = self.chain.elementaries

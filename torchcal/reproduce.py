@@ -231,10 +231,8 @@ class RealCalibrationCondition:
     def _read(self, spec):
         from dataclasses import replace
 
-        from .readers import read_measurements
-
         fmt, _, path = spec.partition(":")
-        data = read_measurements(f"{fmt}:{repository_root() / path}")
+        data = _read_cached(f"{fmt}:{repository_root() / path}")
         if self.points is not None:
             pts = data.points[:, list(self.points)]
             data = replace(data, points=pts, kind="point" if pts.shape[1] == 1 else "markers",
@@ -245,12 +243,11 @@ class RealCalibrationCondition:
         import pandas as pd
         import torch
 
-        from .builders import load_robot
-        from .calibrate import calibrate
+        from .calibrate import calibrate, register
         from .evaluate import evaluate
 
         kind, _, path = self.robot.partition(":")
-        chain = load_robot(f"{kind}:{repository_root() / path}", tip=self.tip, with_tool=False)
+        chain = _robot_cached(f"{kind}:{repository_root() / path}", self.tip)
         data = self._read(self.train)
         held = {}
         if self.split is not None:
@@ -266,10 +263,14 @@ class RealCalibrationCondition:
             held[key] = (self._read(spec), rereg)
         validation = self._read(self.validation) if self.validation else None
         rows = []
+        t0 = time.perf_counter()
+        setup = register(chain, train)  # the closed-form registration every model starts from (deterministic)
+        register_s = time.perf_counter() - t0
         for model in self.models:
             t0 = time.perf_counter()
-            cal = calibrate(chain, train, model, regularization=self.regularization, validation=validation)
-            fit_s = time.perf_counter() - t0
+            cal = calibrate(chain, train, model, regularization=self.regularization, validation=validation,
+                            setup=setup)
+            fit_s = time.perf_counter() - t0 + register_s  # as if the model registered on its own
             base = {**self.labels, "model": model, "n_params": len(cal.params), "n_train": len(train),
                     "seed": self.seed, "regularization_used": cal.regularization, "fit_s": fit_s,
                     "success": bool(cal.success)}
@@ -281,6 +282,43 @@ class RealCalibrationCondition:
                 for metric, value in summ.items():
                     rows.append({**base, "eval": name, "reregistered": rereg, "metric": metric, "value": value})
         return pd.DataFrame(rows), None
+
+
+def _file_stamp(spec: str) -> tuple:
+    """``(size, mtime_ns)`` of the file a ``FORMAT:PATH`` spec names (``()`` when it cannot be read):
+    part of the per-process caches' keys, so an edited file is read again."""
+    try:
+        st = os.stat(spec.partition(":")[2])
+    except OSError:
+        return ()
+    return (st.st_size, st.st_mtime_ns)
+
+
+@lru_cache(maxsize=32)
+def _read_stamped(spec: str, stamp: tuple):
+    from .readers import read_measurements
+
+    return read_measurements(spec)
+
+
+def _read_cached(spec: str):
+    """:func:`~torchcal.readers.read_measurements` of ``spec`` (absolute ``FORMAT:PATH``), read once per
+    process and file version: the conditions of an experiment read the same files again and again.
+    The :class:`~torchcal.measurements.Measurements` is frozen; nothing downstream writes into its tensors."""
+    return _read_stamped(spec, _file_stamp(spec))
+
+
+@lru_cache(maxsize=16)
+def _robot_stamped(spec: str, tip: str | None, stamp: tuple):
+    from .builders import load_robot
+
+    return load_robot(spec, tip=tip, with_tool=False)
+
+
+def _robot_cached(spec: str, tip: str | None):
+    """``load_robot(spec, tip=tip, with_tool=False)``, built once per process and file version (a URDF
+    parse costs seconds); the chain is shared by the conditions, which only read it."""
+    return _robot_stamped(spec, tip, _file_stamp(spec))
 
 
 def repository_root() -> Path:
