@@ -114,11 +114,11 @@ def main():
     t_tc = median_time(full_run, repeats=5, warmup=1)
     t_tc_id = median_time(lambda: tc.identify(chain, plan.q, meas, params, scale=scale, ftol=1e-12, xtol=1e-12,
                                               gtol=1e-12), repeats=5, warmup=1)
-    # the same solver on the reference (reverse-mode autograd) Jacobian: the fused path's gain
+    # the same solver on the other Jacobian kernel (twists; the default for points is the reverse passes)
     res_ag = tc.identify(chain, plan.q, meas, params, scale=scale, ftol=1e-12, xtol=1e-12, gtol=1e-12,
-                         jacobian="autograd")
+                         jacobian="twist")
     t_tc_ag = median_time(lambda: tc.identify(chain, plan.q, meas, params, scale=scale, ftol=1e-12, xtol=1e-12,
-                                              gtol=1e-12, jacobian="autograd"), repeats=5, warmup=1)
+                                              gtol=1e-12, jacobian="twist"), repeats=5, warmup=1)
     rel_ag = float((((res.x - res_ag.x) / scale).norm(dim=-1) / (res_ag.x / scale).norm(dim=-1)).max())
 
     model = NumpyModel(chain, params)
@@ -140,8 +140,8 @@ def main():
         rel = (((res.x[:n_sp] - sols) / scale).norm(dim=-1) / (sols / scale).norm(dim=-1)).max()
         diffs[label] = float(rel)
         rows.append((label, f"{t:.2f}", f"{a.n / t:.0f}", f"{t / t_tc_id:.1f}", f"{t / t_tc:.1f}", f"{float(rel):.1e}"))
-    rows.insert(0, ("torchcal identify (batched LM, fused)", f"{t_tc_id:.2f}", f"{a.n / t_tc_id:.0f}", "1.0", "-", "-"))
-    rows.insert(1, ("torchcal identify, autograd Jacobian", f"{t_tc_ag:.2f}", f"{a.n / t_tc_ag:.0f}",
+    rows.insert(0, ("torchcal identify (batched LM)", f"{t_tc_id:.2f}", f"{a.n / t_tc_id:.0f}", "1.0", "-", "-"))
+    rows.insert(1, ("torchcal identify, twist Jacobian", f"{t_tc_ag:.2f}", f"{a.n / t_tc_ag:.0f}",
                     f"{t_tc_ag / t_tc_id:.1f}", "-", f"{rel_ag:.1e}"))
     rows.insert(2, ("torchcal simulate+identify+evaluate", f"{t_tc:.2f}", f"{a.n / t_tc:.0f}", "-", "1.0", "-"))
     print(f"{a.n} calibrations, 27 parameters, 32 points ({machine()}); SciPy timed on {n_sp} problems, scaled")

@@ -1,7 +1,8 @@
-"""Identification Jacobian, 1000 robots x 32 poses x 27 parameters: fused twists (torchcal's default:
-one batched product per segment), autograd (the reference: errors expanded per pose + 3 reverse
-passes), torch.func jacfwd / jacrev with vmap, the hand-derived geometric Jacobian (elementary
-frames) and central differences. Run: python benchmarks/bench_jacobian.py"""
+"""Identification Jacobian, 1000 robots x 32 poses x 27 parameters, position and pose rows: twists (one
+batched product per segment), autograd (errors expanded per pose + 3 or 6 reverse passes),
+torch.func jacfwd / jacrev with vmap, the hand-derived geometric Jacobian (elementary frames) and
+central differences. torchcal's default ("auto") is the faster of the first two for each kind of rows.
+Run: python benchmarks/bench_jacobian.py"""
 
 import sys
 from pathlib import Path
@@ -21,17 +22,20 @@ def main(B=1000, N=32):
     lim = chain.limits_tensor()
     q = lim[:, 0] + (lim[:, 1] - lim[:, 0]) * torch.rand(B, N, 6, generator=g, dtype=torch.float64)
     E = 1e-3 * torch.randn(B, 1, 30, generator=g, dtype=torch.float64)
-    ref = tc.position_jacobian(chain, q, E, params, method="analytic")
-    rows = []
-    times = {}
-    for m in ("fused", "autograd", "analytic", "jacfwd", "jacrev", "central"):
-        t = median_time(lambda: tc.position_jacobian(chain, q, E, params, method=m), repeats=5, warmup=1)
-        err = float((tc.position_jacobian(chain, q, E, params, method=m) - ref).abs().max())
-        times[m] = t
-        rows.append((m, f"{t * 1e3:.1f}", f"{err:.1e}"))
-    rows = [r + (f"{times[r[0]] / times['fused']:.2f}",) for r in rows]
     print(f"Identification Jacobian, {B} robots x {N} poses x {len(params)} params, float64 ({machine()})")
-    print(table(rows, ["method", "median ms", "max |J - analytic|", "time / fused"]))
+    for rows_of, f, methods in (("position", tc.position_jacobian, ("twist", "autograd", "analytic", "jacfwd", "jacrev",
+                                                                       "central")),
+                                ("pose", tc.pose_jacobian, ("twist", "autograd", "analytic"))):
+        ref = f(chain, q, E, params, method="analytic")
+        rows, times = [], {}
+        for m in methods:
+            t = median_time(lambda: f(chain, q, E, params, method=m), repeats=5, warmup=1)
+            err = float((f(chain, q, E, params, method=m) - ref).abs().max())
+            times[m] = t
+            rows.append((m, f"{t * 1e3:.1f}", f"{err:.1e}"))
+        rows = [r + (f"{times[r[0]] / times['autograd']:.2f}",) for r in rows]
+        print(f"{rows_of} rows")
+        print(table(rows, ["method", "median ms", "max |J - analytic|", "time / autograd"]))
 
 
 if __name__ == "__main__":

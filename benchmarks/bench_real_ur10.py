@@ -120,6 +120,10 @@ def main():
     t_id = median_time(lambda: identify(m, q_tr, meas_tr, cal.params, scaling="jac", max_iter=100, return_jac=True),
                        repeats=a.repeats, warmup=1)
     held_tc = evaluate(cal, test).summary()["position_mean_mm"]
+    # the same solve on the autograd pose Jacobian: what the twist kernel (the default for poses) gains
+    fit_ag = identify(m, q_tr, meas_tr, cal.params, scaling="jac", max_iter=100, return_jac=True, jacobian="autograd")
+    t_id_ag = median_time(lambda: identify(m, q_tr, meas_tr, cal.params, scaling="jac", max_iter=100, return_jac=True,
+                                           jacobian="autograd"), repeats=a.repeats, warmup=1)
 
     assert tuple(m.names) == tuple(m.wrapped.error_names), "pose model without markers: names are the chain's"
     npm = NumpyPoseModel(m.wrapped, cal.params, m.setup.rotation_weight)
@@ -136,7 +140,9 @@ def main():
     rows = [("torchcal calibrate (registration + reduction + LM)", f"{t_cal:.3f}", "1.0", "-",
              int(cal.fit.solver.n_iter[0]), f"{held_tc:.6f}", "-"),
             ("torchcal identify (LM only)", f"{t_id:.3f}", "-", "1.0", int(cal.fit.solver.n_iter[0]), f"{held_tc:.6f}",
-             "-")]
+             "-"),
+            ("torchcal identify, autograd Jacobian", f"{t_id_ag:.3f}", "-", f"{t_id_ag / t_id:.3g}",
+             int(fit_ag.solver.n_iter[0]), "-", "-")]
     x0 = np.zeros(P)
     for method in ("lm", "trf"):
         for use_jac in (False, True):

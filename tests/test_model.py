@@ -104,8 +104,9 @@ def test_jacobian_equals_central_differences(ur10, kind, terms):
     # products that form them are blocked by the number of columns)
     sub = [m.n_params - 1, 0, 7]
     torch.testing.assert_close(m.residual_and_jacobian(q, x, measured, sub)[1], J[..., sub], rtol=0, atol=1e-14)
-    # the reference reverse-mode Jacobian gives the same numbers
-    torch.testing.assert_close(m.residual_and_jacobian(q, x, measured, method="autograd")[1], J, rtol=0, atol=1e-13)
+    # the two kernels give the same numbers
+    torch.testing.assert_close(m.residual_and_jacobian(q, x, measured, method="twist")[1],
+                               m.residual_and_jacobian(q, x, measured, method="autograd")[1], rtol=0, atol=1e-13)
 
 
 def test_a_bare_chain_is_the_chain(ur10):

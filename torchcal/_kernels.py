@@ -133,13 +133,13 @@ def compose(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
     """End frame ``(R (..., 3, 3), p (..., 3))``.
 
     Fixed elementaries between two joints depend only on the errors, so they are composed once per
-    robot and applied per pose with one batched 3x3 product (:func:`fused_frames`).
+    robot and applied per pose as planes (:func:`end_frames`).
     """
     ebatch = errors.shape[:-1] if errors is not None else torch.Size()
     batch = broadcast_shapes(q.shape[:-1], ebatch)
     if errors is None:
         errors = torch.zeros(chain.n_params, dtype=q.dtype, device=q.device)
-    return fused_frames(chain, q, errors, batch)
+    return end_frames(chain, q, errors, batch)
 
 
 def elementary_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None):
@@ -245,11 +245,19 @@ def position_jacobian_autograd(chain: Chain, q, errors, batch, cols=None, with_j
         if with_joints and e.joint is not None:
             joint_cols[e.joint] = col if e.direction == 1 else -col
     names = chain.error_names if cols is None else [chain.error_names[c] for c in cols]
-    J = torch.stack([columns[n].movedim(0, -1) for n in names], -1)  # written once, contiguous (..., 3, P)
+    J = _columns_last([columns[n] for n in names])  # written once, contiguous (..., 3, P)
     if with_joints:
-        Jq = torch.stack([joint_cols[j].movedim(0, -1) for j in range(chain.n_joints)], -1)
+        Jq = _columns_last([joint_cols[j] for j in range(chain.n_joints)])
         return out.detach(), J, Jq
     return out.detach(), J
+
+
+def _columns_last(cols: list) -> torch.Tensor:
+    """``P`` columns ``(f, *batch)`` as one contiguous ``(*batch, f, P)``: whole columns stacked, then one
+    transposing copy (2x faster than stacking on a last axis, which interleaves every write)."""
+    J = torch.stack(cols, 0)
+    nb = J.ndim - 2
+    return J.permute(list(range(2, 2 + nb)) + [1, 0]).contiguous()
 
 
 def pose_jacobian_autograd(chain: Chain, q, errors, batch):
@@ -341,12 +349,14 @@ def pose_jacobian_autograd(chain: Chain, q, errors, batch):
     return (R.detach(), p.detach()), J
 
 
-def tcp_and_jacobian_unchecked(chain: Chain, q, errors, cols, method="fused", pose=False, fd_step=1e-6, out_scale=1.0):
+def tcp_and_jacobian_unchecked(chain: Chain, q, errors, cols, method="auto", pose=False, fd_step=1e-6, out_scale=1.0):
     """:func:`tcp_and_jacobian` without input checks; ``cols`` are column indices; the Jacobian is
     multiplied by ``out_scale``."""
     batch = broadcast_shapes(q.shape[:-1], errors.shape[:-1])
-    if method == "fused":
-        return fused_jacobian(chain, q, errors, batch, cols, pose=pose, out_scale=out_scale)
+    if method == "auto":  # the faster kernel for the rows (measured: benchmarks/bench_jacobian.py)
+        method = "twist" if pose else "autograd"
+    if method == "twist":
+        return twist_jacobian(chain, q, errors, batch, cols, pose=pose, out_scale=out_scale)
     if method == "autograd" and not pose:
         return position_jacobian_autograd(chain, q, errors, batch, cols, out_scale=out_scale)
     y, J = tcp_and_jacobian_unscaled(chain, q, errors, cols, method, pose, fd_step, batch)
@@ -407,7 +417,7 @@ def tcp_and_jacobian_unscaled(chain, q, errors, cols, method, pose, fd_step, bat
 
 
 # ----------------------------------------------------------------------------------------------
-# Fused Jacobian: a few large batched products instead of many small elementwise kernels
+# Twist Jacobian: a few large batched products instead of many small elementwise kernels
 # ----------------------------------------------------------------------------------------------
 #
 # Layout: the batch is brought to (E robots, N poses). Per robot: the fixed part of every segment
@@ -517,7 +527,7 @@ def _restore(t: torch.Tensor, shape, perm, tail: int) -> torch.Tensor:
 
 
 def _forward(chain: Chain, q, errors, wanted=frozenset(), with_joints: bool = False):
-    """The forward pass of :func:`fused_jacobian` on the canonical batch, ``q (E, N, n)``, ``errors (E, P)``.
+    """The forward pass of :func:`twist_jacobian` on the canonical batch, ``q (E, N, n)``, ``errors (E, P)``.
 
     Returns ``(R, p)`` the end frame as planes (``R[r][k]``, ``p[r]``, each ``(E, N)`` or a per-robot
     ``(E, 1)``), ``starts``: per segment the frame at its start as planes (None for the base), and
@@ -558,12 +568,14 @@ def _forward(chain: Chain, q, errors, wanted=frozenset(), with_joints: bool = Fa
 
 
 def _planes(planes, E: int, N: int) -> torch.Tensor:
-    """Stack planes ``(E, N)`` or ``(E, 1)`` on a last axis: ``(E, N, len(planes))``."""
-    return torch.stack([t.expand(E, N) for t in planes], -1)
+    """Stack planes ``(E, N)`` or ``(E, 1)`` on a last axis: ``(E, N, len(planes))``. Stacked whole
+    planes first, then one batched transpose: an interleaving stack is 3x slower (and slower still
+    on two threads, which share the output's cache lines)."""
+    return torch.stack([t.expand(E, N) for t in planes], 1).transpose(1, 2).contiguous()
 
 
-def fused_frames(chain: Chain, q, errors, batch):
-    """End frame ``(R batch + (3, 3), p batch + (3,))`` by the fused forward pass."""
+def end_frames(chain: Chain, q, errors, batch):
+    """End frame ``(R batch + (3, 3), p batch + (3,))`` by the forward pass of :func:`twist_jacobian`."""
     qc, ec, shape, perm = _canonical(q, errors, batch)
     E, N = qc.shape[:2]
     (R, p), _, _ = _forward(chain, qc, ec)
@@ -571,11 +583,13 @@ def fused_frames(chain: Chain, q, errors, batch):
     return _restore(Rt, shape, perm, 2), _restore(_planes(p, E, N), shape, perm, 1)
 
 
-def fused_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool = False, pose: bool = False,
+def twist_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool = False, pose: bool = False,
                    out_scale: float = 1.0):
     """End point (or frame) and its Jacobian w.r.t. the error parameters, by twists and a few batched
-    products -- the same numbers as :func:`position_jacobian_autograd` / :func:`pose_jacobian_autograd`
-    from far fewer kernels.
+    products -- the same numbers as :func:`position_jacobian_autograd` / :func:`pose_jacobian_autograd`.
+    For poses 7x faster than the autograd kernel (no forward-mode pass per segment, no six reverse
+    passes); for positions alone the reverse passes of the carried point are faster on a CPU (they
+    move 3 planes, this kernel 12 per frame), so ``method="auto"`` takes those.
 
     Every column is the twist of one elementary: a rotation about the unit axis ``a`` through the
     point ``c`` moves the end point ``p`` by ``a x (p - c)`` and turns the frame at the rate ``a``; a

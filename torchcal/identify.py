@@ -107,7 +107,7 @@ def identify(
     scaling: str = "extreme",
     scale: torch.Tensor | None = None,
     method: str = "lm",
-    jacobian: str = "fused",
+    jacobian: str = "auto",
     on_nonfinite: str = "raise",
     scaling_seed: int = 0,
     sample_weights: torch.Tensor | None = None,
@@ -130,8 +130,9 @@ def identify(
             default zero (the nominal model, as in the paper).
         scaling: ``"extreme"`` (eqs. 31-33), ``"jac"`` or ``"none"`` (see
             :func:`torchcal.identifiability.column_scale`); or pass ``scale (P,)``.
-        method: ``"lm"`` or ``"gn"``. jacobian: ``"fused"`` (twists: a few large batched products) or
-            ``"autograd"`` (reverse passes, the reference; the two agree to rounding); for a bare chain
+        method: ``"lm"`` or ``"gn"``. jacobian: ``"twist"`` (a few large batched products), ``"autograd"``
+            (reverse passes) or ``"auto"`` (twists for poses, reverse passes for points: the faster;
+            all agree to rounding); for a bare chain
             also the other methods of :func:`torchcal.jacobian.tcp_and_jacobian` (references).
         on_nonfinite: ``"raise"`` on NaN/Inf in ``q`` or ``measured``; ``"mark"`` solves the other
             problems and marks those with ``Status.NONFINITE``.
@@ -200,9 +201,9 @@ def identify(
     e0 = e0.expand(B, m.n_params)
     col_list = m.param_index(params)
     cols = torch.tensor(col_list, dtype=torch.long)
-    if jacobian not in ("fused", "autograd") and not (bare and not m.terms):
-        raise ValueError(f"jacobian={jacobian!r} is a reference method for a bare chain; models use 'fused' or "
-                         "'autograd'")
+    if jacobian not in ("auto", "twist", "autograd") and not (bare and not m.terms):
+        raise ValueError(f"jacobian={jacobian!r} is a reference method for a bare chain; models use 'auto', "
+                         "'twist' or 'autograd'")
 
     q_, meas_ = q.contiguous(), _as_samples(m, measured)  # an expanded (shared) q is slow to index in the model
     if bool(bad.any()):  # marked problems: finite readings (no NaN in the batched model), NaN data
@@ -222,7 +223,7 @@ def identify(
 
     def data_jac(x, sel):
         q_s, m_s, e_s = q_[sel], meas_[sel], _full_errors(e0[sel], cols, x)
-        if jacobian in ("fused", "autograd") and not chain_only:
+        if jacobian in ("auto", "twist", "autograd") and not chain_only:
             return m.residual_and_jacobian(q_s, e_s, m_s, col_list, out_scale=MM, context=ctx_at(sel), method=jacobian)
         out, J = kernels.tcp_and_jacobian_unchecked(m.chain, q_s, e_s.unsqueeze(-2), col_list, jacobian, m.kind == "pose",
                                    out_scale=MM)

@@ -1,13 +1,15 @@
 """Identification Jacobians of the TCP position (and pose) with respect to error parameters.
 
-The default method is ``"fused"``: every column is the twist of one elementary (a rotation about
-axis ``a`` through ``c`` moves the end point by ``a x (p - c)``, a translation by its axis), held per
-robot in the frame at the start of its segment, so one batched product per segment gives all
-columns for all poses (:func:`torchcal._kernels.fused_jacobian`). ``"autograd"`` is the same
-Jacobian by reverse-mode autograd, kept as the independent reference and for checks: every pose's
-TCP depends only on its own copy of the errors, so per-pose leaves and one reverse pass per output
-coordinate (3 for position, 6 for pose) give the whole block-diagonal Jacobian -- instead of ``P``
-forward passes (jacfwd) or ``3 N`` reverse passes (jacrev), which materialise far more. ``"jacfwd"`` and ``"jacrev"`` (``torch.func`` with vmap)
+Two kernels compute the same Jacobian and check each other. ``"twist"``: every column is the twist
+of one elementary (a rotation about axis ``a`` through ``c`` moves the end point by ``a x (p - c)``, a
+translation by its axis), held per robot in the frame at the start of its segment, so one batched
+product per segment gives all columns for all poses (:func:`torchcal._kernels.twist_jacobian`).
+``"autograd"``: every pose's TCP depends only on its own copy of the errors, so per-pose leaves and
+one reverse pass per output coordinate (3 for position, 6 for pose) give the whole block-diagonal
+Jacobian -- instead of ``P`` forward passes (jacfwd) or ``3 N`` reverse passes (jacrev), which
+materialise far more. The default ``"auto"`` takes the faster: twists for poses (7x), the reverse
+passes for positions (1.8x; ``benchmarks/bench_jacobian.py``).
+``"jacfwd"`` and ``"jacrev"`` (``torch.func`` with vmap)
 are kept for comparison and for models where the expansion does not apply; ``"analytic"`` is
 the hand-derived geometric Jacobian (a translation contributes its axis, a rotation
 ``axis x (p_tcp - p_k)``) and ``"central"`` central differences, both as references.
@@ -29,7 +31,7 @@ from .kinematics import Chain, check_inputs
 
 __all__ = ["METHODS", "position_jacobian", "pose_jacobian", "tcp_and_jacobian", "orientation_error"]
 
-METHODS = ("fused", "autograd", "jacfwd", "jacrev", "analytic", "central")
+METHODS = ("auto", "twist", "autograd", "jacfwd", "jacrev", "analytic", "central")
 
 
 def _prepare(chain: Chain, q, errors, params):
@@ -46,7 +48,7 @@ def tcp_and_jacobian(
     errors: torch.Tensor | None = None,
     params: Sequence[str] | None = None,
     *,
-    method: str = "fused",
+    method: str = "auto",
     pose: bool = False,
     fd_step: float = 1e-6,
 ):
@@ -69,12 +71,12 @@ def tcp_and_jacobian(
     return kernels.tcp_and_jacobian_unchecked(chain, q, errors, cols, method, pose, fd_step)
 
 
-def position_jacobian(chain: Chain, q, errors=None, params=None, *, method: str = "fused") -> torch.Tensor:
+def position_jacobian(chain: Chain, q, errors=None, params=None, *, method: str = "auto") -> torch.Tensor:
     """Jacobian of the TCP position w.r.t. error parameters, m per SI unit, ``batch + (3, P)``."""
     return tcp_and_jacobian(chain, q, errors, params, method=method)[1]
 
 
-def pose_jacobian(chain: Chain, q, errors=None, params=None, *, method: str = "fused") -> torch.Tensor:
+def pose_jacobian(chain: Chain, q, errors=None, params=None, *, method: str = "auto") -> torch.Tensor:
     """Jacobian of the TCP pose (position m, small rotation rad about world axes), ``batch + (6, P)``."""
     return tcp_and_jacobian(chain, q, errors, params, method=method, pose=True)[1]
 

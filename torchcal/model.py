@@ -14,8 +14,8 @@
 
 The residual of a sample is ``prediction - measurement``: ``3 K`` rows of m for points, or
 ``(p - p_meas, w * rot(R R_meas^T))`` for poses (``w = setup.rotation_weight`` m/rad). Jacobians
-come from the batched kernels of :mod:`torchcal.jacobian` (``"fused"`` twists by default, ``"autograd"``
-as the reference); joint-space terms add their columns through the joint Jacobian, ``J_theta = J_q B(q)``.
+come from the batched kernels of :mod:`torchcal.jacobian` (``"auto"``: twists for poses, the carried
+point's reverse passes for points; ``"twist"`` or ``"autograd"`` to force one); joint-space terms add their columns through the joint Jacobian, ``J_theta = J_q B(q)``.
 
 Shapes: ``q (B, N, n_joints)``; ``x (B, P)``; residuals ``(B, N * rows_per_sample)``.
 """
@@ -241,13 +241,16 @@ class CalibrationModel:
 
     def residual_and_jacobian(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor,
                               cols: Sequence[int] | None = None, out_scale: float = 1.0, context: dict | None = None,
-                              method: str = "fused"):
+                              method: str = "auto"):
         """Residual ``(B, M)`` and its Jacobian ``(B, M, len(cols))`` w.r.t. ``x[:, cols]``, both
         multiplied by ``out_scale``; ``q (B, N, n)``, ``x (B, P)``, ``measured`` as :meth:`predict`.
-        ``method``: ``"fused"`` (twists, :func:`torchcal._kernels.fused_jacobian`) or ``"autograd"``
-        (the reference: reverse passes); the two agree to rounding."""
-        if method not in ("fused", "autograd"):
-            raise ValueError(f"method must be 'fused' or 'autograd', got {method!r}")
+        ``method``: ``"twist"`` (:func:`torchcal._kernels.twist_jacobian`), ``"autograd"`` (reverse passes)
+        or ``"auto"`` (twists for poses, reverse passes for points: the faster of the two); they agree
+        to rounding."""
+        if method not in ("auto", "twist", "autograd"):
+            raise ValueError(f"method must be 'auto', 'twist' or 'autograd', got {method!r}")
+        if method == "auto":
+            method = "twist" if self.kind == "pose" else "autograd"
         cols = list(range(self.n_params)) if cols is None else list(cols)
         B, N = q.shape[:2]
         frame_idx, frame_pos, marker_pos, marker_idx, term_idx = self._layout
@@ -261,8 +264,8 @@ class CalibrationModel:
         if self.kind == "pose":
             w = self.setup.rotation_weight
             Jq = None
-            if method == "fused":
-                outs = kernels.fused_jacobian(self.wrapped, qa, e[:, None], (B, N), with_joints=with_joints, pose=True)
+            if method == "twist":
+                outs = kernels.twist_jacobian(self.wrapped, qa, e[:, None], (B, N), with_joints=with_joints, pose=True)
                 (R, p), Jw = outs[0], outs[1]
                 if with_joints:
                     Jq = outs[2]
@@ -280,8 +283,8 @@ class CalibrationModel:
             K = self.setup.n_markers
             qk = qa[:, :, None, :]
             ek = e[:, None] if self.kind == "markers" else e[:, None, None, :]
-            if method == "fused":
-                outs = kernels.fused_jacobian(self.wrapped, qk, ek, (B, N, K), wcols, with_joints=with_joints,
+            if method == "twist":
+                outs = kernels.twist_jacobian(self.wrapped, qk, ek, (B, N, K), wcols, with_joints=with_joints,
                                               out_scale=out_scale)
             else:
                 outs = kernels.position_jacobian_autograd(self.wrapped, qk, ek, (B, N, K), wcols or None,

@@ -1,5 +1,6 @@
-"""The fused twist Jacobian against the reverse-mode (autograd) reference, and identification with
-either path: the same numbers to rounding, on chains of every shape the kernels special-case."""
+"""The twist Jacobian (a few batched products per segment) against the reverse-mode (autograd) one, and
+identification on either kernel: the same numbers to rounding, on chains of every shape the kernels
+special-case."""
 
 import math
 
@@ -56,13 +57,13 @@ def _inputs(chain, batch_q, batch_e, seed):
                                     ((4,), (4,)),            # one pose per robot
                                     ((2, 5, 3), (2, 1, 3)),  # a pose axis between two robot axes (markers)
                                     ((5,), (2, 1))])         # poses shared by the robots
-def test_fused_equals_autograd(name, pose, shapes):
+def test_twist_equals_autograd(name, pose, shapes):
     chain = CHAINS[name]()
     bq, be = shapes
     q, e = _inputs(chain, bq, be, seed=1)
     batch = torch.broadcast_shapes(q.shape[:-1], e.shape[:-1])
     cols = list(range(chain.n_params))[::-1][: max(2, chain.n_params - 2)]  # a subset, out of order
-    f = kernels.fused_jacobian(chain, q, e, batch, cols, with_joints=True, pose=pose, out_scale=2.0)
+    f = kernels.twist_jacobian(chain, q, e, batch, cols, with_joints=True, pose=pose, out_scale=2.0)
     if pose:
         (R_ref, p_ref), J_ref = kernels.pose_jacobian_autograd(chain, q, e, batch)
         J_ref = 2.0 * J_ref[..., cols]
@@ -82,7 +83,7 @@ def test_fused_equals_autograd(name, pose, shapes):
 
 
 @pytest.mark.parametrize("name", list(CHAINS))
-def test_fused_frames_equal_the_elementary_products(name):
+def test_end_frames_equal_the_elementary_products(name):
     chain = CHAINS[name]()
     q, e = _inputs(chain, (3, 4), (3, 1), seed=2)
     R, p = kernels.compose(chain, q, e)
@@ -94,7 +95,7 @@ def test_fused_frames_equal_the_elementary_products(name):
 
 
 @pytest.mark.parametrize("data", ["position", "pose"])
-def test_identify_is_the_same_with_and_without_the_fused_path(chain, data):
+def test_identify_is_the_same_on_either_kernel(chain, data):
     params = tc.puma560_params(data)
     q = random_q(chain, 32, seed=4)
     truth = chain.errors_from_dict(tc.true_errors_si())
@@ -106,13 +107,13 @@ def test_identify_is_the_same_with_and_without_the_fused_path(chain, data):
         T[..., :3, 3] += 5e-5 * torch.randn(3, 32, 3, generator=g, dtype=torch.float64)
         meas = T
     runs = {}
-    for jac in ("fused", "autograd"):
+    for jac in ("twist", "autograd"):
         # the same fixed sequence of Levenberg-Marquardt steps (no stopping test, not yet at the
         # rounding floor), and the converged solutions
         fixed = tc.identify(chain, q, meas, params, data=data, jacobian=jac, ftol=0, xtol=0, gtol=0, max_iter=3)
         conv = tc.identify(chain, q, meas, params, data=data, jacobian=jac)
         runs[jac] = fixed, conv
-    (fa, ca), (fb, cb) = runs["fused"], runs["autograd"]
+    (fa, ca), (fb, cb) = runs["twist"], runs["autograd"]
     assert float(((fa.x - fb.x) / fa.scale).abs().max() / (fb.x / fb.scale).abs().max()) < 1e-12
     assert bool(ca.success.all() & cb.success.all())  # (xtol alone or with ftol: decided at rounding level)
     torch.testing.assert_close(ca.cost, cb.cost, rtol=1e-12, atol=0)
@@ -134,7 +135,7 @@ def test_models_with_terms_and_markers_identify_the_same(chain):
     meas = m.predict(q, x_true) + 3e-5 * torch.randn(24, 3, 3, generator=g, dtype=torch.float64)
     params = list(identifiable_parameters(m).kept)
     scale = column_scale(m, params, "extreme", n_poses=2000)  # eq. 33 units, fewer poses than identify's
-    a = tc.identify(m, q, meas, params, jacobian="fused", scale=scale, ftol=0, xtol=0, gtol=0, max_iter=3)
+    a = tc.identify(m, q, meas, params, jacobian="twist", scale=scale, ftol=0, xtol=0, gtol=0, max_iter=3)
     b = tc.identify(m, q, meas, params, jacobian="autograd", scale=scale, ftol=0, xtol=0, gtol=0, max_iter=3)
     za, zb = a.x / a.scale, b.x / b.scale
     assert float((za - zb).abs().max() / zb.abs().max()) < 1e-12
