@@ -237,9 +237,12 @@ def identify(
         return MM * r.flatten(1), J.reshape(x.shape[0], n_eq, P)
 
     x0 = e0[:, cols].clone()
+    at_x0 = []  # the data Jacobian at x0 when the scaling needed it: the solver's first call reuses it
     if scale is None:
-        J0 = data_jac(x0, slice(None))[1] / MM if scaling == "jac" else None
-        scale = column_scale(m, params, scaling, J=J0, data=data, seed=scaling_seed, dtype=dtype)
+        if scaling == "jac":
+            at_x0.append(data_jac(x0, slice(None)))
+        scale = column_scale(m, params, scaling, J=at_x0[0][1] / MM if at_x0 else None, data=data,
+                             seed=scaling_seed, dtype=dtype)
     scale = scale.to(dtype).expand(B, P)
     row_w = None
     if sample_weights is not None:
@@ -267,7 +270,7 @@ def identify(
 
     def jac(x, idx=None):
         sel = slice(None) if idx is None else idx
-        r, J = data_jac(x, sel)
+        r, J = at_x0.pop() if at_x0 and idx is None and torch.equal(x, x0) else data_jac(x, sel)
         if row_w is not None:
             r, J = r * row_w[sel], J * row_w[sel][..., None]
         if prior:

@@ -421,10 +421,13 @@ def least_squares(
         if acc.numel():
             r_new, J_new = j_at(x[acc], acc)
             njev[acc] += 1
-            r[acc] = r_new
-            J[acc] = J_new
-            JtJr[0][acc] = J_new.transpose(1, 2) @ J_new
-            JtJr[1][acc] = (J_new.transpose(1, 2) @ r_new[..., None])[..., 0]
+            JtJ_new = J_new.transpose(1, 2) @ J_new
+            Jtr_new = (J_new.transpose(1, 2) @ r_new[..., None])[..., 0]
+            if acc.numel() == B:  # every problem moved: take the new tensors, no copy
+                r, J, JtJr = r_new, J_new, (JtJ_new, Jtr_new)
+            else:
+                r[acc], J[acc] = r_new, J_new
+                JtJr[0][acc], JtJr[1][acc] = JtJ_new, Jtr_new
             bad = acc[~(_finite_rows(J_new) & torch.isfinite(r_new.sum(-1)))]
             status[bad] = int(Status.NONFINITE)
             active[bad] = False
