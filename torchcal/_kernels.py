@@ -226,36 +226,48 @@ def position_jacobian_autograd(chain: Chain, q, errors, batch, cols=None, with_j
                 inputs[k] = inputs[k].expand(batch).clone().requires_grad_(True)
                 leaves.append(inputs[k])
             owner.append(k)
-        out = stack_point(carry_point(chain, inputs), batch, dtype, device)
-        eye = out_scale * torch.eye(3, dtype=dtype, device=device).reshape((3,) + (1,) * len(batch) + (3,))
-        grads = torch.autograd.grad(out, leaves, grad_outputs=eye.expand((3,) + out.shape), is_grads_batched=True,
-                                    allow_unused=True)
-    grads = iter(torch.zeros((3,) + batch, dtype=dtype, device=device) if g is None else g for g in grads)
+        carried = carry_point(chain, inputs)
+        # one reverse pass per coordinate, each from a scalar (a tensor of cotangents would make
+        # autograd import sympy, 0.6 s of the first call in every process)
+        zero = torch.zeros(batch, dtype=dtype, device=device)
+        per_coord = []
+        for i, v in enumerate(carried):
+            if v is None or not v.requires_grad:
+                per_coord.append([None] * len(leaves))
+                continue
+            last = all(w is None or not w.requires_grad for w in carried[i + 1:])
+            per_coord.append(list(torch.autograd.grad(out_scale * v.sum(), leaves, retain_graph=not last,
+                                                      allow_unused=True)))
+        out = stack_point([None if v is None else v.detach() for v in carried], batch, dtype, device)
+    grads = iter(zip(*[[zero if g is None else g for g in gs] for gs in per_coord]))  # per leaf: 3 planes
     columns, joint_cols = {}, {}
     for k in owner:
         e = chain.elementaries[k]
         if e.is_rotation:
             gc, gs = next(grads), next(grads)
-            c, s = inputs[k]
-            col = gs * c.detach() - gc * s.detach()  # d/dv = cos d/dsin - sin d/dcos
+            c, s = (t.detach() for t in inputs[k])
+            col = [b * c - a * s for a, b in zip(gc, gs)]  # d/dv = cos d/dsin - sin d/dcos
         else:
-            col = next(grads)
+            col = list(next(grads))
         if e.error in wanted:
             columns[e.error] = col
         if with_joints and e.joint is not None:
-            joint_cols[e.joint] = col if e.direction == 1 else -col
+            joint_cols[e.joint] = col if e.direction == 1 else [-t for t in col]
     names = chain.error_names if cols is None else [chain.error_names[c] for c in cols]
     J = _columns_last([columns[n] for n in names])  # written once, contiguous (..., 3, P)
     if with_joints:
         Jq = _columns_last([joint_cols[j] for j in range(chain.n_joints)])
-        return out.detach(), J, Jq
-    return out.detach(), J
+        return out, J, Jq
+    return out, J
 
 
 def _columns_last(cols: list) -> torch.Tensor:
-    """``P`` columns ``(f, *batch)`` as one contiguous ``(*batch, f, P)``: whole columns stacked, then one
-    transposing copy (2x faster than stacking on a last axis, which interleaves every write)."""
-    J = torch.stack(cols, 0)
+    """``P`` columns, each ``f`` planes ``batch``, as one contiguous ``(*batch, f, P)``: whole planes
+    stacked, then one transposing copy (2x faster than stacking on a last axis, which interleaves
+    every write)."""
+    f = len(cols[0])
+    J = torch.stack([t for col in cols for t in col], 0)
+    J = J.view((len(cols), f) + J.shape[1:])
     nb = J.ndim - 2
     return J.permute(list(range(2, 2 + nb)) + [1, 0]).contiguous()
 
