@@ -11,6 +11,8 @@ from torchcal.identify import identify
 from torchcal.kinematics import Chain, Elementary, Link
 from torchcal.solve import Status, least_squares
 
+from .conftest import random_q
+
 PARAMS = tc.puma560_params("position")
 
 
@@ -199,3 +201,24 @@ def test_pose_data_identifies_the_tool_orientation(chain, true_errors):
     res = identify(chain, q, T, params, data="pose")
     assert bool(res.success[0])
     assert float((res.errors[0] - e).abs().max()) < 1e-9  # noise-free pose data: exact recovery of all 30
+
+
+def test_one_jacobian_for_a_shared_start_equals_one_per_problem(chain):
+    # a 2-D q and no per-problem errors0: identify takes one Jacobian at x0 for all problems;
+    # the same q given per problem takes B of them -- the same steps to rounding
+    params = tc.puma560_params("position")
+    q = random_q(chain, 32, seed=21)
+    truth = chain.errors_from_dict(tc.true_errors_si())
+    g = torch.Generator().manual_seed(22)
+    meas = tc.tcp_position(chain, q, truth) + 5e-5 * torch.randn(4, 32, 3, generator=g, dtype=torch.float64)
+    kw = dict(ftol=0, xtol=0, gtol=0, max_iter=3)
+    shared = tc.identify(chain, q, meas, params, **kw)
+    apart = tc.identify(chain, q.expand(4, 32, 6).clone(), meas, params, **kw)
+    z_s, z_a = shared.x / shared.scale, apart.x / apart.scale
+    assert float((z_s - z_a).abs().max() / z_a.abs().max()) < 1e-12
+    for scaling in ("jac", "extreme"):
+        a = tc.identify(chain, q, meas, params, scaling=scaling, return_jac=True)
+        b = tc.identify(chain, q.expand(4, 32, 6).clone(), meas, params, scaling=scaling, return_jac=True)
+        assert bool(a.success.all()) and torch.equal(a.status, b.status)
+        torch.testing.assert_close(a.cost, b.cost, rtol=1e-12, atol=0)
+        assert a.solver.jac.stride(0) != 0  # a real tensor, not the shared view

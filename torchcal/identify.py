@@ -171,6 +171,7 @@ def identify(
     if measured.ndim == len(tail) + 1:
         measured = measured.unsqueeze(0)
     B, N = measured.shape[:2]
+    shared_q = q.ndim == 2  # one pose set for every problem
     if q.ndim == 2:
         q = q.expand(B, *q.shape)
     if q.ndim != 3 or q.shape[:2] != (B, N) or q.shape[-1] != m.n_joints:
@@ -237,10 +238,19 @@ def identify(
         return MM * r.flatten(1), J.reshape(x.shape[0], n_eq, P)
 
     x0 = e0[:, cols].clone()
-    at_x0 = []  # the data Jacobian at x0 when the scaling needed it: the solver's first call reuses it
+    # every problem starts at the same model on the same poses: one Jacobian at x0 serves them all
+    shared_start = (shared_q and B > 1 and (errors0 is None or errors0.ndim == 1) and not bool(bad.any())
+                    and all(torch.as_tensor(v).ndim <= 1 for v in (context or {}).values()))
+
+    def start():
+        if shared_start:
+            return data_rows(x0, slice(None)), data_jac(x0[:1], slice(0, 1))[1].expand(B, -1, -1)
+        return data_jac(x0, slice(None))
+
+    at_x0 = []  # (rows, J) at x0: the scaling's and the solver's first call share it
     if scale is None:
         if scaling == "jac":
-            at_x0.append(data_jac(x0, slice(None)))
+            at_x0.append(start())
         scale = column_scale(m, params, scaling, J=at_x0[0][1] / MM if at_x0 else None, data=data,
                              seed=scaling_seed, dtype=dtype)
     scale = scale.to(dtype).expand(B, P)
@@ -268,9 +278,13 @@ def identify(
             r = torch.cat([r, sq[sel, None] * (x - x0[sel]) / scale[sel]], -1)
         return r
 
+    started = []
+
     def jac(x, idx=None):
         sel = slice(None) if idx is None else idx
-        r, J = at_x0.pop() if at_x0 and idx is None and torch.equal(x, x0) else data_jac(x, sel)
+        first = idx is None and not started and torch.equal(x, x0)
+        started.append(True)
+        r, J = (at_x0.pop() if at_x0 else start()) if first else data_jac(x, sel)
         if row_w is not None:
             r, J = r * row_w[sel], J * row_w[sel][..., None]
         if prior:

@@ -231,7 +231,9 @@ def least_squares(
             ``fun(x[idx], idx=idx)`` for the still active problems ``idx`` only (much cheaper
             once most problems have stopped); otherwise on the whole batch.
         x0: initial parameters, ``(B, P)``.
-        jac: ``x -> (r, J)`` with ``J (B, M, P)``; default :func:`autograd_jacobian` of ``fun``.
+        jac: ``x -> (r, J)`` with ``J (B, M, P)`` (it may be an expanded view, e.g. one Jacobian shared by
+            every problem; it is copied before the first per-problem update); default
+            :func:`autograd_jacobian` of ``fun``.
         method: ``"lm"`` (Levenberg-Marquardt) or ``"gn"`` (Gauss-Newton with a step-halving line
             search: a step that would raise the cost is never taken).
         scale: column scale, ``(P,)`` or ``(B, P)``: the solver works in ``z = x / scale``.
@@ -309,7 +311,11 @@ def least_squares(
 
     all_finite = bool(finite.all())
     J0, r0 = (J, r) if all_finite else (torch.nan_to_num(J), torch.nan_to_num(r))  # failed ones never run
-    JtJr = (J0.transpose(1, 2) @ J0, (J0.transpose(1, 2) @ r0[..., None])[..., 0])
+    if J0.stride(0) == 0 and B > 1:  # one Jacobian for every problem: one J^T J, and J^T r as one product
+        J1 = J0[0]
+        JtJr = ((J1.T @ J1).expand(B, P, P).clone(), r0 @ J1)
+    else:
+        JtJr = (J0.transpose(1, 2) @ J0, (J0.transpose(1, 2) @ r0[..., None])[..., 0])
     for it in range(max_iter):
         a = active.nonzero()[:, 0]  # only the active problems are computed
         if a.numel() == 0:
@@ -426,6 +432,8 @@ def least_squares(
             if acc.numel() == B:  # every problem moved: take the new tensors, no copy
                 r, J, JtJr = r_new, J_new, (JtJ_new, Jtr_new)
             else:
+                if J.stride(0) == 0:  # one Jacobian shared by every problem (identify's common start)
+                    J = J.contiguous()
                 r[acc], J[acc] = r_new, J_new
                 JtJr[0][acc], JtJr[1][acc] = JtJ_new, Jtr_new
             bad = acc[~(_finite_rows(J_new) & torch.isfinite(r_new.sum(-1)))]
@@ -449,5 +457,5 @@ def least_squares(
     deficient = converged & (rank < n_free)
     status[deficient] = int(Status.RANK_DEFICIENT)
     return SolverResult(x=x, cost=cost, status=status, n_iter=n_iter, nfev=nfev, njev=njev, rank=rank,
-                        n_free=n_free, mu=mu, singular_values=sv, cost_history=hist, jac=J if return_jac else None,
+                        n_free=n_free, mu=mu, singular_values=sv, cost_history=hist, jac=J.contiguous() if return_jac else None,
                         details=tuple(details))
