@@ -489,17 +489,16 @@ def rotate_cs(R: torch.Tensor, axis: int, c: torch.Tensor, s: torch.Tensor) -> t
     return torch.stack(cols, dim=-1)
 
 
-def _twists(specs, E, dtype, device, scale: float):
+def _twists(specs, E, dtype, device, scale: float) -> torch.Tensor:
     """Per robot, the unit twists ``xi = (u, d) (E, 6, n)`` of a segment's columns in the frame at
     its start -- a rotation about axis ``u`` through ``o`` is ``(u, o x u)``, a translation along ``u``
-    is ``(0, u)`` -- and the rotations' axes ``U (E, 3, n)`` (zero for translations); times ``scale``."""
+    is ``(0, u)`` -- times ``scale``."""
     zero = torch.zeros(3, dtype=dtype, device=device)
     us = torch.stack([u.expand(E, 3) for _, u, _ in specs], -1)  # (E, 3, n)
     rot = torch.tensor([o is not None for _, _, o in specs], dtype=dtype, device=device)
     os_ = torch.stack([(zero if o is None else o).expand(E, 3) for _, _, o in specs], -1)
-    U = us * rot
-    xi = torch.cat([U, torch.linalg.cross(os_, us, dim=-2) * rot + us * (1.0 - rot)], -2)
-    return (xi * scale, U * scale) if scale != 1.0 else (xi, U)
+    xi = torch.cat([us * rot, torch.linalg.cross(os_, us, dim=-2) * rot + us * (1.0 - rot)], -2)
+    return xi * scale if scale != 1.0 else xi
 
 
 def _canonical(q, errors, batch):
@@ -610,7 +609,7 @@ def twist_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool 
     only: one per robot. The world twist is ``Ad_G xi`` and the position column
     ``[p_G - p]_x R_G u + R_G d`` is linear in ``xi`` with the pose's ``3 x 6`` matrix
     ``[[p_G - p]_x R_G, R_G]``: one batched product per segment gives all of its columns for all
-    poses -- no per-column kernel, no stacking, no reverse pass.
+    poses -- no per-column kernel and no reverse pass.
 
     Args:
         q: ``(..., n_joints)``; errors: ``(..., n_params)`` (e.g. ``(B, 1, P)`` for ``B`` robots whose
@@ -640,7 +639,7 @@ def twist_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool 
     for start, specs in zip(starts, per_segment):
         if not specs:
             continue
-        xi, _ = _twists(specs, E, dtype, device, out_scale)
+        xi = _twists(specs, E, dtype, device, out_scale)
         if start is None:  # G is the robot's base frame
             one = torch.ones((), dtype=dtype, device=device).expand(E, N)
             RG = [[one if r == k else zero for k in range(3)] for r in range(3)]
