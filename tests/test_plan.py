@@ -186,3 +186,48 @@ def test_the_plan_cache_tells_chains_apart_by_value(scenario):
     b = plan_poses(moved, box, 8, seed=1)  # same name, other tool: planned anew, reaches the points
     assert not torch.equal(a.q, b.q)
     assert float((tc.tcp_position(moved, b.q) - b.points).norm(dim=-1).max()) < 1e-9
+
+
+def test_plans_are_read_back_from_the_disk_cache_by_a_later_process(tmp_path, monkeypatch):
+    import torchcal.plan as plan_module
+
+    monkeypatch.setenv("TORCHCAL_CACHE", str(tmp_path))
+    chain = tc.puma560()
+    box = tc.load_scenario().measurement_box("S2", "V1")
+    plan_module.clear_plan_cache()
+    first = tc.plan_poses(chain, box, 12, seed=3)
+    files = list((tmp_path / "plans").glob("*.pt"))
+    assert len(files) == 1
+    # a "later process": nothing in memory, and planning would fail -- the plan must come from disk
+    plan_module.clear_plan_cache()
+
+    def no_planning(*args, **kwargs):
+        raise AssertionError("planned again instead of reading the disk cache")
+
+    monkeypatch.setattr(plan_module, "_run_policies", no_planning)
+    again = tc.plan_poses(chain, box, 12, seed=3)
+    assert torch.equal(again.q, first.q) and torch.equal(again.points, first.points)
+    # another configuration is not served from that entry
+    plan_module.clear_plan_cache()
+    with pytest.raises(AssertionError, match="planned again"):
+        tc.plan_poses(chain, box, 12, seed=4)
+    monkeypatch.undo()
+
+
+def test_an_unreadable_disk_entry_is_recomputed_and_the_cache_can_be_switched_off(tmp_path, monkeypatch):
+    import torchcal.plan as plan_module
+
+    monkeypatch.setenv("TORCHCAL_CACHE", str(tmp_path))
+    chain = tc.puma560()
+    box = tc.load_scenario().measurement_box("S2", "V1")
+    plan_module.clear_plan_cache()
+    first = tc.plan_poses(chain, box, 10, seed=5)
+    (entry,) = (tmp_path / "plans").glob("*.pt")
+    entry.write_bytes(b"not a tensor file")
+    plan_module.clear_plan_cache()
+    assert torch.equal(tc.plan_poses(chain, box, 10, seed=5).q, first.q)  # recomputed, the same plan
+    off = tmp_path / "off"
+    monkeypatch.setenv("TORCHCAL_CACHE", "off")
+    plan_module.clear_plan_cache()
+    tc.plan_poses(chain, box, 10, seed=6)
+    assert not off.exists() and len(list((tmp_path / "plans").glob("*.pt"))) == 1

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import disk_cache
 from .errors import UnreachableError
 from . import _kernels as kernels
 from .kinematics import Chain
@@ -659,25 +660,48 @@ def _plan_key(chain: Chain, box: Box, m: int, seed: int, layers: int, max_redraw
     return chain, box, int(m), int(seed), int(layers), int(max_redraws)
 
 
+_PLAN_CODE = ("torchcal.plan", "torchcal.kinematics", "torchcal._kernels")  # what a plan is computed by
+
+
 def _cached(key: tuple) -> Plan | None:
-    """A copy of the cached plan of ``key`` (its tensors cloned: a caller may modify them), or None."""
+    """A copy of the remembered plan of ``key`` (its tensors cloned: a caller may modify them): from
+    this process, else from the disk cache (:mod:`torchcal.disk_cache`, written by an earlier process
+    running the same code); None if neither has it."""
     plan = _plan_cache.get(key)
     if plan is None:
-        return None
+        plan = _from_disk(key)
+        if plan is None:
+            return None
+        _plan_cache[key] = plan
     _plan_cache.move_to_end(key)
     return Plan(points=plan.points.clone(), q=plan.q.clone(), box=plan.box, seed=plan.seed)
 
 
+def _from_disk(key: tuple) -> Plan | None:
+    chain, box, m, seed = key[:4]
+    entry = disk_cache.load("plans", repr(key), _PLAN_CODE)
+    if entry is None:
+        return None
+    points, q = entry.get("points"), entry.get("q")
+    if not (isinstance(points, torch.Tensor) and isinstance(q, torch.Tensor) and points.dtype == q.dtype == torch.float64
+            and points.shape == (m, 3) and q.shape == (m, chain.n_joints) and bool(torch.isfinite(q).all())):
+        return None
+    return Plan(points=points, q=q, box=box, seed=seed)
+
+
 def _remember(key: tuple, plan: Plan) -> Plan:
-    """Store a copy of ``plan`` under ``key`` (least recently used plans dropped) and return ``plan``."""
+    """Store a copy of ``plan`` under ``key`` (least recently used plans dropped; and on disk) and
+    return ``plan``."""
     _plan_cache[key] = Plan(points=plan.points.clone(), q=plan.q.clone(), box=plan.box, seed=plan.seed)
     while len(_plan_cache) > _PLAN_CACHE_SIZE:
         _plan_cache.popitem(last=False)
+    disk_cache.save("plans", repr(key), _PLAN_CODE, {"points": plan.points, "q": plan.q})
     return plan
 
 
 def clear_plan_cache() -> None:
-    """Forget every plan :func:`plan_poses` and :func:`plan_many` remembered in this process."""
+    """Forget every plan :func:`plan_poses` and :func:`plan_many` remembered in this process (the disk
+    cache stays: switch it off with ``TORCHCAL_CACHE=off``, see :mod:`torchcal.disk_cache`)."""
     _plan_cache.clear()
 
 
@@ -689,8 +713,9 @@ def plan_poses(chain: Chain, box: Box, m: int, *, seed: int = 0, layers: int = 4
 
     A point whose drawn wrist angles admit no valid arm configuration gets new wrist angles, up
     to ``max_redraws`` times (the point itself never moves); all draws come from one generator
-    seeded with ``seed``, so the plan is reproducible. Plans are remembered per process, keyed by
-    all of the above (:func:`clear_plan_cache`); a repeated call returns a copy of the same plan.
+    seeded with ``seed``, so the plan is reproducible. Plans are remembered, keyed by all of the
+    above, per process (:func:`clear_plan_cache`) and on disk for later processes running the same
+    code (:mod:`torchcal.disk_cache`); a repeated call returns a copy of the same plan.
 
     Raises:
         UnreachableError: listing every point (index, mm) still without a valid configuration.
@@ -715,6 +740,8 @@ def plan_many(chain: Chain, requests: Sequence[tuple[Box, int, int]], *, layers:
             box, m, seed = requests[i]
             pts = box_surface_points(box, m, layers)
             plans[i] = _remember(keys[i], Plan(points=pts, q=plan_poses_generic(chain, pts, seed=seed), box=box, seed=seed))
+        return plans
+    if not todo:
         return plans
     points = {i: box_surface_points(requests[i][0], requests[i][1], layers) for i in todo}
     with one_thread():

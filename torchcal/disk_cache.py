@@ -1,0 +1,86 @@
+"""Results kept on disk between processes, keyed by their configuration and by the code that made them.
+
+A command-line run starts a new process every time; what it recomputes from the same configuration
+(a campaign's measurement and evaluation plans, say) can be read back instead. An entry is a dict of
+tensors in one file named by the SHA-256 of ``(namespace, key, fingerprint)``, where the fingerprint
+hashes the source of the modules that compute it and the torch version: edit the code and the old
+entries are never read again. Writes are atomic (a temporary file, then a rename), so concurrent
+processes see a whole entry or none; an entry that cannot be read is ignored and recomputed.
+
+Where: ``$TORCHCAL_CACHE`` if set (``off``, ``0`` or empty disables the cache), else
+``$XDG_CACHE_HOME/torchcal`` or ``~/.cache/torchcal``. Nothing here knows what it stores.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+__all__ = ["cache_dir", "load", "save"]
+
+log = logging.getLogger("torchcal")
+
+_OFF = {"", "0", "off", "false", "no"}
+
+
+def cache_dir() -> Path | None:
+    """The cache folder, or None when ``$TORCHCAL_CACHE`` switches the cache off."""
+    env = os.environ.get("TORCHCAL_CACHE")
+    if env is not None:
+        return None if env.strip().lower() in _OFF else Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "torchcal"
+
+
+def _fingerprint(modules) -> str:
+    h = hashlib.sha256(torch.__version__.encode())
+    for name in modules:
+        h.update(Path(sys.modules[name].__file__).read_bytes())
+    return h.hexdigest()
+
+
+def _path(namespace: str, key: str, modules) -> Path | None:
+    root = cache_dir()
+    if root is None:
+        return None
+    digest = hashlib.sha256(f"{namespace}\0{key}\0{_fingerprint(modules)}".encode()).hexdigest()
+    return root / namespace / f"{digest}.pt"
+
+
+def load(namespace: str, key: str, modules) -> dict | None:
+    """The tensors saved under ``key`` by the same code (``modules``: the names of the modules that
+    compute them, e.g. ``("torchcal.plan",)``), or None (absent, unreadable, or the cache is off)."""
+    path = _path(namespace, key, modules)
+    if path is None or not path.is_file():
+        return None
+    try:
+        entry = torch.load(path, weights_only=True)
+    except Exception as exc:  # a truncated or foreign file: recompute
+        log.debug("cache entry %s unreadable (%s); recomputing", path, exc)
+        return None
+    return entry if isinstance(entry, dict) else None
+
+
+def save(namespace: str, key: str, modules, tensors: dict) -> None:
+    """Keep ``tensors`` (a dict of tensors) under ``key``; a folder that cannot be written is skipped."""
+    path = _path(namespace, key, modules)
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as f:
+            tmp = Path(f.name)
+        torch.save({k: v.detach().cpu().clone() for k, v in tensors.items()}, tmp)
+        os.replace(tmp, path)
+    except OSError as exc:
+        log.debug("cache entry %s not written (%s)", path, exc)
+        try:
+            tmp.unlink()
+        except (OSError, UnboundLocalError):
+            pass
