@@ -188,16 +188,20 @@ def test_the_plan_cache_tells_chains_apart_by_value(scenario):
     assert float((tc.tcp_position(moved, b.q) - b.points).norm(dim=-1).max()) < 1e-9
 
 
-def test_plans_are_read_back_from_the_disk_cache_by_a_later_process(tmp_path, monkeypatch):
+@pytest.fixture
+def disk_planned(tmp_path, monkeypatch):
+    """A disk cache in ``tmp_path``, an empty in-process cache, the PUMA and its S2V1 box."""
     import torchcal.plan as plan_module
 
     monkeypatch.setenv("TORCHCAL_CACHE", str(tmp_path))
-    chain = tc.puma560()
-    box = tc.load_scenario().measurement_box("S2", "V1")
     plan_module.clear_plan_cache()
+    return plan_module, tc.puma560(), tc.load_scenario().measurement_box("S2", "V1")
+
+
+def test_plans_are_read_back_from_the_disk_cache_by_a_later_process(disk_planned, tmp_path, monkeypatch):
+    plan_module, chain, box = disk_planned
     first = tc.plan_poses(chain, box, 12, seed=3)
-    files = list((tmp_path / "plans").glob("*.pt"))
-    assert len(files) == 1
+    assert len(list((tmp_path / "plans").glob("*.pt"))) == 1
     # a "later process": nothing in memory, and planning would fail -- the plan must come from disk
     plan_module.clear_plan_cache()
 
@@ -211,23 +215,17 @@ def test_plans_are_read_back_from_the_disk_cache_by_a_later_process(tmp_path, mo
     plan_module.clear_plan_cache()
     with pytest.raises(AssertionError, match="planned again"):
         tc.plan_poses(chain, box, 12, seed=4)
-    monkeypatch.undo()
 
 
-def test_an_unreadable_disk_entry_is_recomputed_and_the_cache_can_be_switched_off(tmp_path, monkeypatch):
-    import torchcal.plan as plan_module
-
-    monkeypatch.setenv("TORCHCAL_CACHE", str(tmp_path))
-    chain = tc.puma560()
-    box = tc.load_scenario().measurement_box("S2", "V1")
-    plan_module.clear_plan_cache()
+def test_an_unreadable_disk_entry_is_recomputed_and_the_cache_can_be_switched_off(disk_planned, tmp_path,
+                                                                                  monkeypatch):
+    plan_module, chain, box = disk_planned
     first = tc.plan_poses(chain, box, 10, seed=5)
     (entry,) = (tmp_path / "plans").glob("*.pt")
     entry.write_bytes(b"not a tensor file")
     plan_module.clear_plan_cache()
     assert torch.equal(tc.plan_poses(chain, box, 10, seed=5).q, first.q)  # recomputed, the same plan
-    off = tmp_path / "off"
     monkeypatch.setenv("TORCHCAL_CACHE", "off")
     plan_module.clear_plan_cache()
     tc.plan_poses(chain, box, 10, seed=6)
-    assert not off.exists() and len(list((tmp_path / "plans").glob("*.pt"))) == 1
+    assert len(list((tmp_path / "plans").glob("*.pt"))) == 1  # nothing written with the cache off
