@@ -216,9 +216,14 @@ def test_one_jacobian_for_a_shared_start_equals_one_per_problem(chain):
     apart = tc.identify(chain, q.expand(4, 32, 6).clone(), meas, params, **kw)
     z_s, z_a = shared.x / shared.scale, apart.x / apart.scale
     assert float((z_s - z_a).abs().max() / z_a.abs().max()) < 1e-12
+    # problem 0 measured exactly at the nominal model: it stops at x0 (gtol) while the others move,
+    # so the solver updates a subset of the shared Jacobian (its copy-before-write path)
+    meas = meas.clone()
+    meas[0] = tc.tcp_position(chain, q)
     for scaling in ("jac", "extreme"):
         a = tc.identify(chain, q, meas, params, scaling=scaling, return_jac=True)
         b = tc.identify(chain, q.expand(4, 32, 6).clone(), meas, params, scaling=scaling, return_jac=True)
-        assert bool(a.success.all()) and torch.equal(a.status, b.status)
-        torch.testing.assert_close(a.cost, b.cost, rtol=1e-12, atol=0)
-        assert a.solver.jac.stride(0) != 0  # a real tensor, not the shared view
+        assert int(a.solver.n_iter[0]) == 0 and bool((a.solver.n_iter[1:] > 0).all())
+        assert bool(a.success[1:].all()) and torch.equal(a.status, b.status)
+        torch.testing.assert_close(a.cost, b.cost, rtol=1e-12, atol=1e-30)
+        torch.testing.assert_close(a.solver.jac, b.solver.jac, rtol=0, atol=1e-9)

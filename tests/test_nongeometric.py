@@ -114,3 +114,19 @@ def test_gravity_basis_memo_equals_a_fresh_computation(chain):
     assert b.requires_grad
     b.sum().backward()
     assert qg.grad is not None and torch.isfinite(qg.grad).all()
+
+
+def test_gravity_basis_memo_hands_out_copies_and_follows_the_term():
+    import torchcal as tc
+    from torchcal.nongeometric import GravityCompliance
+
+    chain = tc.puma560()
+    term = GravityCompliance(chain)
+    q = tc.random_configurations(chain, 5, torch.Generator().manual_seed(2))
+    first = term.basis(q)
+    fresh = term._basis(q)
+    first.mul_(0.0)  # a caller modifying its basis must not change the next one
+    torch.testing.assert_close(term.basis(q.clone()), fresh, rtol=0, atol=0)
+    term.gravity = (0.0, -1.0, 0.0)  # another term: computed afresh, not the remembered basis
+    assert not torch.allclose(term.basis(q), fresh)
+    torch.testing.assert_close(term.basis(q), term._basis(q), rtol=0, atol=0)

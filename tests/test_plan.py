@@ -158,7 +158,8 @@ def test_scheduled_pick_equals_the_seed_loop(scenario, region, seed):
         assert torch.equal(got.nan_to_num(7.0), want.nan_to_num(7.0))
 
 
-def test_plans_are_cached_by_their_configuration_and_returned_as_copies(scenario):
+def test_plans_are_cached_by_their_configuration_and_returned_as_copies(scenario, monkeypatch):
+    monkeypatch.setenv("TORCHCAL_CACHE", "off")  # after clear_plan_cache a plan is planned again
     chain = scenario.chain()
     box = scenario.measurement_box("S2", "V1")
     clear_plan_cache()
@@ -229,3 +230,27 @@ def test_an_unreadable_disk_entry_is_recomputed_and_the_cache_can_be_switched_of
     plan_module.clear_plan_cache()
     tc.plan_poses(chain, box, 10, seed=6)
     assert len(list((tmp_path / "plans").glob("*.pt"))) == 1  # nothing written with the cache off
+
+
+def test_a_cache_that_cannot_be_written_loses_nothing(disk_planned, tmp_path, monkeypatch):
+    # a full or read-only disk makes torch.save raise RuntimeError: the plan is still returned
+    import torchcal.disk_cache as disk_cache
+
+    plan_module, chain, box = disk_planned
+
+    def full_disk(obj, f, *args, **kwargs):
+        raise RuntimeError("unexpected pos 704 vs 598")
+
+    monkeypatch.setattr(disk_cache.torch, "save", full_disk)
+    plan = tc.plan_poses(chain, box, 8, seed=7)
+    assert plan.q.shape == (8, 6)
+    assert list((tmp_path / "plans").glob("*")) == []  # no entry, no temporary file left
+
+
+def test_boxes_and_chains_built_with_lists_plan_and_cache(scenario):
+    chain = scenario.chain()
+    listed = tc.Chain(list(chain.links), [list(l) for l in chain.joint_limits], name=chain.name)
+    box = scenario.measurement_box("S2", "V1")
+    as_lists = Box(list(box.lo), list(box.hi), box.name)
+    assert listed == chain and hash(listed) == hash(chain) and as_lists == box
+    assert torch.equal(plan_poses(listed, as_lists, 8, seed=1).q, plan_poses(chain, box, 8, seed=1).q)

@@ -50,13 +50,19 @@ def scenario():
     return load_scenario()
 
 
-def test_run_campaign_restores_the_thread_count_and_its_numbers_do_not_depend_on_it(scenario):
+def test_run_campaign_restores_the_thread_count_and_its_numbers_do_not_depend_on_it(scenario, monkeypatch):
+    import torchcal.campaign as campaign_module
     from torchcal.campaign import run_campaign
     from torchcal.scenario import CampaignConfig
 
     cfg = CampaignConfig(trials=3, eval_regions=("E2",))
     n = torch.get_num_threads()
     a = run_campaign(scenario, cfg)
+    assert torch.get_num_threads() == n
+    with monkeypatch.context() as mp:  # restored when the campaign fails half-way, too
+        mp.setattr(campaign_module, "_draw_trials", lambda *args, **kwargs: (_ for _ in ()).throw(RuntimeError("x")))
+        with pytest.raises(RuntimeError):
+            run_campaign(scenario, cfg)
     assert torch.get_num_threads() == n
     torch.set_num_threads(1)
     try:
@@ -67,10 +73,12 @@ def test_run_campaign_restores_the_thread_count_and_its_numbers_do_not_depend_on
     assert a.prediction.equals(b.prediction)
 
 
-def test_campaign_plans_are_the_plans_planned_one_by_one(scenario):
+def test_campaign_plans_are_the_plans_planned_one_by_one(scenario, monkeypatch):
     from torchcal.campaign import campaign_plans
     from torchcal.plan import clear_plan_cache, plan_poses
     from torchcal.scenario import CampaignConfig, load_scenario
+
+    monkeypatch.setenv("TORCHCAL_CACHE", "off")  # "one by one" must plan again, not read the disk
 
     sc = load_scenario()  # a fresh scenario: its own plan cache is empty
     clear_plan_cache()

@@ -87,11 +87,12 @@ def test_end_frames_equal_the_elementary_products(name):
     chain = CHAINS[name]()
     q, e = _inputs(chain, (3, 4), (3, 1), seed=2)
     R, p = kernels.compose(chain, q, e)
-    F = tc.forward_kinematics(chain, q, e)  # 4x4 products of every elementary, independent of the kernels
+    # the frames applied one elementary at a time, per pose (independent of the per-segment planes)
     Rs, ps, (R_ref, p_ref) = kernels.elementary_frames(chain, q, e)
     torch.testing.assert_close(R, R_ref, rtol=0, atol=1e-14)
     torch.testing.assert_close(p, p_ref, rtol=0, atol=1e-14)
-    torch.testing.assert_close(p, F[..., :3, 3], rtol=0, atol=1e-14)
+    # and the carried point (a third formulation)
+    torch.testing.assert_close(p, kernels.tcp(chain, q, e), rtol=0, atol=1e-14)
 
 
 @pytest.mark.parametrize("data", ["position", "pose"])

@@ -57,30 +57,38 @@ def load(namespace: str, key: str, modules) -> dict | None:
     """The tensors saved under ``key`` by the same code (``modules``: the names of the modules that
     compute them, e.g. ``("torchcal.plan",)``), or None (absent, unreadable, or the cache is off)."""
     path = _path(namespace, key, modules)
-    if path is None or not path.is_file():
+    if path is None:
         return None
     try:
+        if not path.is_file():
+            return None
         entry = torch.load(path, weights_only=True)
-    except Exception as exc:  # a truncated or foreign file: recompute
+    except Exception as exc:  # a folder we may not enter, a truncated or foreign file: recompute
         log.debug("cache entry %s unreadable (%s); recomputing", path, exc)
         return None
     return entry if isinstance(entry, dict) else None
 
 
 def save(namespace: str, key: str, modules, tensors: dict) -> None:
-    """Keep ``tensors`` (a dict of tensors) under ``key``; a folder that cannot be written is skipped."""
+    """Keep ``tensors`` (a dict of tensors) under ``key``. Nothing is lost when it cannot be written (a
+    read-only or full disk: torch.save then raises RuntimeError, not OSError): the entry is skipped and
+    its temporary file removed."""
     path = _path(namespace, key, modules)
     if path is None:
         return
+    tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as f:
             tmp = Path(f.name)
         torch.save({k: v.detach().cpu().clone() for k, v in tensors.items()}, tmp)
         os.replace(tmp, path)
-    except OSError as exc:
+        tmp = None
+    except Exception as exc:
         log.debug("cache entry %s not written (%s)", path, exc)
-        try:
-            tmp.unlink()
-        except (OSError, UnboundLocalError):
-            pass
+    finally:
+        if tmp is not None:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass

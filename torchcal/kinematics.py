@@ -162,6 +162,9 @@ class Link:
     name: str
     elementaries: tuple[Elementary, ...]
 
+    def __post_init__(self):
+        object.__setattr__(self, "elementaries", tuple(self.elementaries))  # a list works too (and hashes)
+
 
 @dataclass(frozen=True)
 class Chain:
@@ -184,6 +187,10 @@ class Chain:
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
+        # lists work too: stored as tuples, so that a chain compares and hashes by value
+        object.__setattr__(self, "links", tuple(self.links))
+        if self.joint_limits is not None:
+            object.__setattr__(self, "joint_limits", tuple(tuple(float(v) for v in l) for l in self.joint_limits))
         joints = [e.joint for e in self.elementaries if e.joint is not None]
         if sorted(joints) != list(range(len(joints))):
             raise ValueError(

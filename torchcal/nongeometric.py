@@ -267,8 +267,8 @@ class _BasisMemo:
     alias an entry; the stored basis is read-only by contract (callers combine it, never write
     into it). Tensors that carry autograd or functorch state are never memoised."""
 
-    def __init__(self, size: int = 4):
-        self.size = size
+    def __init__(self, size: int = 4, owner=None):
+        self.size, self.owner = size, owner  # owner: what the stored results were computed for
         self.entries: list[tuple[torch.Tensor, torch.Tensor]] = []
 
     @staticmethod
@@ -284,10 +284,10 @@ class _BasisMemo:
             if k.shape == q.shape and k.dtype == q.dtype and k.device == q.device and torch.equal(k, q):
                 if i:
                     self.entries.insert(0, self.entries.pop(i))
-                return v
+                return v.clone()  # a caller may modify what it gets
         out = compute(q)
         if self.plain(out):
-            self.entries.insert(0, (q.detach().clone(), out))
+            self.entries.insert(0, (q.detach().clone(), out.clone()))
             del self.entries[self.size:]
         return out
 
@@ -356,7 +356,10 @@ class GravityCompliance:
     def basis(self, q: torch.Tensor) -> torch.Tensor:
         """``(..., n_joints, P)``: joint deflection per unit parameter, rad (memoised by the value of
         ``q (..., n)``: the solver asks again at the same readings every iteration)."""
-        memo = self.__dict__.setdefault("_memo", _BasisMemo())
+        defined_by = (self.chain, tuple(float(v) for v in self.gravity))  # a changed term computes afresh
+        memo = self.__dict__.get("_memo")
+        if memo is None or memo.owner != defined_by:
+            memo = self.__dict__["_memo"] = _BasisMemo(owner=defined_by)
         return memo.get(q, self._basis)
 
     def _basis(self, q: torch.Tensor) -> torch.Tensor:

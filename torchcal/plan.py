@@ -44,6 +44,8 @@ class Box:
     name: str = ""
 
     def __post_init__(self):
+        object.__setattr__(self, "lo", tuple(float(v) for v in self.lo))  # lists work too (and hash)
+        object.__setattr__(self, "hi", tuple(float(v) for v in self.hi))
         for k, a, b in zip("xyz", self.lo, self.hi):
             if not (math.isfinite(a) and math.isfinite(b)) or not a < b:
                 raise ValueError(f"Box {self.name!r}: {k}min must be < {k}max, got {a} >= {b}" if math.isfinite(a)
