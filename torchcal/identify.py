@@ -283,7 +283,7 @@ def identify(
     def jac(x, idx=None):
         sel = slice(None) if idx is None else idx
         first = idx is None and not started and torch.equal(x, x0)
-        started.append(True)
+        started[:] = [True]
         r, J = (at_x0.pop() if at_x0 else start()) if first else data_jac(x, sel)
         if row_w is not None:
             r, J = r * row_w[sel], J * row_w[sel][..., None]

@@ -229,7 +229,8 @@ def least_squares(
         fun: residuals, ``x (B, P) -> r (B, M)``; problem ``b`` may depend only on ``x[b]``.
             If ``fun`` and ``jac`` both accept a keyword ``idx``, they are called as
             ``fun(x[idx], idx=idx)`` for the still active problems ``idx`` only (much cheaper
-            once most problems have stopped); otherwise on the whole batch.
+            once most problems have stopped; ``idx=None`` while every problem is active);
+            otherwise on the whole batch.
         x0: initial parameters, ``(B, P)``.
         jac: ``x -> (r, J)`` with ``J (B, M, P)`` (it may be an expanded view, e.g. one Jacobian shared by
             every problem; it is copied before the first per-problem update); default
