@@ -29,14 +29,26 @@ def broadcast_shapes(*shapes) -> torch.Size:
 
 def rotate(R: torch.Tensor, axis: int, v: torch.Tensor) -> torch.Tensor:
     """``R @ Rot_axis(v)`` by mixing two columns; R (..., 3, 3), v (...)."""
+    return rotate_cs(R, axis, torch.cos(v), torch.sin(v))
+
+
+def rotate_cs(R: torch.Tensor, axis: int, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """:func:`rotate` with the cosine and sine of the angle given, ``(...)`` each."""
     i, j = (axis + 1) % 3, (axis + 2) % 3
-    c, s = torch.cos(v)[..., None], torch.sin(v)[..., None]
+    c, s = c[..., None], s[..., None]
     ci, cj = R[..., :, i], R[..., :, j]
-    new_i = c * ci + s * cj
-    new_j = c * cj - s * ci
     cols = [None, None, None]
-    cols[axis], cols[i], cols[j] = R[..., :, axis].expand(new_i.shape), new_i, new_j
+    cols[i], cols[j] = c * ci + s * cj, c * cj - s * ci
+    cols[axis] = R[..., :, axis].expand(cols[i].shape)
     return torch.stack(cols, dim=-1)
+
+
+def jacobian_method(method: str, pose: bool) -> str:
+    """The kernel ``method`` names: ``"auto"`` is the faster one for the rows -- twists for poses, the
+    carried point's reverse passes for positions (benchmarks/bench_jacobian.py)."""
+    if method == "auto":
+        return "twist" if pose else "autograd"
+    return method
 
 
 def apply(R, p, e: Elementary, v):
@@ -365,8 +377,7 @@ def tcp_and_jacobian_unchecked(chain: Chain, q, errors, cols, method="auto", pos
     """:func:`tcp_and_jacobian` without input checks; ``cols`` are column indices; the Jacobian is
     multiplied by ``out_scale``."""
     batch = broadcast_shapes(q.shape[:-1], errors.shape[:-1])
-    if method == "auto":  # the faster kernel for the rows (measured: benchmarks/bench_jacobian.py)
-        method = "twist" if pose else "autograd"
+    method = jacobian_method(method, pose)
     if method == "twist":
         return twist_jacobian(chain, q, errors, batch, cols, pose=pose, out_scale=out_scale)
     if method == "autograd" and not pose:
@@ -476,17 +487,6 @@ def _segment_columns(chain: Chain, vals, cos, sin, fixed, joint_k, wanted, with_
         else:
             p = p + R[:, :, e.axis] * vals[:, k, None]
     return (None if R is None else (R, p)), specs
-
-
-def rotate_cs(R: torch.Tensor, axis: int, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-    """:func:`rotate` with the cosine and sine of the angle given, ``(...)`` each."""
-    i, j = (axis + 1) % 3, (axis + 2) % 3
-    c, s = c[..., None], s[..., None]
-    ci, cj = R[..., :, i], R[..., :, j]
-    cols = [None, None, None]
-    cols[i], cols[j] = c * ci + s * cj, c * cj - s * ci
-    cols[axis] = R[..., :, axis].expand(cols[i].shape)
-    return torch.stack(cols, dim=-1)
 
 
 def _twists(specs, E, dtype, device, scale: float) -> torch.Tensor:

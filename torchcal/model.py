@@ -249,8 +249,7 @@ class CalibrationModel:
         to rounding."""
         if method not in ("auto", "twist", "autograd"):
             raise ValueError(f"method must be 'auto', 'twist' or 'autograd', got {method!r}")
-        if method == "auto":
-            method = "twist" if self.kind == "pose" else "autograd"
+        method = kernels.jacobian_method(method, self.kind == "pose")
         cols = list(range(self.n_params)) if cols is None else list(cols)
         B, N = q.shape[:2]
         frame_idx, frame_pos, marker_pos, marker_idx, term_idx = self._layout
