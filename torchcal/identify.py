@@ -247,11 +247,11 @@ def identify(
             return data_rows(x0, slice(None)), data_jac(x0[:1], slice(0, 1))[1].expand(B, -1, -1)
         return data_jac(x0, slice(None))
 
-    at_x0 = []  # (rows, J) at x0: the scaling's and the solver's first call share it
+    at_x0 = None  # (rows, J) at x0: the scaling's, and the solver's first
     if scale is None:
         if scaling == "jac":
-            at_x0.append(start())
-        scale = column_scale(m, params, scaling, J=at_x0[0][1] / MM if at_x0 else None, data=data,
+            at_x0 = start()
+        scale = column_scale(m, params, scaling, J=at_x0[1] / MM if at_x0 is not None else None, data=data,
                              seed=scaling_seed, dtype=dtype)
     scale = scale.to(dtype).expand(B, P)
     row_w = None
@@ -278,20 +278,20 @@ def identify(
             r = torch.cat([r, sq[sel, None] * (x - x0[sel]) / scale[sel]], -1)
         return r
 
-    started = []
-
-    def jac(x, idx=None):
-        sel = slice(None) if idx is None else idx
-        first = idx is None and not started and torch.equal(x, x0)
-        started[:] = [True]
-        r, J = (at_x0.pop() if at_x0 else start()) if first else data_jac(x, sel)
+    def weighted(x, sel, r, J):  # the data rows and their Jacobian, sample weights and prior rows added
         if row_w is not None:
             r, J = r * row_w[sel], J * row_w[sel][..., None]
         if prior:
             r = torch.cat([r, sq[sel, None] * (x - x0[sel]) / scale[sel]], -1)
             J = torch.cat([J, torch.diag_embed(sq[sel, None] / scale[sel])], -2)
         return r, J
-    res = least_squares(fun, x0, jac, method=method, scale=scale, mask=free, **solver_options)
+
+    def jac(x, idx=None):
+        sel = slice(None) if idx is None else idx
+        return weighted(x, sel, *data_jac(x, sel))
+
+    initial = weighted(x0, slice(None), *(at_x0 if at_x0 is not None else start()))
+    res = least_squares(fun, x0, jac, initial=initial, method=method, scale=scale, mask=free, **solver_options)
     errors = _full_errors(e0, cols, res.x)
     r = data_rows(res.x, slice(None)) / MM
     rows = r.reshape(B, N, f)

@@ -207,6 +207,7 @@ def least_squares(
     x0: torch.Tensor,
     jac: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None,
     *,
+    initial: tuple[torch.Tensor, torch.Tensor] | None = None,
     method: str = "lm",
     scale: torch.Tensor | None = None,
     mask: torch.Tensor | None = None,
@@ -235,6 +236,8 @@ def least_squares(
         jac: ``x -> (r, J)`` with ``J (B, M, P)`` (it may be an expanded view, e.g. one Jacobian shared by
             every problem; it is copied before the first per-problem update); default
             :func:`autograd_jacobian` of ``fun``.
+        initial: ``(r, J)`` at ``x0`` when the caller has them (e.g. from its scaling); default
+            ``jac(x0)``.
         method: ``"lm"`` (Levenberg-Marquardt) or ``"gn"`` (Gauss-Newton with a step-halving line
             search: a step that would raise the cost is never taken).
         scale: column scale, ``(P,)`` or ``(B, P)``: the solver works in ``z = x / scale``.
@@ -272,7 +275,7 @@ def least_squares(
     eyeP = torch.eye(P, dtype=dtype, device=device)
 
     x = x0.detach().clone()
-    r, J = jac(x)
+    r, J = jac(x) if initial is None else initial
     if r.ndim != 2 or r.shape[0] != B:
         raise ShapeError(f"fun must return residuals of shape (B={B}, M), got {tuple(r.shape)}")
     M = r.shape[1]
