@@ -15,6 +15,7 @@ import torch
 
 import torchcal as tc
 from torchcal.cli import main
+from torchcal.plan import one_thread
 
 HEADER = "q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg"
 
@@ -22,10 +23,8 @@ HEADER = "q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg"
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
     """The problems here are tiny: one thread avoids oversubscription on a shared machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with one_thread():
+        yield
 
 
 def _csv(tmp_path, text, name="poses.csv"):

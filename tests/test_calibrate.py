@@ -18,6 +18,7 @@ from torchcal.calibrate import calibrate
 from torchcal.evaluate import evaluate
 from torchcal.kinematics import forward_kinematics
 from torchcal.measurements import Measurements
+from torchcal.plan import one_thread
 from torchcal.readers import read_ipa, read_mocap, write_ipa, write_mocap
 from torchcal.readers.ipa import UR10_JOINTS
 from torchcal.readers.mocap import TIAGO_JOINTS
@@ -85,10 +86,8 @@ def chain_errors_of(cal, chain):
 @pytest.fixture(scope="module", autouse=True)
 def _one_thread():
     """Small problems: one intra-op thread is as fast and does not collapse when the cores are shared."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with one_thread():
+        yield
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,7 @@ import torch
 
 from torchcal.cli import main
 from torchcal.design import criterion_values, draw_candidates, select_from_blocks, select_poses
+from torchcal.plan import one_thread
 
 UR10_DH = "data/real/ipa_ur10/ur10_cb3_dh.json"
 SERIES_C = "data/real/ipa_ur10/Series_C/measurements_random_poses.csv"
@@ -18,10 +19,8 @@ SERIES_C = "data/real/ipa_ur10/Series_C/measurements_random_poses.csv"
 
 @pytest.fixture(autouse=True)
 def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    with one_thread():
+        yield
 
 
 @pytest.fixture(scope="module")
