@@ -153,14 +153,24 @@ def register_pose(flange: torch.Tensor, measured: torch.Tensor, tool0: torch.Ten
         if tool.shape != (4, 4):
             raise ShapeError(f"tool0 must have shape (4, 4) (a homogeneous frame), got {tuple(tool.shape)}")
     p_meas = measured[:, :3, 3]
-    best = None
-    for _ in range(max(1, max_rounds)):
+
+    def step(tool):
         R, _ = kabsch((flange @ tool)[:, :3, 3], p_meas)
         t, _ = _joint_translation(flange, R, p_meas[:, None, :])
         T_ib = _frame(R, t)
         X = _inv(flange) @ _inv(T_ib) @ measured
         tool = _frame(average_rotation(X[:, :3, :3]), X[:, :3, 3].mean(0))
-        rms = _rms((T_ib @ flange @ tool)[:, :3, 3] - p_meas)
+        return _rms((T_ib @ flange @ tool)[:, :3, 3] - p_meas), T_ib, tool
+
+    return _alternate(step, tool, max_rounds)
+
+
+def _alternate(step, start, max_rounds: int):
+    """Alternate ``step(tool) -> (rms, T_ib, tool)`` from ``start`` until the rms stops falling (relative
+    1e-9) or ``max_rounds`` (at least 1); returns ``(T_ib, tool)`` of the lowest rms."""
+    best, tool = None, start
+    for _ in range(max(1, max_rounds)):
+        rms, T_ib, tool = step(tool)
         if best is not None and rms >= best[0] * (1 - 1e-9):
             if rms < best[0]:
                 best = (rms, T_ib, tool)
@@ -227,15 +237,11 @@ def register_points(flange: torch.Tensor, measured: torch.Tensor, tool0: torch.T
             raise ShapeError(f"tool0 must have shape ({K}, 3) (one point per measured marker), got "
                              f"{tuple(markers.shape)}")
     y = measured.reshape(-1, 3)
-    best = None
-    for _ in range(max(1, max_rounds)):
+
+    def step(markers):
         R, _ = kabsch(_predict(torch.eye(4, dtype=_DT), flange, markers).reshape(-1, 3), y)
         t, markers = _joint_translation(flange, R, measured)
         T_ib = _frame(R, t)
-        rms = _rms(_predict(T_ib, flange, markers) - measured)
-        if best is not None and rms >= best[0] * (1 - 1e-9):
-            if rms < best[0]:
-                best = (rms, T_ib, markers)
-            break
-        best = (rms, T_ib, markers)
-    return best[1], best[2]
+        return _rms(_predict(T_ib, flange, markers) - measured), T_ib, markers
+
+    return _alternate(step, markers, max_rounds)
