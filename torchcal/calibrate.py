@@ -273,10 +273,7 @@ def residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, m
     """Per-sample position residual norm, m, ``(N,)`` (the probe origin for pose data, the RMS
     over markers for a marker body)."""
     ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).reshape(1, -1) for k, v in context.items()}
-    r = residuals(model, q[None], measured[None], x[None], context=ctx).reshape(q.shape[0], -1)
-    if model.kind == "pose":
-        return r[:, :3].norm(dim=-1)
-    return r.reshape(q.shape[0], -1, 3).norm(dim=-1).pow(2).mean(-1).sqrt()
+    return _batched_residual_report(model, q[None], x[None], measured[None], ctx)[0]
 
 
 def _batched_residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor,
@@ -291,11 +288,6 @@ def _batched_residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.
     if model.kind == "pose":
         return r[..., :3].norm(dim=-1)
     return r.reshape(B, N, -1, 3).norm(dim=-1).pow(2).mean(-1).sqrt()
-
-
-def _expand(t: torch.Tensor, B: int) -> torch.Tensor:
-    """``t`` with a leading batch axis of size ``B`` (a view)."""
-    return t.expand((B,) + t.shape)
 
 
 def measured_tensor(data: Measurements) -> torch.Tensor:
@@ -410,7 +402,8 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
         fit = identify(m, q.expand(G, *q.shape), meas.expand((G,) + meas.shape), params, scaling="jac",
                        prior_weight=torch.tensor(grid, dtype=q.dtype), max_iter=max_iter, context=ctx)
         cv_ctx = data_context(m, validation)
-        res = _batched_residual_report(m, qv.expand(G, *qv.shape), fit.errors, _expand(measured_tensor(validation), G),
+        mv = measured_tensor(validation)
+        res = _batched_residual_report(m, qv.expand(G, *qv.shape), fit.errors, mv.expand((G,) + mv.shape),
                                        None if cv_ctx is None else {k: v.expand(G, -1) for k, v in cv_ctx.items()})
         err = [float(res[g].mean()) for g in range(G)]
     else:
