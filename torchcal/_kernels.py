@@ -585,13 +585,17 @@ def _planes(planes, E: int, N: int) -> torch.Tensor:
     return torch.stack([t.expand(E, N) for t in planes], 1).transpose(1, 2).contiguous()
 
 
+def _rotations(R, E: int, N: int) -> torch.Tensor:
+    """The rotation planes ``R[r][k]`` as one ``(E, N, 3, 3)`` tensor."""
+    return _planes([R[r][k] for r in range(3) for k in range(3)], E, N).view(E, N, 3, 3)
+
+
 def end_frames(chain: Chain, q, errors, batch):
     """End frame ``(R batch + (3, 3), p batch + (3,))`` by the forward pass of :func:`twist_jacobian`."""
     qc, ec, shape, perm = _canonical(q, errors, batch)
     E, N = qc.shape[:2]
     (R, p), _, _ = _forward(chain, qc, ec)
-    Rt = _planes([R[r][k] for r in range(3) for k in range(3)], E, N).view(E, N, 3, 3)
-    return _restore(Rt, shape, perm, 2), _restore(_planes(p, E, N), shape, perm, 1)
+    return _restore(_rotations(R, E, N), shape, perm, 2), _restore(_planes(p, E, N), shape, perm, 1)
 
 
 def twist_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool = False, pose: bool = False,
@@ -664,11 +668,7 @@ def twist_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool 
     J = J_all if pick == list(range(J_all.shape[-1])) else J_all[..., pick]
     J = _restore(J, shape, perm, 2)
     pw = _restore(_planes(p, E, N), shape, perm, 1)
-    if pose:
-        Rt = _planes([R[r][k] for r in range(3) for k in range(3)], E, N).view(E, N, 3, 3)
-        out = (_restore(Rt, shape, perm, 2), pw)
-    else:
-        out = pw
+    out = (_restore(_rotations(R, E, N), shape, perm, 2), pw) if pose else pw
     if with_joints:
         jpos = {els[k].joint: i for i, k in enumerate(order) if els[k].joint is not None}
         sign = torch.tensor([els[order[jpos[j]]].direction for j in range(chain.n_joints)], dtype=dtype, device=device)
