@@ -98,21 +98,21 @@ def _pk_points(urdf_text, tip, q, point):
 
 @pytest.mark.parametrize("tip", ["tool", "link6"])
 def test_export_round_trip_through_pytorch_kinematics(tip):
-    # the tool correction is written into the fixed joint before the tip ("tool": tool_fixed) or, when
-    # the tip hangs on a moving joint ("link6"), into an added link below it (issue 11, bug 4)
+    # the calibrated tool point is a fixed link below the tip (issue 20 item 3): its origin *is* the
+    # measured point, so a reader needs no tool point to remember
     marker = (0.03, -0.02, 0.05)
     ch = urdf_chain(PUMA_URDF, tip, tool=marker)
     g = torch.Generator().manual_seed(72)
     e = 1e-3 * torch.randn(ch.n_params, generator=g, dtype=torch.float64)
-    exported, new_tip = export_urdf(ch, e)
-    assert new_tip == (tip if tip == "tool" else f"{tip}_calibrated")
+    out = export_urdf(ch, e)
+    assert out.tool_links == (f"{tip}_tool",) and out.instrument_link is None and out.not_exported == ()
     q = _q(ch, 300, 73)
-    got = _pk_points(exported, new_tip, q, marker)
+    got = _pk_points(out.text, out.tool_links[0], q, (0.0, 0.0, 0.0))
     assert float((got - tc.tcp_position(ch, q, e)).abs().max()) < 2e-7  # pk parses in float32
     # read back by torchcal itself: the calibrated model with zero errors, to float64 precision
-    back = urdf_chain(exported, new_tip, tool=marker)
+    back = urdf_chain(out.text, out.tool_links[0], tool=(0.0, 0.0, 0.0))
     assert float((tc.tcp_position(back, q) - tc.tcp_position(ch, q, e)).abs().max()) < 1e-12
-    assert [n for n in back.meta["path"] if n != f"{tip}_calibration"] == ch.meta["path"]
+    assert back.meta["path"][:-1] == ch.meta["path"]
 
 
 def test_export_keeps_the_identified_tool_error():
@@ -120,9 +120,9 @@ def test_export_keeps_the_identified_tool_error():
     ch = urdf_chain(PUMA_URDF, "tool", tool=(0.0, 0.0, 0.1))
     e = torch.zeros(ch.n_params, dtype=torch.float64)
     e[ch.error_names.index("tool.x")] = 7e-4
-    exported, new_tip = export_urdf(ch, e)
+    out = export_urdf(ch, e)
     q = _q(ch, 20, 5)
-    back = urdf_chain(exported, new_tip, tool=(0.0, 0.0, 0.1))
+    back = urdf_chain(out.text, out.tool_links[0], tool=(0.0, 0.0, 0.0))
     assert float((tc.tcp_position(back, q) - tc.tcp_position(ch, q, e)).norm(dim=-1).max()) < 1e-12
     assert float((tc.tcp_position(back, q) - tc.tcp_position(ch, q)).norm(dim=-1).min()) > 6.9e-4
 

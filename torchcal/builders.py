@@ -34,9 +34,11 @@ import torch
 
 from .errors import ShapeError, check_choice
 from .kinematics import Chain, Elementary, Link
+from .measurement_setup import MARKER_PLACEHOLDER as _MARKER_PLACEHOLDER
+from .urdf import matrix_to_xyz_rpy
 from . import _kernels as kernels
 
-__all__ = ["dh_chain", "urdf_chain", "export_urdf", "load_robot", "URDFError"]
+__all__ = ["dh_chain", "urdf_chain", "export_urdf", "CalibratedURDF", "load_robot", "URDFError"]
 
 
 class URDFError(ValueError):
@@ -108,7 +110,8 @@ def dh_chain(rows: Sequence[Sequence[float]], *, convention: str = "standard", j
         links.append(Link("tool", tuple(_tool_elementaries(tool, tool_orientation))))
     lim = tuple(tuple(map(float, l)) for l in limits) if limits is not None else \
         tuple((-math.pi, math.pi) if t == "R" else (-1.0, 1.0) for t in types)
-    return Chain(tuple(links), lim, name=name, meta={"kind": "dh", "convention": convention})
+    limited = (limits is not None,) * n  # the defaults are no robot's limits: readings are not checked against them
+    return Chain(tuple(links), lim, name=name, meta={"kind": "dh", "convention": convention, "limited": limited})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -177,7 +180,7 @@ def urdf_chain(urdf: str | Path, tip: str, *, base: str | None = None, tool: Seq
     except Exception as exc:
         raise URDFError(f"pytorch-kinematics cannot read the chain {root_link!r} -> {tip!r}: {exc}") from None
     E = Elementary
-    links, limits, joint_names = [], [], []
+    links, limits, joint_names, limited = [], [], [], []
     for j in path:
         jname, jtype = j.get("name"), j.get("type")
         o = j.find("origin")
@@ -209,8 +212,10 @@ def urdf_chain(urdf: str | Path, tip: str, *, base: str | None = None, tool: Seq
             lim = j.find("limit")
             if jtype == "continuous" or lim is None:
                 limits.append((-math.pi, math.pi) if kind == "r" else (-1.0, 1.0))
+                limited.append(False)
             else:
                 limits.append((float(lim.get("lower", -math.pi)), float(lim.get("upper", math.pi))))
+                limited.append(lim.get("lower") is not None and lim.get("upper") is not None)
             joint_names.append(jname)
         links.append(Link(jname, tuple(els)))
     if not joint_names:
@@ -219,6 +224,7 @@ def urdf_chain(urdf: str | Path, tip: str, *, base: str | None = None, tool: Seq
         links.append(Link("tool", tuple(_tool_elementaries(tool, tool_orientation))))
     return Chain(tuple(links), tuple(limits), name=name or f"urdf:{tip}",
                  meta={"kind": "urdf", "urdf": text, "tip": tip, "base": root_link, "joints": joint_names,
+                       "limited": tuple(limited),
                        "path": [j.get("name") for j in path], "fixed": [j.get("name") for j in path
                                                                         if j.get("type") == "fixed"],
                        "tool": None if tool is None else tuple(tool)})
@@ -245,77 +251,117 @@ def _as4(R, p):
     return T
 
 
-def tool_correction(chain: Chain, errors: torch.Tensor) -> torch.Tensor:
-    """How the identified tool errors move the tip frame: ``T_tool(errors) T_tool(0)^-1``, ``(4, 4)``
-    in the tip frame (identity when the chain has no ``tool`` link)."""
-    tool = [link for link in chain.links if link.name == "tool"]
-    if not tool:
-        return torch.eye(4, dtype=torch.float64)
-    T_cal = _as4(*_origin_of(chain, tool[0], errors))
-    T_nom = _as4(*_origin_of(chain, tool[0], torch.zeros_like(errors)))
-    return T_cal @ torch.linalg.inv(T_nom)
+@dataclass(frozen=True)
+class CalibratedURDF:
+    """A calibrated URDF and where to read the calibrated model in it (:func:`export_urdf`).
 
-
-def export_urdf(chain, errors: torch.Tensor) -> tuple[str, str]:
-    """The original URDF with every joint origin of the chain corrected by ``errors`` (SI).
-
-    ``chain`` is a chain built by :func:`urdf_chain`, or a
-    :class:`~torchcal.model.CalibrationModel` on one (then ``errors`` is its parameter vector and
-    the setup's tool is the tool). A joint offset error is folded into the origin as a rotation
-    (translation) about (along) the joint axis. The identified tool correction
-    (:func:`tool_correction`) goes into the fixed joint before the tip when the chain has one
-    there (the usual flange -> end-effector joint), so the tip link keeps its name and the tool
-    point keeps its nominal coordinates in it; otherwise a fixed joint ``<tip>_calibration`` and
-    a link ``<tip>_calibrated`` are added below the tip, and the calibrated tool point has its
-    nominal coordinates in that link. The instrument frame is not part of a robot's URDF.
-
-    Returns:
-        ``(urdf_text, tip_link)``: the URDF and the link in which the tool point now has its
-        nominal coordinates.
+    Attributes:
+        text: the URDF: the source file (its comments kept) with every joint origin of the chain
+            corrected, and the fixed links below.
+        tool_links: one link per measured point whose frame origin *is* the calibrated measured point
+            (``<tip>_tool`` for a point or a 6D probe -- its frame is the probe frame --,
+            ``<tip>_marker1 ...`` for a marker body), each on a fixed joint below the tip; the tip itself
+            when the chain's own end point is what is measured.
+        instrument_link: a fixed link below ``base_link`` whose frame is the calibrated instrument frame
+            (a point ``p`` of the base is measured at ``inv(T_base_instrument) p``), or None when the
+            instrument reports in the base frame.
+        base_link: the chain's first link.
+        not_exported: the error terms a URDF cannot hold (joint-space, learned), by class name; the
+            URDF's predictions leave them out.
     """
-    from .urdf import matrix_to_xyz_rpy
 
-    if hasattr(chain, "wrapped"):  # a CalibrationModel: its wrapped chain carries the tool frame
-        errors = chain.chain_errors(errors.detach().to(torch.float64).reshape(-1))
-        if errors.ndim > 1:  # a marker body is the instrument's, not a tool of the robot
-            errors = errors[0]
-        chain = chain.wrapped
+    text: str
+    tool_links: tuple[str, ...]
+    instrument_link: str | None
+    base_link: str
+    not_exported: tuple[str, ...] = ()
+
+
+def _unique(name: str, taken: set) -> str:
+    out, k = name, 1
+    while out in taken:
+        k += 1
+        out = f"{name}{k}"
+    taken.add(out)
+    return out
+
+
+def _add_fixed(root: ET.Element, taken_links: set, taken_joints: set, parent: str, name: str,
+               T: torch.Tensor) -> str:
+    """A link ``name`` (made unique) on a fixed joint below ``parent`` at the frame ``T (4, 4)``."""
+    link = _unique(name, taken_links)
+    ET.SubElement(root, "link", {"name": link})
+    j = ET.SubElement(root, "joint", {"name": _unique(f"{link}_joint", taken_joints), "type": "fixed"})
+    ET.SubElement(j, "parent", {"link": parent})
+    ET.SubElement(j, "child", {"link": link})
+    xyz, rpy = matrix_to_xyz_rpy(T[:3, :3], T[:3, 3])
+    ET.SubElement(j, "origin", {"xyz": " ".join(f"{v:.17g}" for v in xyz), "rpy": " ".join(f"{v:.17g}" for v in rpy)})
+    return link
+
+
+def export_urdf(model, errors: torch.Tensor) -> CalibratedURDF:
+    """The calibrated URDF of ``model`` at ``errors`` (SI), holding everything geometric the model holds.
+
+    ``model`` is a :class:`~torchcal.model.CalibrationModel` on a chain built by :func:`urdf_chain`
+    (``errors`` its parameter vector), or such a chain itself (its own ``tool`` link, if any, is the
+    measured point). Every joint origin of the chain gets its identified errors; a joint offset error is
+    folded into the origin as a rotation (translation) about (along) the joint axis. The measured
+    point(s) -- or the probe frame -- and the instrument frame become fixed links
+    (:class:`CalibratedURDF`), so the URDF read by any URDF reader predicts exactly what the model
+    predicts, without a tool point to remember. Joint-space and learned error terms cannot be written
+    in a URDF: they are named in ``not_exported``.
+    """
+    e_in = errors.detach().to(torch.float64).reshape(-1)
+    if hasattr(model, "wrapped"):  # a CalibrationModel
+        chain, wrapped, kind = model.chain, model.wrapped, model.kind
+        e_all = model.chain_errors(e_in)
+        e = e_all[0] if e_all.ndim > 1 else e_all
+        markers = None
+        if kind == "markers":
+            pos = [wrapped.error_names.index(n) for n in _MARKER_PLACEHOLDER]
+            markers = e_all[:, pos]  # (K, 3): the calibrated marker points in the tip frame
+        terms = tuple(type(t).__name__ for t in model.terms)
+    else:
+        chain = wrapped = model
+        e, markers, terms, kind = e_in, None, (), "point"
     if chain.meta.get("kind") != "urdf":
         raise ValueError("export_urdf needs a chain built by urdf_chain (it rewrites that URDF)")
-    root = ET.fromstring(chain.meta["urdf"].encode())
+    root = ET.fromstring(chain.meta["urdf"].encode(), parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True)))
     joints = {j.get("name"): j for j in root.findall("joint")}
-    e = errors.detach().to(torch.float64).reshape(-1)
-    origins = {}
-    for link in chain.links:
-        if link.name in joints:
-            origins[link.name] = _as4(*_origin_of(chain, link, e))
-    C = tool_correction(chain, e)
-    tip = chain.meta["tip"]
-    path = chain.meta.get("path", [])
-    last = path[-1] if path else None
-    add_link = False
-    if not torch.allclose(C, torch.eye(4, dtype=torch.float64), rtol=0, atol=0):
-        if last is not None and last in chain.meta.get("fixed", ()) and last in origins:
-            origins[last] = origins[last] @ C
-        else:
-            add_link = True
-    for name, T in origins.items():
+    taken_links = {l.get("name") for l in root.findall("link")}
+    taken_joints = set(joints)
+    robot = {link.name for link in chain.links if link.name in joints}  # the chain's URDF joints
+    frames, extra = {}, {}  # corrected joint origins; the setup's (or the bare chain's) instrument and tool
+    for link in wrapped.links:
+        if link.name in robot:
+            frames[link.name] = _as4(*_origin_of(wrapped, link, e))
+        elif link.name in ("instrument", "tool"):
+            extra[link.name] = _as4(*_origin_of(wrapped, link, e))
+    for name, T in frames.items():
         xyz, rpy = matrix_to_xyz_rpy(T[:3, :3], T[:3, 3])
         o = joints[name].find("origin")
         if o is None:
             o = ET.SubElement(joints[name], "origin")
         o.set("xyz", " ".join(f"{v:.17g}" for v in xyz))
         o.set("rpy", " ".join(f"{v:.17g}" for v in rpy))
-    if add_link:
-        xyz, rpy = matrix_to_xyz_rpy(C[:3, :3], C[:3, 3])
-        new = f"{tip}_calibrated"
-        ET.SubElement(root, "link", {"name": new})
-        j = ET.SubElement(root, "joint", {"name": f"{tip}_calibration", "type": "fixed"})
-        ET.SubElement(j, "parent", {"link": tip})
-        ET.SubElement(j, "child", {"link": new})
-        ET.SubElement(j, "origin", {"xyz": " ".join(f"{v:.17g}" for v in xyz), "rpy": " ".join(f"{v:.17g}" for v in rpy)})
-        tip = new
-    return ET.tostring(root, encoding="unicode"), tip
+    tip, base = chain.meta["tip"], chain.meta["base"]
+    if markers is not None:
+        tool_links = []
+        for k, p in enumerate(markers):
+            T = torch.eye(4, dtype=torch.float64)
+            T[:3, 3] = p
+            tool_links.append(_add_fixed(root, taken_links, taken_joints, tip, f"{tip}_marker{k + 1}", T))
+        tool_links = tuple(tool_links)
+    elif "tool" in extra:
+        tool_links = (_add_fixed(root, taken_links, taken_joints, tip, f"{tip}_tool", extra["tool"]),)
+    else:
+        tool_links = (tip,)
+    instrument = None
+    if "instrument" in extra:
+        instrument = _add_fixed(root, taken_links, taken_joints, base, "instrument",
+                                torch.linalg.inv(extra["instrument"]))
+    return CalibratedURDF(text=ET.tostring(root, encoding="unicode"), tool_links=tool_links,
+                          instrument_link=instrument, base_link=base, not_exported=terms)
 
 
 def load_robot(spec: str, *, tip: str | None = None, tool: Sequence[float] | None = None, with_tool: bool = True):

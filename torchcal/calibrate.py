@@ -23,6 +23,7 @@ Everything is SI; reports convert to mm and degrees.
 from __future__ import annotations
 
 import math
+import warnings as _warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
@@ -32,14 +33,14 @@ from .errors import check_choice
 from .identifiability import Reduction, identifiable_parameters
 from .identify import IdentificationResult, identify, residuals
 from .kinematics import Chain, forward_kinematics
-from .measurement_setup import MeasurementSetup
+from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup
 from .measurements import Measurements
 from .model import CalibrationModel
 from .nongeometric import GravityCompliance
 from .registration import register_points, register_pose
 
 __all__ = ["MODELS", "Calibration", "calibrate", "joint_readings", "model_parameters", "build_model",
-           "residual_report", "REGULARIZATION_GRID"]
+           "residual_report", "REGULARIZATION_GRID", "registered_setup", "reading_warnings", "fit_warnings"]
 
 MODELS = ("registration", "offsets", "geometric", "physical", "hybrid")
 REGULARIZATION_GRID = (0.0, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
@@ -77,6 +78,55 @@ def register(chain: Chain, data: Measurements, q: torch.Tensor | None = None,
         return MeasurementSetup("pose", T_ib, tool, rotation_weight=0.1 if rot is None else min(max(rot, 0.01), 1.0))
     T_ib, markers = register_points(flange, data.points, tool0)
     return MeasurementSetup(data.kind, T_ib, markers)
+
+
+def _small_rotation_xyz(R: torch.Tensor) -> list[float]:
+    """``(a, b, c)`` rad with ``R = Rx(a) Ry(b) Rz(c)`` (the order of a frame link's small rotations)."""
+    b = math.asin(max(-1.0, min(1.0, float(R[0, 2]))))
+    return [math.atan2(-float(R[1, 2]), float(R[2, 2])), b, math.atan2(-float(R[0, 1]), float(R[0, 0]))]
+
+
+def registered_setup(chain: Chain, data: Measurements, q: torch.Tensor | None = None,
+                     tool: torch.Tensor | None = None) -> tuple[MeasurementSetup, dict[str, float]]:
+    """The measurement setup to calibrate on, and where its tool errors start.
+
+    The closed-form registration (:func:`register`) finds the instrument frame and the tool. Without
+    ``tool``, the registered tool is the setup's nominal tool and the start is empty. With ``tool`` -- the
+    tool the user gives: marker points ``(K, 3)`` m in the tip frame (``(1, 3)`` for a point), or a probe
+    frame ``(4, 4)`` -- the setup's nominal tool is the one given, so the identifiable set is chosen on
+    the model the user asked for (deterministically, whatever registration estimates from noisy data)
+    and the calibrated URDF holds the given tool plus its identified correction; registration's estimate
+    is the start of the tool errors.
+
+    Returns:
+        ``(setup, start)``: ``start`` maps tool-error names to their starting values, SI.
+    """
+    q = joint_readings(chain, data) if q is None else q
+    if tool is None:
+        return register(chain, data, q), {}
+    tool = torch.as_tensor(tool, dtype=torch.float64)
+    if data.kind == "pose":
+        if tool.shape != (4, 4):
+            raise ValueError(f"tool for pose data must be the probe frame, a (4, 4) matrix in the tip frame, got "
+                             f"shape {tuple(tool.shape)}")
+    else:
+        tool = tool.reshape(-1, 3) if tool.numel() % 3 == 0 else tool
+        K = data.points.shape[1]
+        if tool.shape != (K, 3):
+            raise ValueError(f"tool must be {K} point(s) (K, 3) m in the tip frame, one per measured point of "
+                             f"{data.source or 'the data'}, got shape {tuple(tool.shape)}")
+    reg = register(chain, data, q, tool0=tool)
+    setup = MeasurementSetup(reg.kind, reg.instrument, tool, rotation_weight=reg.rotation_weight)
+    if data.kind == "pose":
+        d = reg.tool[:3, 3] - tool[:3, 3]  # translations along the tip frame's axes
+        angles = _small_rotation_xyz(tool[:3, :3].T @ reg.tool[:3, :3])  # then about the tool frame's own axes
+        start = dict(zip(("tool.x", "tool.y", "tool.z", "tool.rx", "tool.ry", "tool.rz"), d.tolist() + angles))
+    elif data.kind == "point":
+        start = dict(zip(("tool.x", "tool.y", "tool.z"), (reg.tool[0] - tool[0]).tolist()))
+    else:
+        start = {f"marker{k + 1}.{a}": float(v) for k, row in enumerate((reg.tool - tool).tolist())
+                 for a, v in zip("xyz", row)}
+    return setup, start
 
 
 _REDUCTIONS: dict = {}  # reduction memo: key -> (chain, Reduction); see reduction_of
@@ -223,6 +273,8 @@ class Calibration:
             (:func:`torchcal.learned.select`: ``physical``, ``learned`` or None with
             ``learned_off_reason``, the CV tables ``physical_cv`` / ``learned_cv``, ``history`` of the
             alternating fit's costs); empty for the other models.
+        warnings: what the caller should know: readings past the joint limits or beyond +-2 pi, a fit
+            that did not converge or is poorly conditioned (:func:`reading_warnings`, :func:`fit_warnings`).
     """
 
     model: CalibrationModel
@@ -239,6 +291,7 @@ class Calibration:
     weights: torch.Tensor = field(default=None, repr=False)
     data: Measurements = field(default=None, repr=False)
     selection: dict = field(default_factory=dict, repr=False)
+    warnings: tuple[str, ...] = ()
 
     @property
     def success(self) -> bool:
@@ -248,6 +301,19 @@ class Calibration:
     def dof(self) -> int:
         """Residual degrees of freedom: equations minus identified parameters."""
         return len(self.data) * self.model.setup.rows_per_sample - len(self.params)
+
+    def tool_points(self) -> torch.Tensor:
+        """The calibrated measured point(s) in the tip frame, m, ``(K, 3)``: the tool point (``K = 1``) or
+        every marker of the body; for pose data the probe frame's origin."""
+        m = self.model
+        e = m.chain_errors(self.x)
+        if m.kind == "markers":
+            pos = [m.wrapped.error_names.index(n) for n in MARKER_PLACEHOLDER]
+            return e[:, pos]
+        fr = self.frames()
+        if "tool" in fr:
+            return fr["tool"][:3, 3][None]
+        return torch.zeros(1, 3, dtype=self.x.dtype)
 
     def frames(self) -> dict[str, torch.Tensor]:
         """Calibrated instrument-from-base and tip-to-tool transforms, ``(4, 4)`` m."""
@@ -325,10 +391,65 @@ def _parameter_sd(fit: IdentificationResult, dof: int) -> torch.Tensor:
     return torch.where(unseen, torch.full_like(sd, float("nan")), sd)
 
 
+NOISE_TOL = 1e-4  # calibrate's noise-level stop: no parameter combination would move by 1 % of its SD
+COND_WARN = 1e5  # a fit whose scaled condition number is above this gets a warning naming its weakest direction
+
+
+def reading_warnings(chain: Chain, q: torch.Tensor, data: Measurements) -> list[str]:
+    """What the readers' checks say of joint readings ``q (N, n)`` rad (m prismatic) given to the API:
+    readings past the chain's joint limits, and revolute readings beyond +-2 pi (degrees read as
+    radians?), each naming the data source, row and joint."""
+    out = []
+    names = chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)]
+    src = data.source or "data"
+    rows = data.rows or tuple(range(1, len(data) + 1))
+    revolute = torch.ones(chain.n_joints, dtype=torch.bool)
+    for el in chain.elementaries:
+        if el.joint is not None:
+            revolute[el.joint] = el.kind.startswith("r")
+    big = (q.abs() > 2 * math.pi * 1.01) & revolute
+    if bool(big.any()):
+        i, j = (int(v) for v in big.nonzero()[0])
+        out.append(f"{src}, row {rows[i]}: joint {names[j]} = {float(q[i, j]):.6g} rad is beyond +-2 pi "
+                   f"({int(big.sum())} reading(s) like it): were degrees given as radians?")
+    if chain.joint_limits is not None:
+        lim = torch.tensor(chain.joint_limits, dtype=q.dtype)
+        tol = 1e-9
+        limited = torch.tensor(chain.meta.get("limited", (True,) * chain.n_joints), dtype=torch.bool)
+        out_ = ((q < lim[:, 0] - tol) | (q > lim[:, 1] + tol)) & limited  # only limits the robot file states
+        if bool(out_.any()):
+            i, j = (int(v) for v in out_.nonzero()[0])
+            more = f" ({int(out_.sum()) - 1} more reading(s) outside the limits)" if int(out_.sum()) > 1 else ""
+            out.append(f"{src}, row {rows[i]}: joint {names[j]} = {float(q[i, j]):.6g} is outside its limits "
+                       f"[{float(lim[j, 0]):.6g}, {float(lim[j, 1]):.6g}] (rad, m for prismatic){more}; "
+                       "calibrating anyway")
+    return out
+
+
+def fit_warnings(fit: IdentificationResult, model: CalibrationModel, params: Sequence[str]) -> list[str]:
+    """Warnings about a finished fit: it did not converge, or it converged on a poorly conditioned set
+    (scaled condition number above :data:`COND_WARN`, the parameters of its weakest direction named)."""
+    out = []
+    if not bool(fit.success[0]):
+        out.append(f"the fit did not converge: {fit.solver.messages[0]} (after {int(fit.solver.n_iter[0])} "
+                   "iterations)")
+    cond = float(fit.cond_scaled[0])
+    if cond > COND_WARN and fit.solver.singular_values is not None and fit.solver.jac is not None:
+        Js = fit.solver.jac[0] * fit.scale[0]
+        _, _, Vh = torch.linalg.svd(Js, full_matrices=False)
+        v = Vh[-1].abs()
+        top = [params[i] for i in v.argsort(descending=True)[:3].tolist()]
+        out.append(f"the identified parameters are poorly conditioned (scaled condition number {cond:.3g} > "
+                   f"{COND_WARN:g}): the weakest direction is mostly {', '.join(top)}; their values are "
+                   "uncertain (see their standard deviations)")
+    return out
+
+
 def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, regularization: float | str = 0.0,
               validation: Measurements | None = None, robust: str | None = None, robust_rounds: int = 5,
-              setup: MeasurementSetup | None = None, max_iter: int = 100, folds: int = 5, seed: int = 0,
-              scalars: Sequence[str] = ()) -> Calibration:
+              setup: MeasurementSetup | None = None, tool: torch.Tensor | None = None, max_iter: int = 100,
+              noise_tol: float | None = NOISE_TOL, folds: int = 5, seed: int = 0,
+              scalars: Sequence[str] = (), check_readings: bool = True) -> Calibration:
     """Calibrate ``chain`` from measured ``data`` (module docstring).
 
     Args:
@@ -339,12 +460,19 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
         validation: data to choose the regularisation on (instead of cross-validation).
         robust: None, ``"huber"`` or ``"cauchy"``.
         setup: the measurement setup (default: from the closed-form registration).
-        max_iter: LM iterations. folds, seed: cross-validation folds and their seed.
+        tool: the nominal tool the user gives (marker points ``(K, 3)`` m in the tip frame, or the probe
+            frame ``(4, 4)``): the model and its identifiable set are built on it, registration's estimate
+            is the start of its errors (:func:`registered_setup`). Default: the registered tool.
+        max_iter: LM iterations. noise_tol: stop at the noise level (:func:`torchcal.solve.least_squares`;
+            None: MINPACK's tests alone). folds, seed: cross-validation folds and their seed.
         scalars: measured per-sample scalars whose linear drift of the joint offsets is identified too
             (``("temperature",)``: :class:`~torchcal.nongeometric.ScalarDrift`).
+        check_readings: warn about readings past the joint limits or beyond +-2 pi
+            (:func:`reading_warnings`; off where a reader has already checked them in the file's units).
 
     Returns:
-        :class:`Calibration`.
+        :class:`Calibration`; its ``warnings`` say what the caller should know (readings past the
+        limits, a fit that did not converge or is poorly conditioned).
     """
     check_choice("model", model, MODELS)
     if robust is not None:
@@ -353,12 +481,26 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
         check_choice("regularization", regularization, ("cv",))
     elif not (regularization >= 0 and math.isfinite(regularization)):
         raise ValueError(f"regularization must be a weight >= 0 or 'cv', got {regularization!r}")
+    if setup is not None and tool is not None:
+        raise ValueError("give either setup= (the whole measurement setup) or tool= (the nominal tool), not both")
+    if validation is not None and validation.kind != data.kind:
+        raise ValueError(f"validation data {validation.source or ''} hold {validation.kind} measurements but the "
+                         f"training data {data.source or ''} hold {data.kind}; give validation data of the same kind")
     q = joint_readings(chain, data)
-    setup = setup if setup is not None else register(chain, data, q)
+    if validation is not None:
+        joint_readings(chain, validation)  # the validation joints must match the robot's too
+    notes = reading_warnings(chain, q, data) if check_readings else []
+    for n in notes:
+        _warnings.warn(n, UserWarning, stacklevel=2)
+    start = {}
+    if setup is None:
+        setup, start = registered_setup(chain, data, q, tool)
     if model == "hybrid":
         if scalars:
             raise ValueError("model='hybrid' does not take scalar drift terms yet; use geometric or physical")
-        return _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust, folds, seed, max_iter)
+        cal = _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust, folds, seed, max_iter,
+                                start, noise_tol)
+        return replace(cal, warnings=tuple(notes) + tuple(fit_warnings(cal.fit, cal.model, cal.params)))
     m = build_model(chain, setup, model, scalars, data)
     ctx = data_context(m, data)
     reduction = reduction_of(m) if model in ("geometric", "physical") else None
@@ -366,15 +508,17 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     if model in ("registration", "offsets") and scalars:
         params = params + tuple(n for n in m.term_names if n.startswith("drift."))
     meas = measured_tensor(data)
+    x0 = m.vector(start, q.dtype)
     cv_table = ()
     if regularization == "cv":
-        regularization, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter)
+        regularization, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter,
+                                                          x0, noise_tol)
     weights = torch.ones(len(data), dtype=q.dtype)
     fit = None
     for _ in range(robust_rounds if robust else 1):
         fit = identify(m, q, meas, params, scaling="jac", prior_weight=regularization, sample_weights=weights,
-                       max_iter=max_iter, return_jac=True, context=ctx,
-                       errors0=None if fit is None else fit.errors[0])
+                       max_iter=max_iter, return_jac=True, context=ctx, noise_tol=noise_tol,
+                       errors0=x0 if fit is None else fit.errors[0])
         if robust is None:
             break
         res = residual_report(m, q, fit.errors[0], meas, ctx)
@@ -385,12 +529,13 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     sd = _parameter_sd(fit, dof)
     flagged = _flag_outliers(res)
     outliers = tuple(data.rows[i] for i in flagged.nonzero()[:, 0].tolist())
+    notes += fit_warnings(fit, m, params)
     return Calibration(model=m, name=model, params=params, x=x, sd=sd, reduction=reduction, fit=fit,
                        regularization=float(regularization), cv=cv_table, residuals=res, outliers=outliers,
-                       weights=weights, data=data)
+                       weights=weights, data=data, warnings=tuple(notes))
 
 
-def _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter):
+def _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter, x0=None, noise_tol=None):
     """The prior weight of :data:`REGULARIZATION_GRID` with the lowest held-out mean position error:
     on ``validation`` (every weight fitted on all of ``data``) or by ``folds``-fold cross-validation
     (equal fold sizes, the remainder always in training); all fits in one batch."""
@@ -400,7 +545,8 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
     if validation is not None:
         qv = joint_readings(m.chain, validation)
         fit = identify(m, q.expand(G, *q.shape), meas.expand((G,) + meas.shape), params, scaling="jac",
-                       prior_weight=torch.tensor(grid, dtype=q.dtype), max_iter=max_iter, context=ctx)
+                       prior_weight=torch.tensor(grid, dtype=q.dtype), max_iter=max_iter, context=ctx, errors0=x0,
+                       noise_tol=noise_tol)
         cv_ctx = data_context(m, validation)
         mv = measured_tensor(validation)
         res = _batched_residual_report(m, qv.expand(G, *qv.shape), fit.errors, mv.expand((G,) + mv.shape),
@@ -418,7 +564,8 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
         pw = torch.tensor(grid, dtype=q.dtype).repeat(folds)
         fctx = None if ctx is None else {k: torch.stack([v[t] for t in train]).repeat_interleave(G, 0)
                                          for k, v in ctx.items()}
-        fit = identify(m, qs, ms, params, scaling="jac", prior_weight=pw, max_iter=max_iter, context=fctx)
+        fit = identify(m, qs, ms, params, scaling="jac", prior_weight=pw, max_iter=max_iter, context=fctx, errors0=x0,
+                       noise_tol=noise_tol)
         # every (fold, weight) fit on its fold's held-out samples in one residual evaluation
         tidx = torch.stack(test).repeat_interleave(G, 0)  # (folds * G, size), fold-major like the fits
         tctx = None if ctx is None else {n: v[tidx] for n, v in ctx.items()}
@@ -432,7 +579,8 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
     return grid[best], tuple(zip(grid, err))
 
 
-def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust, folds, seed, max_iter):
+def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust, folds, seed, max_iter, start=None,
+                      noise_tol=None):
     """``hybrid``: geometry + physical terms + a learned residual, each kept only where the
     cross-validation on the training data shows a gain beyond its fold-to-fold noise
     (:mod:`torchcal.learned`); then one alternating fit (LM for the parameters, Adam for the network)."""
@@ -442,13 +590,16 @@ def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust,
         raise ValueError("model='hybrid' does not support a robust loss yet; use robust=None")
     meas = measured_tensor(data)
     reg = 0.0 if regularization == "cv" else float(regularization)
-    sel = select(chain, setup, q, meas, folds=folds, seed=seed, prior_weight=reg, max_iter=max_iter)
+    sel = select(chain, setup, q, meas, folds=folds, seed=seed, prior_weight=reg, max_iter=max_iter, start=start,
+                 noise_tol=noise_tol)
     cv_table = ()
     if regularization == "cv":
         m = CalibrationModel(chain, setup, physical_candidates(chain, (sel["physical"],), q)[sel["physical"]])
         params = reduction_of(m).kept
-        reg, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter)
-    hf = fit_hybrid(chain, setup, q, meas, sel, prior_weight=reg, max_iter=max_iter, seed=seed)
+        reg, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter,
+                                               m.vector(start or {}, q.dtype), noise_tol)
+    hf = fit_hybrid(chain, setup, q, meas, sel, prior_weight=reg, max_iter=max_iter, seed=seed, start=start,
+                    noise_tol=noise_tol)
     sel = {**sel, "history": hf.history, "terms": [type(t).__name__ for t in hf.model.terms]}
     m, fit = hf.model, hf.fit
     x = fit.errors[0]

@@ -6,7 +6,9 @@ import argparse
 import json
 import math
 import sys
+import warnings as warnings_module
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 __all__ = ["main"]
 
@@ -345,25 +347,57 @@ def _cmd_identifiability(args) -> int:
     return 0
 
 
+def _campaign_box(option: str, value):
+    """``--box-mm`` / ``--eval-box-mm`` ``xmin,xmax,ymin,ymax,zmin,zmax`` (mm) as a Box, refused naming the option."""
+    from .plan import Box
+
+    if not value:
+        return None
+    v = _parse_mm_list(option, value, 6, "xmin,xmax,ymin,ymax,zmin,zmax")
+    for k, a in enumerate("xyz"):
+        if not v[2 * k] < v[2 * k + 1]:
+            raise ValueError(f"{option} {value}: {a}min must be < {a}max, got {v[2 * k]:g} >= {v[2 * k + 1]:g}")
+    return Box.from_mm(v, option.lstrip("-"))
+
+
 def _cmd_campaign(args) -> int:
-    from .campaign import run_campaign
-    from .scenario import CampaignConfig, load_scenario
+    from . import campaign
+    from .scenario import CampaignConfig, load_scenario, parse_model
 
     points = _parse_points(args.points, allow_list=not _is_puma(args))
+    for option, v in (("--trials", args.trials), ("--repeats", args.repeats)):
+        if v < 1:
+            raise ValueError(f"{option} needs a number >= 1, got {v}")
+    if args.R_mm is not None and not (math.isfinite(args.R_mm) and args.R_mm >= 0):
+        raise ValueError(f"--R-mm needs a repeatability >= 0 in mm, got {args.R_mm:g}")
     check_output_path("--out", args.out)
-    if not _is_puma(args):
-        from .campaign import run_robot_campaign
-
-        from .plan import Box
-
+    robot = not _is_puma(args)
+    # options the other kind of campaign would silently ignore
+    given = {"--scenario": args.scenario is not None, "--meas": args.meas != "S2", "--volume": args.volume != "V1",
+             "--eval": args.eval is not None, "--models": args.models is not None, "--repeats": args.repeats != 1,
+             "--eq25": args.eq25 != "z"} if robot else \
+        {"--box-mm": bool(args.box_mm), "--eval-box-mm": bool(args.eval_box_mm),
+         "--marker-mm": args.marker_mm is not None, "--tip": args.tip is not None}
+    unused = [k for k, v in given.items() if v]
+    if unused:
+        raise ValueError(f"{', '.join(unused)}: not used by a campaign on " +
+                         (f"--robot {args.robot} (it measures at random configurations or on --box-mm, evaluates on "
+                          "random ones or on --eval-box-mm, with the identifiable parameter set); for a scenario "
+                          "campaign leave --robot out" if robot else
+                          "a scenario (its robot, tool and regions come from the scenario file: --meas, --volume, "
+                          "--eval); for another robot give --robot dh:FILE or urdf:FILE"))
+    outputs = []
+    if robot:
+        _check_robot_file(args)
         chain = _robot(args)
-        boxes = {k: Box.from_mm([float(v) for v in getattr(args, k).split(",")], k) if getattr(args, k) else None
-                 for k in ("box_mm", "eval_box_mm")}
-        res = run_robot_campaign(chain, n_points=points, trials=args.trials, seed=args.seed,
-                                 repeatability=(0.05 if args.R_mm is None else args.R_mm) * 1e-3,
-                                 meas_box=boxes["box_mm"], eval_box=boxes["eval_box_mm"])
+        boxes = {k: _campaign_box(o, getattr(args, k)) for k, o in (("box_mm", "--box-mm"),
+                                                                    ("eval_box_mm", "--eval-box-mm"))}
+        res = campaign.run_robot_campaign(chain, n_points=points, trials=args.trials, seed=args.seed,
+                                          repeatability=(0.05 if args.R_mm is None else args.R_mm) * 1e-3,
+                                          meas_box=boxes["box_mm"], eval_box=boxes["eval_box_mm"])
         if args.out:
-            res.frame.to_csv(args.out, index=False)
+            outputs.append(("--out", args.out, res.frame.to_csv(index=False)))
+        failed = _write_outputs(outputs)
         summary = res.summary()
         if args.json:
             print(json.dumps({"summary": summary.to_dict(orient="records"), "n_params": len(res.params),
@@ -371,24 +405,62 @@ def _cmd_campaign(args) -> int:
         else:
             print(f"{len(res.params)} identifiable parameters; held-out accuracy (mm):")
             print(summary.to_string(index=False, float_format=lambda v: f"{v:.4f}"))
-        return 0
-
-    scenario = load_scenario(args.scenario, eq25=args.eq25)
-    evals = tuple(r for item in (args.eval or ["E1,E2,E3"]) for r in item.split(",") if r)
-    cfg = CampaignConfig(meas_region=args.meas, meas_volume=args.volume or None, eval_regions=evals, n_points=points[0],
-                         repeats=args.repeats, repeatability=None if args.R_mm is None else args.R_mm * 1e-3,
-                         models=tuple(m for m in args.models.split(",") if m) if args.models else
-                         scenario.default_models(), trials=args.trials, seed=args.seed)
-    res = run_campaign(scenario, cfg)
-    if args.out:
-        res.frame.to_csv(args.out, index=False)
-    summary = res.summary()
-    if args.json:
-        print(json.dumps({"summary": summary.to_dict(orient="records"), "wall_time_s": res.wall_time_s,
-                          "model_params": {k: list(v) for k, v in res.model_params.items()}}, indent=1))
     else:
-        print(summary.to_string(index=False, float_format=lambda v: f"{v:.4f}"))
-        print(f"{cfg.trials} trials x {len(cfg.models)} models in {res.wall_time_s:.2f} s")
+        try:
+            scenario = load_scenario(args.scenario, eq25=args.eq25)
+        except FileNotFoundError as exc:
+            why = str(exc) if "shipped" in str(exc) else "no such file"
+            raise ValueError(f"--scenario {args.scenario}: {why}; expected a scenario JSON file or the name of a "
+                             "shipped scenario") from None
+        measure = sorted(scenario.measurement_regions) + ["random"]
+        if args.meas not in measure:
+            raise ValueError(f"--meas {args.meas!r}: unknown measurement region; the scenario has {measure}")
+        if args.volume and args.meas != "random" and args.volume not in scenario.measurement_volumes:
+            raise ValueError(f"--volume {args.volume!r}: unknown measurement volume; the scenario has "
+                             f"{sorted(scenario.measurement_volumes)} (or '' for the region as it is)")
+        evals = tuple(r.strip() for item in (args.eval or ["E1,E2,E3"]) for r in item.split(",") if r.strip())
+        if not evals:
+            raise ValueError(f"--eval needs at least one region name, got {','.join(args.eval)!r}")
+        valid = sorted(scenario.evaluation_regions) + sorted(scenario.evaluation_volumes) + ["random"]
+        for r in evals:
+            if r not in valid:
+                raise ValueError(f"--eval {r!r}: unknown evaluation region; the scenario has {valid}")
+        models = tuple(m.strip() for m in args.models.split(",") if m.strip()) if args.models else \
+            scenario.default_models()
+        if not models:
+            raise ValueError(f"--models needs at least one model spec (27, pruned, identifiable, ...), got "
+                             f"{args.models!r}")
+        for m in models:
+            try:
+                names = parse_model(m)
+            except ValueError as exc:
+                raise ValueError(f"--models: {exc}") from None
+            if names is not None and 3 * points[0] < len(names):
+                raise ValueError(f"--points {points[0]}: model {m!r} has {len(names)} parameters and {points[0]} "
+                                 f"points give {3 * points[0]} equations; use --points {-(-len(names) // 3)} or more")
+        cfg = CampaignConfig(meas_region=args.meas, meas_volume=args.volume or None, eval_regions=evals,
+                             n_points=points[0], repeats=args.repeats,
+                             repeatability=None if args.R_mm is None else args.R_mm * 1e-3,
+                             models=models, trials=args.trials, seed=args.seed)
+        try:
+            cfg.validate(scenario)
+        except ValueError as exc:
+            raise ValueError(f"{exc} (--models / --meas / --eval on scenario {scenario.name!r})") from None
+        res = campaign.run_campaign(scenario, cfg)
+        if args.out:
+            outputs.append(("--out", args.out, res.frame.to_csv(index=False)))
+        failed = _write_outputs(outputs)
+        summary = res.summary()
+        if args.json:
+            print(json.dumps({"summary": summary.to_dict(orient="records"), "wall_time_s": res.wall_time_s,
+                              "model_params": {k: list(v) for k, v in res.model_params.items()}}, indent=1))
+        else:
+            print(summary.to_string(index=False, float_format=lambda v: f"{v:.4f}"))
+            print(f"{cfg.trials} trials x {len(cfg.models)} models in {res.wall_time_s:.2f} s")
+    if failed:
+        for f in failed:
+            print(f"torchcal campaign: error: could not write {f}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -414,9 +486,13 @@ def _cmd_reproduce(args) -> int:
 
 
 def check_output_path(option: str, path: str | None) -> None:
-    """Refuse, before any computation, an output path that cannot be written: its folder must
-    exist and be writable, and the path must not be a folder (exit 2 naming the option)."""
+    """Refuse, before any computation, an output path that cannot be written (exit 2 naming the
+    option): the path must not be a folder, its folder must exist and take a new file -- tried by
+    creating a separate probe file there and removing it (``os.access`` says yes as root on a
+    read-only mount) -- and a file already there must open for appending (neither truncated nor
+    changed: outputs replace it only once they are complete)."""
     import os
+    import tempfile
     from pathlib import Path
 
     if path is None:
@@ -429,44 +505,100 @@ def check_output_path(option: str, path: str | None) -> None:
         raise ValueError(f"{option} {path}: the folder {parent} does not exist; create it first")
     if not os.access(parent, os.W_OK):
         raise ValueError(f"{option} {path}: the folder {parent} is not writable")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".torchcal-probe", dir=parent)
+    except OSError as exc:
+        raise ValueError(f"{option} {path}: cannot create a file in the folder {parent} "
+                         f"({exc.strerror or exc}); choose a folder you can write to") from None
+    os.close(fd)
+    try:
+        os.unlink(probe)
+    except OSError:
+        pass
+    if p.exists():
+        try:
+            with open(p, "ab"):
+                pass
+        except OSError as exc:
+            raise ValueError(f"{option} {path}: the file exists and cannot be written ({exc.strerror or exc})") from None
 
 
 def _write_outputs(outputs) -> list[str]:
-    """Write every ``(option, path, text)``; one failure does not stop the others. Returns the
-    failures as messages."""
+    """Write every ``(option, path, text or bytes)`` through a temporary file renamed over the path
+    (no partial output); one failure does not stop the others. A result that cannot be written is
+    saved to a new file in the system's temporary folder, named in the message, so a finished result
+    is never lost. Returns the failures as messages (``"OPTION PATH: reason; saved to FILE instead"``)."""
     import os
+    import tempfile
+    from pathlib import Path
 
     failed = []
     for option, path, text in outputs:
+        data = text if isinstance(text, bytes) else text.encode()
+        tmp = f"{path}.tmp-{os.getpid()}"
         try:
-            tmp = f"{path}.tmp-{os.getpid()}"
-            with open(tmp, "w") as f:
-                f.write(text)
+            with open(tmp, "wb") as f:
+                f.write(data)
             os.replace(tmp, path)
         except OSError as exc:
-            failed.append(f"{option} {path}: {exc}")
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            msg = f"{option} {path}: {exc.strerror or exc}"
+            try:
+                fd, saved = tempfile.mkstemp(prefix=f"torchcal-{Path(path).stem}-", suffix=Path(path).suffix)
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+                msg += f"; the result was saved to {saved} instead"
+            except OSError as exc2:
+                msg += f"; saving it in the temporary folder failed too ({exc2.strerror or exc2})"
+            failed.append(msg)
     return failed
 
 
-def _data_spec(spec: str) -> str:
-    """``FORMAT:PATH``; a bare path is torchcal's CSV."""
+def _data_spec(spec: str, option: str | None = None) -> str:
+    """``FORMAT:PATH``; a bare path is torchcal's CSV. A ``WORD:PATH`` whose WORD is no format (and
+    which is no file either) is refused naming ``option`` and the formats."""
+    import re
+    from pathlib import Path
+
     from .readers import FORMATS
 
     fmt, sep, _ = spec.partition(":")
-    return spec if sep and fmt in FORMATS else f"csv:{spec}"
+    if sep and fmt in FORMATS:
+        return spec
+    if sep and re.fullmatch(r"[A-Za-z]\w+", fmt) and not Path(spec).exists():
+        where = f"{option} {spec}" if option else spec
+        raise ValueError(f"{where}: unknown format {fmt!r}; expected one of {', '.join(FORMATS)} (FORMAT:PATH), "
+                         "or a bare path for torchcal's CSV")
+    return f"csv:{spec}"
 
 
-def _read_data(option: str, spec: str):
+def _read_data(option: str, spec: str, warnings: list | None = None):
     """Measurements of ``spec`` (``FORMAT:PATH``), refused right after reading when they hold NaN/Inf
-    (naming the file and rows) and when the file is empty."""
+    (naming the file and rows) and when the file is missing or empty. What the reader warns about
+    (:class:`~torchcal.measurements.DataWarning`: partial noise figures, repeated samples) goes to
+    ``warnings`` (printed now on stderr when None)."""
     import torch
 
     from . import readers
+    from .measurements import DataWarning
 
-    spec = _data_spec(spec)
+    spec = _data_spec(spec, option)
     path = spec.partition(":")[2]
-    _check_nonempty(path, "a header and one row per sample")
-    data = readers.read_measurements(spec)
+    try:
+        _check_nonempty(path, "a header and one row per sample")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{option} {path}: no such file") from None
+    with warnings_module.catch_warnings(record=True) as caught:
+        warnings_module.simplefilter("always", DataWarning)
+        data = readers.read_measurements(spec)
+    for w in caught:
+        if issubclass(w.category, DataWarning):
+            _warn(str(w.message), warnings)
+        else:
+            warnings_module.warn_explicit(w.message, w.category, w.filename, w.lineno)
     fields = {"joint readings": data.q, "points": data.points, "poses": data.poses, "point_std": data.point_std,
               "rotation_std": data.rotation_std, "temperature": data.temperature}
     bad = torch.zeros(len(data), dtype=torch.bool)
@@ -486,18 +618,19 @@ def _read_data(option: str, spec: str):
     return data
 
 
-def _check_data_joints(chain, data, q: torch.Tensor, warnings: list) -> None:
-    """Radians in the ``*_deg`` columns and joints past their limits of a torchcal CSV (warnings)."""
+def _check_data_joints(chain, data, q: torch.Tensor, warnings: list) -> bool:
+    """Radians in the ``*_deg`` columns and joints past their limits of a torchcal CSV (warnings), in the
+    file's degrees and rows; whether the file was checked (else ``calibrate`` checks the readings)."""
     import torch
 
     if not data.source.lower().endswith(".csv") or data.meta.get("prismatic"):
-        return
+        return False
     cols = data.meta.get("columns") or []
     names = chain.meta.get("joints")
     order = list(names) if names and all(n in data.joint_names for n in names) else list(data.joint_names)
     deg_cols = [f"{n}_deg" for n in order]
     if not all(c in cols for c in deg_cols):
-        return
+        return False
     checks = _PoseChecks(data.source, deg_cols, chain)
     q_deg = torch.rad2deg(q)
     checks.update(q_deg)
@@ -505,6 +638,7 @@ def _check_data_joints(chain, data, q: torch.Tensor, warnings: list) -> None:
         r, j, v, lo, hi = checks.first_outside
         checks.first_outside = (data.rows[r - 1], j, v, lo, hi)
     checks.report(warnings)
+    return True
 
 
 def _large_length_errors(chain, model, names, values) -> list[str]:
@@ -524,47 +658,91 @@ def _large_length_errors(chain, model, names, values) -> list[str]:
     return out
 
 
-def _cmd_calibrate(args) -> int:
+@dataclass
+class _CalibrateInputs:
+    """Everything ``calibrate`` reads, read and checked before any fitting."""
+
+    chain: object
+    data: object
+    validation: object
+    evals: list  # (Measurements, reregister)
+    q_predict: object  # (N, n) rad or None
+    tool: object  # (K, 3) m the user gave, or None
+    regularization: object  # float or "cv"
+    warnings: list
+    check_readings: bool  # the readers did not check the readings against the joint limits
+
+
+def _check_evaluation(chain, data, ev, rereg: bool, spec: str, warnings: list) -> None:
+    """An --evaluate file must be usable on the model calibrated from ``data``: same kind of measurement,
+    the robot's joints, and -- with @register -- enough samples for the instrument frame's 6 parameters."""
+    from .calibrate import joint_readings
+
+    if ev.kind != data.kind or ev.n_markers != data.n_markers:
+        raise ValueError(f"--evaluate {spec}: {ev.kind} data ({ev.n_markers} point(s) a sample) cannot evaluate a "
+                         f"model calibrated on the {data.kind} data of --data ({data.n_markers} point(s) a sample)")
+    joint_readings(chain, ev)
+    if rereg:
+        rows = len(ev) * (6 if ev.kind == "pose" else 3 * ev.n_markers)
+        if rows <= 6 or (ev.kind != "pose" and len(ev) * ev.n_markers < 3):
+            raise ValueError(f"--evaluate {spec}@register: {len(ev)} sample(s) give {rows} equations; re-registering "
+                             "the instrument frame (6 parameters) needs more: give at least 3 samples")
+        if len(ev) < 3 or rows - 6 <= 3:
+            warnings.append(f"--evaluate {spec}@register: re-registering the instrument frame on {len(ev)} sample(s) "
+                            f"leaves {rows - 6} residual degrees of freedom: the error reported there is mostly "
+                            "absorbed by the registration, not a held-out error")
+
+
+def _calibrate_inputs(args) -> _CalibrateInputs:
     import torch
 
-    import io
+    from .calibrate import joint_readings
 
-    from .calibrate import calibrate
-    from .evaluate import evaluate
-    from .identifiability import identifiability
     for option, path in (("--out", args.out), ("--predict-out", args.predict_out if args.predict else None),
                          ("--urdf-out", args.urdf_out)):
         check_output_path(option, path)
-    marker = _marker(args)
-    chain = _chain_for_data(args)
-    data = _read_data("--data", args.data)
-    validation = _read_data("--validate", args.validate) if args.validate else None
-    evals = []
-    for item in args.evaluate or []:
-        spec, _, flag = item.rpartition("@") if item.endswith("@register") else (item, "", "")
-        evals.append((_read_data("--evaluate", spec), flag == "register"))
-    warnings = []
-    from .calibrate import joint_readings
-
-    _check_data_joints(chain, data, joint_readings(chain, data), warnings)
-    setup = None
-    if marker is not None and data.kind == "point":  # the marker the user gave starts the registration
-        from .calibrate import register
-
-        setup = register(chain, data, tool0=torch.tensor([marker], dtype=torch.float64))
-    reg = args.regularization if args.regularization is not None else ("cv" if validation is not None else "0")
+    reg = args.regularization if args.regularization is not None else ("cv" if args.validate else "0")
     if reg != "cv":
         try:
             reg = float(reg)
         except ValueError:
             raise ValueError(f"--regularization must be a weight >= 0 or cv, got {reg!r}") from None
-    cal = calibrate(chain, data, args.model, regularization=reg, validation=validation, robust=args.robust, setup=setup,
-                    scalars=tuple(args.drift or ()))
-    from .calibrate import joint_readings, measured_tensor
-
+        if not (reg >= 0 and math.isfinite(reg)):
+            raise ValueError(f"--regularization must be a weight >= 0 or cv, got {args.regularization!r}")
+    if args.max_iter < 1:
+        raise ValueError(f"--max-iter must be at least 1, got {args.max_iter}")
+    marker = _marker(args)
+    chain = _chain_for_data(args)
+    data = _read_data("--data", args.data)
+    if marker is not None and data.kind != "point":
+        raise ValueError(f"--marker-mm is the tool point of point data; --data {args.data} holds {data.kind} "
+                         "measurements, whose tool comes from the file (a probe frame or a marker body)")
+    warnings: list = []
     q = joint_readings(chain, data)
-    rep = identifiability(cal.model, q, cal.params, errors=cal.x, scaling="jac")
-    m = cal.model
+    checked = _check_data_joints(chain, data, q, warnings)
+    validation = None
+    if args.validate:
+        validation = _read_data("--validate", args.validate)
+        if validation.kind != data.kind or validation.n_markers != data.n_markers:
+            raise ValueError(f"--validate {args.validate}: {validation.kind} data ({validation.n_markers} point(s) a "
+                             f"sample) cannot validate a calibration on the {data.kind} data of --data "
+                             f"({data.n_markers} point(s) a sample)")
+        joint_readings(chain, validation)
+    evals = []
+    for item in args.evaluate or []:
+        spec, _, flag = item.rpartition("@") if item.endswith("@register") else (item, "", "")
+        ev = _read_data("--evaluate", spec)
+        _check_evaluation(chain, data, ev, flag == "register", spec, warnings)
+        evals.append((ev, flag == "register"))
+    qp = _read_poses(args.predict, chain.n_joints, chain, warnings) if args.predict else None
+    tool = None if marker is None else torch.tensor([marker], dtype=torch.float64)
+    return _CalibrateInputs(chain, data, validation, evals, qp, tool, reg, warnings, not checked)
+
+
+def _calibration_result(args, inp: _CalibrateInputs, cal, rep) -> dict:
+    """RESULT.json of a finished fit (the evaluations are added as they are computed)."""
+    m, data = cal.model, inp.data
+    warnings = inp.warnings + list(cal.warnings)
     M = len(data) * m.setup.rows_per_sample
     if cal.dof <= 0:
         warnings.append(f"{M} equations for {len(cal.params)} parameters: no degrees of freedom left, the "
@@ -575,11 +753,12 @@ def _cmd_calibrate(args) -> int:
     if cal.outliers:
         warnings.append(f"{len(cal.outliers)} sample(s) with residuals far above the fit's (median + 5 MAD): "
                         f"rows {list(cal.outliers)[:20]} of {data.source}")
-    warnings += _large_length_errors(chain, m, cal.params, cal.fit.x[0].tolist())
+    warnings += _large_length_errors(inp.chain, m, cal.params, cal.fit.x[0].tolist())
     frames = {k: v.tolist() for k, v in cal.frames().items()}
-    result = {
+    return {
         "robot": args.robot, "model": args.model, "data": args.data, "n_points": len(data), "n_params": len(cal.params),
         "status": str(cal.fit.solver.messages[0]), "success": bool(cal.success),
+        "n_iter": int(cal.fit.solver.n_iter[0]),
         "rms_residual_mm": float(cal.fit.rms_residual[0]) * 1e3, "dof": cal.dof,
         "regularization": cal.regularization, "cross_validation": [{"weight": w, "mean_error_mm": e * 1e3} for w, e in cal.cv],
         "params": [{"name": n, "value": v, "sd": None if sd != sd else sd,
@@ -587,6 +766,7 @@ def _cmd_calibrate(args) -> int:
                    for n, v, sd in zip(cal.params, cal.fit.x[0].tolist(), cal.sd.tolist())],
         "errors": m.as_dict(cal.x),
         "frames": {"instrument_from_base": frames.get("instrument"), "tool": frames.get("tool")},
+        "tool_points_mm": (cal.tool_points() * 1e3).tolist() if m.kind != "pose" else None,
         "terms": [type(t).__name__ for t in m.terms],
         "selection": _selection_summary(getattr(cal, "selection", None)),
         "dependencies": [list(g) for g in cal.reduction.groups] if cal.reduction is not None else [],
@@ -595,37 +775,79 @@ def _cmd_calibrate(args) -> int:
         "identifiability": rep.to_dict(),
         "evaluations": [],
     }
-    for ev_data, rereg in evals:
-        ev = evaluate(cal, ev_data, reregister=rereg)
+
+
+def _predicted_csv(m, q, x) -> str:
+    """What the calibrated model predicts at ``q``, mm in the instrument frame: ``x_mm,y_mm,z_mm`` for a
+    point or a probe's origin, ``marker<k>_x_mm ...`` for each point of a marker body."""
+    import io
+
+    pred = m.predict(q, x)
+    pts = pred[..., :3, 3][:, None] if m.kind == "pose" else pred  # (N, K, 3)
+    K = pts.shape[1]
+    cols = ["x_mm", "y_mm", "z_mm"] if m.kind != "markers" else \
+        [f"marker{k + 1}_{a}_mm" for k in range(K) for a in "xyz"]
+    buf = io.StringIO()
+    buf.write(",".join(cols) + "\n")
+    for row in (pts.reshape(len(q), -1) * 1e3).tolist():
+        buf.write(",".join(f"{v:.9f}" for v in row) + "\n")
+    return buf.getvalue()
+
+
+def _cmd_calibrate(args) -> int:
+    from .calibrate import calibrate, joint_readings
+    from .evaluate import evaluate
+    from .identifiability import identifiability
+
+    inp = _calibrate_inputs(args)
+    with warnings_module.catch_warnings(record=True) as caught:  # calibrate's warnings are in cal.warnings
+        warnings_module.simplefilter("always")
+        cal = calibrate(inp.chain, inp.data, args.model, regularization=inp.regularization, validation=inp.validation,
+                        robust=args.robust, tool=inp.tool, scalars=tuple(args.drift or ()), max_iter=args.max_iter,
+                        check_readings=inp.check_readings)
+    inp.warnings += [str(w.message) for w in caught if str(w.message) not in cal.warnings]
+    m = cal.model
+    rep = identifiability(m, joint_readings(inp.chain, inp.data), cal.params, errors=cal.x, scaling="jac")
+    result = _calibration_result(args, inp, cal, rep)
+    failed = _write_outputs([("--out", args.out, json.dumps(result, indent=1))])  # the fit is safe from here on
+    if failed:
+        print(f"torchcal calibrate: error: could not write {failed[0]}", file=sys.stderr)
+        return 2
+    outputs = []
+    for ev_data, rereg in inp.evals:
+        try:
+            ev = evaluate(cal, ev_data, reregister=rereg)
+        except (ValueError, RuntimeError) as exc:
+            result["evaluations"].append({"path": ev_data.source, "error": str(exc)})
+            result["warnings"].append(f"--evaluate {ev_data.source}: {exc}")
+            continue
         entry = ev.summary()
         if ev_data.kind == "markers":  # each point of the body, in the file's order (e.g. BL, BR, TR, TL)
             entry["per_point_rms_mm"] = [float(c) * 1e3 for c in ev.position_error.pow(2).mean(0).sqrt()]
         result["evaluations"].append(entry)
-    outputs = []
-    if args.predict:
-        from .readers import read_csv
-
-        qp = _read_poses(args.predict, chain.n_joints, chain, warnings)
-        pred = m.predict(qp, cal.x)
-        pts = pred[..., :3, 3] if m.kind == "pose" else pred[:, 0]
-        buf = io.StringIO()
-        buf.write("x_mm,y_mm,z_mm\n")
-        for row in (pts * 1e3).tolist():
-            buf.write(",".join(f"{v:.6f}" for v in row) + "\n")
-        outputs.append(("--predict-out", args.predict_out, buf.getvalue()))
+    if inp.q_predict is not None:
+        outputs.append(("--predict-out", args.predict_out, _predicted_csv(m, inp.q_predict, cal.x)))
     if args.urdf_out:
         from .builders import export_urdf
 
-        text, tip = export_urdf(m, cal.x)
-        result["urdf"] = {"path": args.urdf_out, "tool_link": tip}
-        outputs.append(("--urdf-out", args.urdf_out, text))
-    outputs.insert(0, ("--out", args.out, json.dumps(result, indent=1)))
-    failed = _write_outputs(outputs)
-    for w in warnings:
+        urdf = export_urdf(m, cal.x)
+        result["urdf"] = {"path": args.urdf_out, "tool_links": list(urdf.tool_links),
+                          "instrument_link": urdf.instrument_link, "base_link": urdf.base_link,
+                          "not_exported": list(urdf.not_exported)}
+        if urdf.not_exported:
+            result["warnings"].append(f"--urdf-out {args.urdf_out}: the URDF holds the geometry only; the error "
+                                      f"term(s) {list(urdf.not_exported)} cannot be written in a URDF, so its "
+                                      "predictions leave them out")
+        outputs.append(("--urdf-out", args.urdf_out, urdf.text))
+    failed = _write_outputs(outputs + [("--out", args.out, json.dumps(result, indent=1))])
+    for w in result["warnings"]:
         print(f"warning: {w}", file=sys.stderr)
-    print(f"{args.model}: {len(cal.params)} parameters from {len(data)} samples: rms residual "
-          f"{result['rms_residual_mm']:.4f} mm, cond {rep.cond_scaled:.3g}; {result['status']}; wrote {args.out}")
+    print(f"{args.model}: {len(cal.params)} parameters from {len(inp.data)} samples: rms residual "
+          f"{result['rms_residual_mm']:.4f} mm, cond {rep.cond_scaled:.3g}; {result['status']} "
+          f"({result['n_iter']} iterations); wrote {args.out}")
     for e in result["evaluations"]:
+        if "error" in e:
+            continue
         print(f"  {e['path']}{' (re-registered)' if e['reregistered'] else ''}: mean {e['position_mean_mm']:.3f} mm, "
               f"rms {e['position_rms_mm']:.3f}, max {e['position_max_mm']:.3f}" +
               (f", rotation mean {e['rotation_mean_deg']:.4f} deg" if "rotation_mean_deg" in e else ""))
@@ -658,7 +880,7 @@ def _chain_for_data(args):
     return load_robot(args.robot, tip=args.tip, with_tool=False)
 
 
-def _write_drawn(path, q, idx) -> None:
+def _drawn_text(q, idx) -> str:
     """Drawn design candidates: torchcal's CSV ``row, q1_deg..qn_deg`` (1-based candidate rows)."""
     import pandas as pd
     import torch
@@ -667,81 +889,224 @@ def _write_drawn(path, q, idx) -> None:
     deg = torch.rad2deg(q[idx])
     for j in range(q.shape[1]):
         cols[f"q{j + 1}_deg"] = deg[:, j].tolist()
-    pd.DataFrame(cols).to_csv(path, index=False, float_format="%.10g")
+    return pd.DataFrame(cols).to_csv(index=False, float_format="%.10g")
 
 
-def _write_selected(fmt, data, idx, path):
-    """The selected rows of a data file, in the file's own format (``calibrate --data`` takes it)."""
+def _selected_bytes(fmt, data, idx, warnings: list) -> bytes:
+    """The selected rows of a data file in the file's own format (``calibrate --data`` takes it): the
+    header line and the selected lines of the file itself, byte for byte (every column, the file's
+    numbers and line ends). Checked by reading them back; where the lines cannot be matched to the
+    samples (a quoted cell over several lines), the rows are written by the format's writer instead,
+    with a warning."""
+    import tempfile
     from dataclasses import replace
+    from pathlib import Path
 
     import torch
 
-    from .readers import write_csv, write_ipa, write_mocap
+    from . import readers
+    from .measurements import DataWarning
 
     sub = data.subset(idx)
-    meta = dict(sub.meta)
-    goal = meta.get("goal")
-    if goal is not None and torch.as_tensor(goal).shape[0] == len(data):
-        meta["goal"] = torch.as_tensor(goal)[torch.as_tensor(idx)]
-    sub = replace(sub, meta=meta)
-    {"ipa": write_ipa, "mocap": write_mocap, "csv": write_csv}[fmt](sub, path)
-    return sub
+    src = Path(data.source)
+    lines = [line for line in src.read_bytes().splitlines(keepends=True) if line.strip()]
+    with tempfile.TemporaryDirectory(prefix="torchcal-design-") as tmp:
+        if len(lines) == len(data) + 1:
+            eol = lines[0][len(lines[0].rstrip(b"\r\n")):] or b"\n"
+            text = b"".join(line if line.endswith((b"\n", b"\r")) else line + eol
+                            for line in [lines[0]] + [lines[i + 1] for i in idx])
+            check = Path(tmp) / src.name
+            check.write_bytes(text)
+            with warnings_module.catch_warnings():
+                warnings_module.simplefilter("ignore", DataWarning)
+                back = readers.read_measurements(f"{fmt}:{check}")
+            if torch.equal(back.q, sub.q) and torch.equal(back.positions, sub.positions):
+                return text
+        _warn(f"{src}: the selected rows could not be matched to the file's lines; they are written by torchcal's "
+              f"{fmt} writer (numbers re-serialised, columns the format does not read left out)", warnings)
+        meta = dict(sub.meta)
+        goal = meta.get("goal")
+        if goal is not None and torch.as_tensor(goal).shape[0] == len(data):
+            meta["goal"] = torch.as_tensor(goal)[torch.as_tensor(idx)]
+        out = Path(tmp) / "out" / src.name
+        out.parent.mkdir()
+        readers.write_measurements(replace(sub, meta=meta, tool_nominal=None), f"{fmt}:{out}")
+        return out.read_bytes()
+
+
+def _design_tool_file(fmt: str, candidates: str, out: str):
+    """IPA candidates: the ``Trafo_TM_F_init.txt`` next to them must sit next to ``--out`` too (the
+    reader takes the probe frame from there): ``(option, path, bytes)`` to write, or None. A different
+    one already in the out folder is refused before the work (never overwritten)."""
+    from pathlib import Path
+
+    if fmt != "ipa":
+        return None
+    from .readers.ipa import TOOL_FILE
+
+    src = Path(candidates).parent / TOOL_FILE
+    dst = Path(out).parent / TOOL_FILE
+    if src.exists() and dst.exists() and src.resolve() == dst.resolve():
+        return None
+    if src.is_file():
+        content = src.read_bytes()
+        if dst.exists():
+            if dst.is_file() and dst.read_bytes() == content:
+                return None
+            raise ValueError(f"--out {out}: {dst} exists and differs from the candidates' {src} (the ipa reader takes "
+                             "the probe frame from the file next to the data); choose another folder or remove it")
+        return ("--out (its probe frame)", str(dst), content)
+    if dst.exists():
+        raise ValueError(f"--out {out}: {dst} exists, but the candidates {candidates} have no {TOOL_FILE}: the selected "
+                         "rows would be read with that probe frame; choose another folder or remove it")
+    return None
+
+
+def _design_joint_checks(chain, data, q, warnings: list) -> None:
+    """The candidates' joint readings checked as calibrate's are (warnings, naming file, row, line and
+    column): radians in the ``*_deg`` columns of a torchcal CSV, and readings past the robot's joint
+    limits, in the file's own unit (deg, mm, rad or m)."""
+    import torch
+
+    cols = data.meta.get("columns") or []
+    names = chain.meta.get("joints")
+    order = list(names) if names and all(n in data.joint_names for n in names) else list(data.joint_names)
+    prismatic = set(data.meta.get("prismatic") or ())
+    spec = []  # (column, unit, factor SI -> file unit) per chain joint
+    for n in order[: q.shape[1]]:
+        if f"{n}_deg" in cols:
+            spec.append((f"{n}_deg", "deg", 180.0 / math.pi))
+        elif f"{n}_mm" in cols:
+            spec.append((f"{n}_mm", "mm", 1e3))
+        else:
+            spec.append((n, "m" if n in prismatic else "rad", 1.0))
+    deg = [j for j, (_, u, _) in enumerate(spec) if u == "deg"]
+    if deg:
+        checks = _PoseChecks(data.source, [spec[j][0] for j in deg])  # the radians check only
+        checks.update(torch.rad2deg(q[:, deg]))
+        checks.report(warnings)
+    if chain.joint_limits is None:
+        return
+    lim = torch.tensor(chain.joint_limits, dtype=torch.float64)
+    limited = torch.tensor(chain.meta.get("limited", (True,) * chain.n_joints), dtype=torch.bool)
+    bad = ((q < lim[:, 0] - 1e-9) | (q > lim[:, 1] + 1e-9)) & limited
+    if bool(bad.any()):
+        i, j = (int(v) for v in bad.nonzero()[0])
+        col, unit, f = spec[j]
+        n = int(bad.sum())
+        more = f" ({n - 1} more value(s) outside the limits)" if n > 1 else ""
+        _warn(f"{data.source}, row {i + 1} (line {i + 2}): {col} = {float(q[i, j]) * f:g} {unit} is outside the joint "
+              f"limits [{round(float(lim[j, 0]) * f, 3):g}, {round(float(lim[j, 1]) * f, 3):g}] {unit}{more}; "
+              "selecting anyway", warnings)
+
+
+def _check_robot_file(args) -> None:
+    """``--robot dh:FILE`` / ``urdf:FILE``: the file must exist (refused naming the option, before any work)."""
+    from pathlib import Path
+
+    spec = getattr(args, "robot", "puma560") or "puma560"
+    kind, sep, path = spec.partition(":")
+    if sep and kind in ("dh", "urdf") and not Path(path).is_file():
+        raise ValueError(f"--robot {spec}: no such file {path!r}; expected {kind}:FILE."
+                         f"{'json' if kind == 'dh' else 'urdf'}")
 
 
 def _cmd_design(args) -> int:
+    import re
     import time
+    from pathlib import Path
 
+    from . import design
     from .calibrate import build_model, joint_readings, register
-    from .design import draw_candidates, select_poses
     from .model import as_model
-    from .readers import read_measurements
+    from .readers import FORMATS
 
     check_output_path("--out", args.out)
     if args.select < 1:
-        raise ValueError(f"--select must be >= 1, got {args.select}")
+        raise ValueError(f"--select needs a number K >= 1 of poses to select, got {args.select}")
+    if args.test_poses and args.criterion != "test":
+        raise ValueError(f"--test-poses is used by --criterion test only (got --criterion {args.criterion}); add "
+                         "--criterion test or leave --test-poses out")
+    _check_robot_file(args)
+    marker = _marker(args)
     t0 = time.perf_counter()
     spec = args.candidates.strip()
-    drawn = spec.isdigit()
+    drawn = re.fullmatch(r"[+-]?\d+", spec) is not None
+    warnings: list = []
     data = fmt = None
+    outputs = []
     if drawn:
+        if int(spec) < 1:
+            raise ValueError("--candidates needs a number N >= 1 of configurations to draw or FORMAT:PATH of a data "
+                             f"file, got {args.candidates!r}")
         chain = _robot(args)
-        model = as_model(chain)
-        q = draw_candidates(chain, int(spec), args.seed)
+        model = as_model(chain) if args.model == "geometric" else build_model(chain, as_model(chain).setup, args.model)
+        q = design.draw_candidates(chain, int(spec), args.seed)
     else:
-        spec = _data_spec(spec)
-        fmt = spec.partition(":")[0]
-        data = read_measurements(spec)
+        spec = _data_spec(spec, "--candidates")
+        fmt, _, path = spec.partition(":")
+        if not Path(path).is_file():
+            raise ValueError(f"--candidates {args.candidates}: no such file; expected FORMAT:PATH of a data file "
+                             "(FORMAT csv, ipa or mocap; a bare path is torchcal's CSV) or a number N of "
+                             "configurations to draw")
+        tool_file = _design_tool_file(fmt, path, args.out)
+        if tool_file is not None:
+            outputs.append(tool_file)
+        data = _read_data("--candidates", spec, warnings)
+        if marker is not None and data.kind != "point":
+            raise ValueError(f"--marker-mm is the tool point of point data; --candidates {args.candidates} holds "
+                             f"{data.kind} measurements, whose tool comes from the file")
         chain = _chain_for_data(args)
         q = joint_readings(chain, data)
-        model = build_model(chain, register(chain, data, q), args.model)
+        _design_joint_checks(chain, data, q, warnings)
+        import torch
+
+        tool0 = None if marker is None else torch.tensor([marker], dtype=torch.float64)
+        model = build_model(chain, register(chain, data, q, tool0=tool0), args.model)
     if args.select > q.shape[0]:
-        raise ValueError(f"--select {args.select}: only {q.shape[0]} candidates")
+        raise ValueError(f"--select {args.select}: more than the {q.shape[0]} candidates of --candidates "
+                         f"{args.candidates}; expected K <= {q.shape[0]}")
     test_q = None
     if args.test_poses:
-        from .readers import FORMATS
-
         f, sep, _ = args.test_poses.partition(":")
-        test_q = joint_readings(model.chain, read_measurements(args.test_poses)) if sep and f in FORMATS else \
-            _read_poses(args.test_poses, model.chain.n_joints, model.chain)
-    d = select_poses(model, q, args.select, criterion=args.criterion, test_q=test_q, seed=args.seed)
+        if sep and f in FORMATS:
+            test_data = _read_data("--test-poses", args.test_poses, warnings)
+            test_q = joint_readings(model.chain, test_data)
+            _design_joint_checks(model.chain, test_data, test_q, warnings)
+        else:
+            try:
+                test_q = _read_poses(args.test_poses, model.chain.n_joints, model.chain, warnings)
+            except FileNotFoundError:
+                raise FileNotFoundError(f"--test-poses {args.test_poses}: no such file; expected a CSV "
+                                        "q1_deg..qn_deg or FORMAT:PATH of a data file") from None
+    d = design.select_poses(model, q, args.select, criterion=args.criterion, test_q=test_q, seed=args.seed)
     idx = list(d.indices)
     if drawn:
-        _write_drawn(args.out, q, idx)
+        outputs.insert(0, ("--out", args.out, _drawn_text(q, idx)))
         rows = [i + 1 for i in idx]
     else:
-        rows = list(_write_selected(fmt, data, idx, args.out).rows)
+        outputs.insert(0, ("--out", args.out, _selected_bytes(fmt, data, idx, warnings)))
+        rows = [data.rows[i] for i in idx]
+    failed = _write_outputs(outputs)
     seconds = time.perf_counter() - t0
     result = {"criterion": d.criterion, "k": d.k, "value": d.value, "random_value": d.random_value,
               "random_sd": d.random_sd, "rows": rows, "seconds": seconds, "greedy_value": d.greedy_value,
               "n_exchanges": d.n_exchanges, "n_candidates": d.n_candidates, "n_params": len(d.params),
-              "out": str(args.out)}
+              "model": args.model, "params": list(d.params), "out": str(args.out), "warnings": warnings}
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"{d.criterion}: selected {d.k} of {d.n_candidates} candidates for {len(d.params)} parameters: "
-              f"value {d.value:.6g} (greedy {d.greedy_value:.6g}, {d.n_exchanges} exchanges; random "
-              f"{d.random_value:.6g} +- {d.random_sd:.3g}) in {seconds:.2f} s; wrote {args.out}")
+        print(f"{d.criterion}: selected {d.k} of {d.n_candidates} candidates for {len(d.params)} parameters "
+              f"({args.model}): value {d.value:.6g} (greedy {d.greedy_value:.6g}, {d.n_exchanges} exchanges; random "
+              f"{d.random_value:.6g} +- {d.random_sd:.3g}) in {seconds:.2f} s; "
+              f"{'wrote ' + str(args.out) if not failed else 'NOT written'}")
         print("rows: " + " ".join(map(str, rows)))
+    if failed:
+        for f in failed:
+            print(f"torchcal design: error: could not write {f}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -833,7 +1198,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="result JSON")
     p.add_argument("--predict", help="CSV of joint readings q1_deg..qn_deg to predict the marker at")
     p.add_argument("--predict-out", dest="predict_out", default="predicted.csv")
-    p.add_argument("--urdf-out", dest="urdf_out", help="write the calibrated URDF here (URDF robots)")
+    p.add_argument("--urdf-out", dest="urdf_out", help="write the calibrated URDF here (URDF robots): joint origins "
+                   "corrected, the measured point(s) and the instrument frame as fixed links named in RESULT.json")
+    p.add_argument("--max-iter", dest="max_iter", type=int, default=100,
+                   help="Levenberg-Marquardt iterations at most (100); the fit stops earlier at the noise level")
     robot_args(p)
     p.set_defaults(func=_cmd_calibrate)
 

@@ -248,12 +248,13 @@ def _gain(err_c, err_base):
 def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical=("none", "gravity",
            "gravity+harmonics"), nets: dict | None = None, folds: int = 5, seed: int = 0, z: float = 1.0,
            prior_weight: float = 0.0, max_iter: int = 100, steps: int = 400,
-           min_rel_gain: float = 0.005) -> dict:
+           min_rel_gain: float = 0.005, start: dict | None = None, noise_tol: float | None = None) -> dict:
     """Which physical terms and which learned term pay, by ``folds``-fold CV on the training data
     (module docstring). Returns the selection dict: ``physical`` (the kept set's name), ``learned``
     (``None`` or ``{"kind", "hidden", "weight_decay"}``), ``learned_off_reason``, and the CV tables
     ``physical_cv`` / ``learned_cv`` (mean held-out position error, mm, per candidate; gains and their
-    standard errors)."""
+    standard errors). ``start``: where the fits start, ``{name: value}`` SI (the registration's tool
+    errors, :func:`torchcal.calibrate.registered_setup`); ``noise_tol``: the solver's noise-level stop."""
     from .calibrate import reduction_of
     from .identify import identify
 
@@ -274,9 +275,10 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
         params = reduction_of(m).kept
         # every fold starts from the fit on all training samples (a start only: each fold converges to its
         # own optimum, its held-out samples weighted 0) -- a few LM iterations instead of a dozen
-        full = identify(m, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter)
+        full = identify(m, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter,
+                        errors0=m.vector(start or {}, q.dtype), noise_tol=noise_tol)
         fit = identify(m, qK, mK, params, scaling="jac", sample_weights=W, prior_weight=prior_weight,
-                       max_iter=max_iter, errors0=full.errors[0])
+                       max_iter=max_iter, errors0=full.errors[0], noise_tol=noise_tol)
         rows = m.residual(qK, fit.errors, _samples(m, mK)).reshape(folds, N, -1) * 1e3
         e = _pos_err(rows, m.kind)
         errs[name] = (e * Tm).sum(-1) / ntest  # (folds,) mm
@@ -400,10 +402,11 @@ class HybridFit:
 
 def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selection: dict, *,
                prior_weight: float = 0.0, max_iter: int = 100, rounds: int = 4, steps: int = 400, seed: int = 0,
-               rtol: float = 1e-4) -> HybridFit:
+               rtol: float = 1e-4, start: dict | None = None, noise_tol: float | None = None) -> HybridFit:
     """Fit the selected model on all of ``q, meas``: LM; then (with a learned term) alternately the
     network on the linearised residual the LM leaves and the LM with the network as a fixed offset,
-    until the cost falls by less than ``rtol`` (relative) or after ``rounds`` rounds."""
+    until the cost falls by less than ``rtol`` (relative) or after ``rounds`` rounds. ``start`` and
+    ``noise_tol`` as in :func:`select`."""
     from .calibrate import reduction_of
     from .identify import identify
 
@@ -411,7 +414,8 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
     m0 = CalibrationModel(chain, setup, terms)
     reduction = reduction_of(m0)
     params = reduction.kept
-    fit = identify(m0, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter, return_jac=True)
+    fit = identify(m0, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter, return_jac=True,
+                   errors0=m0.vector(start or {}, q.dtype), noise_tol=noise_tol)
     history = [float(fit.cost[0])]
     spec = selection.get("learned")
     if not spec:
@@ -435,7 +439,7 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
                   hi=X[0].amax(0), trig_joints=trig, support=X[0])
         m1 = m0.with_terms(net)
         fit1 = identify(m1, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter,
-                        return_jac=True, errors0=best_fit.errors[0])
+                        return_jac=True, errors0=best_fit.errors[0], noise_tol=noise_tol)
         history.append(float(fit1.cost[0]))
         improved = float(fit1.cost[0]) < float(best_fit.cost[0]) * (1 - rtol)
         if float(fit1.cost[0]) < float(best_fit.cost[0]):

@@ -26,7 +26,14 @@ Stopping tests follow SciPy/MINPACK names: ``ftol`` (relative reduction of the c
 accepted step, ``0 <= cost_old - cost_new <= ftol cost_old``; for Gauss-Newton only on a full,
 not a halved, step: a halved step means the linear model did not fit), ``xtol``
 (``||dz|| <= xtol (xtol + ||z||)``), ``gtol`` (the largest cosine between the residual and a
-Jacobian column) and ``max_iter``.
+Jacobian column) and ``max_iter``. ``noise_tol`` (off by default) stops a problem at the noise
+level of its data: when the full Gauss-Newton step would lower the cost by a change of chi^2 of at
+most ``noise_tol``, ``g^T (J^T J)^+ g / sigma^2 <= noise_tol`` with ``sigma^2 = |r|^2 / (M - n_free)``
+the residual variance -- the squared length of the remaining step in units of the parameters'
+standard deviations. ``noise_tol = 1e-4`` stops when no step could move any parameter combination by
+more than 1 % of its standard deviation: on real data, whose weakly determined directions make LM
+crawl with ftol far below the noise, it ends the fit where more iterations change nothing that
+matters. It is tested before every step and once more at ``max_iter`` (status ``NOISE``).
 """
 
 from __future__ import annotations
@@ -65,6 +72,7 @@ class Status(IntEnum):
     SINGULAR = -3
     NO_PROGRESS = -4
     RANK_DEFICIENT = -5
+    NOISE = 5
 
     @property
     def message(self) -> str:
@@ -77,6 +85,8 @@ _MESSAGES = {
     Status.FTOL: "ftol: the relative reduction of the cost is below ftol",
     Status.XTOL: "xtol: the step is small relative to the parameters",
     Status.FTOL_XTOL: "ftol and xtol are both satisfied",
+    Status.NOISE: "converged at the noise level: the full Gauss-Newton step would change chi^2 by less than "
+    "noise_tol (no parameter combination would move by more than sqrt(noise_tol) of its standard deviation)",
     Status.NONFINITE: "residuals or Jacobian became NaN/Inf; check the data of this problem",
     Status.SINGULAR: "the normal equations could not be solved",
     Status.NO_PROGRESS: "no step lowered the cost: the damping grew past mu_max (LM) or the halved "
@@ -202,6 +212,19 @@ def condition_number(s: torch.Tensor, rank: torch.Tensor) -> torch.Tensor:
     return s[..., 0] / s_r
 
 
+def _at_noise_level(JtJ: torch.Tensor, g: torch.Tensor, free: torch.Tensor, rnorm: torch.Tensor, dof: torch.Tensor,
+                    tol: float) -> torch.Tensor:
+    """``(n,)`` bool: the full Gauss-Newton step of each problem changes chi^2 by at most ``tol``:
+    ``g^T (J^T J)^+ g <= tol |r|^2 / dof`` (scaled ``JtJ (n, P, P)`` and ``g (n, P)`` of the free
+    columns, ``free (n, P)`` as 0/1). Directions the data cannot see (rounding-level eigenvalues of
+    ``J^T J``) carry no step. No degrees of freedom left: never."""
+    lam, V = torch.linalg.eigh(JtJ + torch.diag_embed(1.0 - free))
+    floor = lam.amax(-1, keepdim=True) * JtJ.shape[-1] * torch.finfo(JtJ.dtype).eps * 10
+    gv = (V.transpose(1, 2) @ g[..., None])[..., 0]
+    dec = torch.where(lam > floor, gv * gv / lam.clamp_min(torch.finfo(JtJ.dtype).tiny), torch.zeros_like(lam)).sum(-1)
+    return (dof > 0) & (dec <= tol * rnorm * rnorm / dof.clamp_min(1).to(JtJ.dtype))
+
+
 def least_squares(
     fun: Callable[[torch.Tensor], torch.Tensor],
     x0: torch.Tensor,
@@ -219,6 +242,7 @@ def least_squares(
     xtol: float = 1e-10,
     gtol: float = 1e-10,
     max_iter: int = 100,
+    noise_tol: float | None = None,
     rank_rtol: float | None = None,
     history: bool = False,
     return_jac: bool = False,
@@ -245,6 +269,8 @@ def least_squares(
         damping: ``"identity"`` or ``"marquardt"`` (``mu diag(J^T J)``), LM only.
         mu0, factor, mu_max: Marquardt's schedule; ``factor`` must lie in ``(2.5, 10]``.
         ftol, xtol, gtol, max_iter: stopping tests (module docstring).
+        noise_tol: stop at the noise level when the full Gauss-Newton step would change chi^2 by at
+            most this (module docstring); None (default) disables the test.
         rank_rtol: singular values below ``rank_rtol * s_max`` count as zero for the final rank
             check; default ``max(M, P) * eps``.
         history: keep the cost after every iteration.
@@ -282,6 +308,8 @@ def least_squares(
     if J.shape != (B, M, P):
         raise ShapeError(f"jac must return J of shape {(B, M, P)}, got {tuple(J.shape)}")
     n_free = free.sum(-1)
+    if noise_tol is not None and not (noise_tol >= 0 and noise_tol == noise_tol):
+        raise ValueError(f"noise_tol must be >= 0 (a change of chi^2) or None, got {noise_tol}")
     if int(n_free.max()) > M:
         raise ValueError(f"{int(n_free.max())} free parameters but only {M} residuals per problem; "
                          "add measurements or fix parameters")
@@ -342,8 +370,18 @@ def least_squares(
             active[a[gdone]] = False
             keep = ~gdone
             a, sa, fa, sf, ra, g, JtJ = a[keep], sa[keep], fa[keep], sf[keep], ra[keep], g[keep], JtJ[keep]
+            rnorm = rnorm[keep]
         if a.numel() == 0:
             break
+        if noise_tol is not None:
+            ndone = _at_noise_level(JtJ, g, fa, rnorm, M - n_free[a], noise_tol)
+            if bool(ndone.any()):
+                status[a[ndone]] = int(Status.NOISE)
+                active[a[ndone]] = False
+                keep = ~ndone
+                a, sa, fa, sf, ra, g, JtJ = a[keep], sa[keep], fa[keep], sf[keep], ra[keep], g[keep], JtJ[keep]
+            if a.numel() == 0:
+                break
         n = a.numel()
         if method == "lm":
             # (J^T J + mu D) on the free block, 1 on the diagonal of fixed parameters (D is diagonal)
@@ -449,6 +487,19 @@ def least_squares(
             callback(it, x, cost, active)
         log.debug("iteration %d: %d active, mean cost %.3e", it, int(active.sum()), float(cost.mean()))
 
+    if noise_tol is not None:  # the limit reached where the cost no longer falls is convergence at the noise level
+        a = (status == int(Status.MAX_ITER)).nonzero()[:, 0]
+        if a.numel():
+            sf_a = (s * freef)[a]
+            g_a = JtJr[1][a] * sf_a
+            JtJ_a = JtJr[0][a] * sf_a[:, :, None] * sf_a[:, None, :]
+            # J^T r was cached at the last linearisation point; a problem whose last step was accepted
+            # has moved on, so its gradient is recomputed where it is now
+            r_a, J_a = j_at(x[a], a)
+            J_a = J_a * sf_a[:, None, :]
+            g_a, JtJ_a = (J_a.transpose(1, 2) @ r_a[..., None])[..., 0], J_a.transpose(1, 2) @ J_a
+            ok = _at_noise_level(JtJ_a, g_a, freef[a], r_a.norm(dim=1), M - n_free[a], noise_tol)
+            status[a[ok]] = int(Status.NOISE)
     converged = status > 0
     # singular values of the scaled free columns, from the cached J^T J of the last linearisation
     # point (exactly what the solver used; a NaN/Inf problem's J is zeroed first)
