@@ -35,7 +35,7 @@ import torch
 from .errors import ShapeError, check_choice
 from .kinematics import Chain, Elementary, Link
 from .measurement_setup import MARKER_PLACEHOLDER as _MARKER_PLACEHOLDER
-from .urdf import matrix_to_xyz_rpy
+from .urdf import chain_to_urdf, matrix_to_xyz_rpy
 from . import _kernels as kernels
 
 __all__ = ["dh_chain", "urdf_chain", "export_urdf", "CalibratedURDF", "load_robot", "URDFError"]
@@ -299,12 +299,38 @@ def _add_fixed(root: ET.Element, taken_links: set, taken_joints: set, parent: st
     return link
 
 
+def _correct_origins(root: ET.Element, chain: Chain, wrapped: Chain, e: torch.Tensor):
+    """Write the corrected origin of every joint of ``chain`` (a :func:`urdf_chain`) into ``root``; returns
+    the taken link and joint names and the setup's (or bare chain's) ``instrument`` / ``tool`` frames."""
+    joints = {j.get("name"): j for j in root.findall("joint")}
+    taken_links = {l.get("name") for l in root.findall("link")}
+    taken_joints = set(joints)
+    robot = {link.name for link in chain.links if link.name in joints}  # the chain's URDF joints
+    extra = {}
+    for link in wrapped.links:
+        T = None
+        if link.name in robot or link.name in ("instrument", "tool"):
+            T = _as4(*_origin_of(wrapped, link, e))
+        if link.name in robot:
+            xyz, rpy = matrix_to_xyz_rpy(T[:3, :3], T[:3, 3])
+            o = joints[link.name].find("origin")
+            if o is None:
+                o = ET.SubElement(joints[link.name], "origin")
+            o.set("xyz", " ".join(f"{v:.17g}" for v in xyz))
+            o.set("rpy", " ".join(f"{v:.17g}" for v in rpy))
+        elif T is not None:
+            extra[link.name] = T
+    return taken_links, taken_joints, extra
+
+
 def export_urdf(model, errors: torch.Tensor) -> CalibratedURDF:
     """The calibrated URDF of ``model`` at ``errors`` (SI), holding everything geometric the model holds.
 
-    ``model`` is a :class:`~torchcal.model.CalibrationModel` on a chain built by :func:`urdf_chain`
-    (``errors`` its parameter vector), or such a chain itself (its own ``tool`` link, if any, is the
-    measured point). Every joint origin of the chain gets its identified errors; a joint offset error is
+    ``model`` is a :class:`~torchcal.model.CalibrationModel` (``errors`` its parameter vector) or a chain
+    (its own ``tool`` link, if any, is the measured point). A chain built by :func:`urdf_chain` keeps its
+    URDF (comments included) and every joint origin gets its identified errors; any other chain (a DH
+    table, the PUMA) is written as a URDF of its own (``base`` -> joints -> ``flange``,
+    :func:`torchcal.urdf.chain_to_urdf`) with its errors in the origins; a joint offset error is
     folded into the origin as a rotation (translation) about (along) the joint axis. The measured
     point(s) -- or the probe frame -- and the instrument frame become fixed links
     (:class:`CalibratedURDF`), so the URDF read by any URDF reader predicts exactly what the model
@@ -324,27 +350,22 @@ def export_urdf(model, errors: torch.Tensor) -> CalibratedURDF:
     else:
         chain = wrapped = model
         e, markers, terms, kind = e_in, None, (), "point"
-    if chain.meta.get("kind") != "urdf":
-        raise ValueError("export_urdf needs a chain built by urdf_chain (it rewrites that URDF)")
-    root = ET.fromstring(chain.meta["urdf"].encode(), parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True)))
-    joints = {j.get("name"): j for j in root.findall("joint")}
-    taken_links = {l.get("name") for l in root.findall("link")}
-    taken_joints = set(joints)
-    robot = {link.name for link in chain.links if link.name in joints}  # the chain's URDF joints
-    frames, extra = {}, {}  # corrected joint origins; the setup's (or the bare chain's) instrument and tool
-    for link in wrapped.links:
-        if link.name in robot:
-            frames[link.name] = _as4(*_origin_of(wrapped, link, e))
-        elif link.name in ("instrument", "tool"):
-            extra[link.name] = _as4(*_origin_of(wrapped, link, e))
-    for name, T in frames.items():
-        xyz, rpy = matrix_to_xyz_rpy(T[:3, :3], T[:3, 3])
-        o = joints[name].find("origin")
-        if o is None:
-            o = ET.SubElement(joints[name], "origin")
-        o.set("xyz", " ".join(f"{v:.17g}" for v in xyz))
-        o.set("rpy", " ".join(f"{v:.17g}" for v in rpy))
-    tip, base = chain.meta["tip"], chain.meta["base"]
+    if chain.meta.get("kind") != "urdf":  # a DH table or the PUMA: its calibrated geometry as a URDF of its own
+        ec = e[[wrapped.error_names.index(n) for n in chain.error_names]]
+        root = ET.fromstring(chain_to_urdf(chain, ec, base_link="base", tip_link="flange").encode())
+        names = chain.meta.get("joints") or ()
+        for k, j in enumerate(root.findall("joint")):
+            if j.get("type") != "fixed" and k < len(names):
+                j.set("name", names[k])
+        tip, base = "flange", "base"
+        taken_links = {l.get("name") for l in root.findall("link")}
+        taken_joints = {j.get("name") for j in root.findall("joint")}
+        extra = {link.name: _as4(*_origin_of(wrapped, link, e)) for link in wrapped.links
+                 if link.name in ("instrument", "tool") and link not in chain.links}
+    else:
+        root = ET.fromstring(chain.meta["urdf"].encode(), parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True)))
+        tip, base = chain.meta["tip"], chain.meta["base"]
+        taken_links, taken_joints, extra = _correct_origins(root, chain, wrapped, e)
     if markers is not None:
         tool_links = []
         for k, p in enumerate(markers):
