@@ -388,7 +388,8 @@ def test_failed_urdf_output_keeps_result_json(tmp_path, capsys, monkeypatch):
         return cal
 
     monkeypatch.setattr(calibrate_mod, "calibrate", calibrate_then_remove)
-    monkeypatch.setattr(builders, "export_urdf", lambda model, x: ("<robot name='r'/>\n", "tool"))
+    monkeypatch.setattr(builders, "export_urdf", lambda model, x: builders.CalibratedURDF(
+        "<robot name='r'/>\n", ("tool",), None, "world"))
     out = tmp_path / "result.json"
     rc, _, err = _run(capsys, ["calibrate", "--data", data, "--marker-mm", "50,0,60", "--out", out,
                                "--urdf-out", gone / "cal.urdf"])
@@ -434,3 +435,341 @@ def test_fk_bad_cell_in_a_later_chunk_names_the_file_row(tmp_path, capsys):
     rc, _, err = _run(capsys, ["fk", "--poses", poses, "--chunk-rows", "5", "--out", out])
     assert rc == 2 and f"{poses}, row 14 (line 15), column 'q4_deg': 'x' is not a finite number" in err
     assert not out.exists() and list(tmp_path.iterdir()) == [poses]  # no partial or temporary file left
+
+
+# ---------------------------------------------------------------------------------------------
+# 8. issue 20, item 6: output paths probed by creating a file; a write that fails after the work
+#    is a clear error that keeps the result
+# ---------------------------------------------------------------------------------------------
+
+import contextlib
+
+
+@contextlib.contextmanager
+def _refusing_folder(folder, monkeypatch):
+    """``folder`` refuses new files while ``os.access`` calls it writable: what the issue saw as root on
+    a read-only mount (``os.access`` said yes, the write failed). ``os.access`` is patched to say
+    "writable"; the refusal itself is real where ``chattr +i`` works (root on ext4 / xfs: the kernel
+    refuses to create, rename or write there) and simulated otherwise (``os.open`` and ``open`` of a
+    path in ``folder`` raise PermissionError, as the file system would). Yields "chattr" or "patched"."""
+    import builtins
+    import errno
+    import shutil
+    import subprocess
+
+    monkeypatch.setattr(os, "access", lambda p, mode, **k: True)
+    real = False
+    if shutil.which("chattr"):
+        real = subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode == 0
+        if real:
+            try:
+                (folder / ".probe").touch()
+                (folder / ".probe").unlink()
+                real = False  # chattr did not stop a new file
+            except OSError:
+                pass
+            if not real:
+                subprocess.run(["chattr", "-i", str(folder)], capture_output=True)
+    if not real:
+        inside = str(folder) + os.sep
+        real_open, real_os_open = builtins.open, os.open
+
+        def refuse(path):
+            raise PermissionError(errno.EPERM, "Operation not permitted", str(path))
+
+        def fake_open(file, mode="r", *a, **k):
+            if str(file).startswith(inside) and any(c in mode for c in "wax+"):
+                refuse(file)
+            return real_open(file, mode, *a, **k)
+
+        def fake_os_open(path, flags, *a, **k):
+            if str(path).startswith(inside) and flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT):
+                refuse(path)
+            return real_os_open(path, flags, *a, **k)
+
+        monkeypatch.setattr(builtins, "open", fake_open)
+        monkeypatch.setattr(os, "open", fake_os_open)
+    try:
+        yield "chattr" if real else "patched"
+    finally:
+        if real:
+            subprocess.run(["chattr", "-i", str(folder)], capture_output=True)
+
+
+def _boom(*a, **k):
+    raise AssertionError("computed before the output path was checked")
+
+
+def test_output_folder_that_refuses_files_is_caught_before_the_work(tmp_path, capsys, monkeypatch):
+    import torchcal.campaign as campaign
+    import torchcal.design as design
+
+    monkeypatch.setattr(campaign, "run_campaign", _boom)
+    monkeypatch.setattr(design, "select_poses", _boom)
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    poses = _csv(tmp_path, f"{HEADER}\n0,0,0,0,0,0\n")
+    with _refusing_folder(ro, monkeypatch):
+        for argv in (["campaign", "--trials", "1", "--out", ro / "c.csv"],
+                     ["design", "--candidates", "20", "--select", "3", "--out", ro / "d.csv"],
+                     ["fk", "--poses", poses, "--out", ro / "tcp.csv"]):
+            rc, out, err = _run(capsys, argv)
+            assert rc == 2 and out == "", err
+            assert f"--out {argv[-1]}: cannot create a file in the folder {ro}" in err
+            assert "Traceback" not in err
+    assert list(ro.iterdir()) == []
+
+
+def test_probing_an_existing_output_keeps_it(tmp_path):
+    """The probe writes a separate file and removes it: the existing output is not truncated or touched."""
+    from torchcal.cli import check_output_path
+
+    out = _csv(tmp_path, "precious\n", "r.csv")
+    before = out.stat()
+    check_output_path("--out", str(out))
+    assert out.read_text() == "precious\n" and out.stat().st_mtime_ns == before.st_mtime_ns
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.csv"]
+
+
+@pytest.mark.parametrize("command", ["campaign", "design"])
+def test_output_write_failing_after_the_work_keeps_the_result(tmp_path, capsys, monkeypatch, command):
+    """The folder starts refusing files after the up-front check (while the work runs): exit 2 with a
+    message naming the option and path, the result saved elsewhere and named, no traceback."""
+    import torchcal.campaign as campaign
+    import torchcal.design as design
+
+    ro = tmp_path / "later_ro"
+    ro.mkdir()
+    stack = contextlib.ExitStack()
+    mod, name = (campaign, "run_campaign") if command == "campaign" else (design, "select_poses")
+    real = getattr(mod, name)
+
+    def work_then_refuse(*a, **k):
+        res = real(*a, **k)
+        stack.enter_context(_refusing_folder(ro, monkeypatch))
+        return res
+
+    monkeypatch.setattr(mod, name, work_then_refuse)
+    argv = (["campaign", "--trials", "1"] if command == "campaign" else
+            ["design", "--candidates", "30", "--select", "4"]) + ["--out", ro / "r.csv"]
+    with stack:
+        rc, out, err = _run(capsys, argv)
+    assert rc == 2 and "Traceback" not in err
+    assert f"could not write --out {ro / 'r.csv'}" in err
+    saved = err.split("saved to ")[1].split()[0].rstrip(";)")
+    try:
+        text = open(saved).read()
+        assert text.splitlines()[0].split(",")[0] in ("row", "trial", "scenario", "model") and len(text.splitlines()) > 1
+    finally:
+        os.unlink(saved)
+    assert out  # the summary was still printed
+    assert list(ro.iterdir()) == []
+
+
+# ---------------------------------------------------------------------------------------------
+# 9. design: the same joint checks as calibrate, --model physical, rows byte for byte
+# ---------------------------------------------------------------------------------------------
+
+def _points_csv_rows(q_deg):
+    return "\n".join(",".join(f"{v:.6f}" for v in list(r) + [100.0 + i, 200.0, 300.0 - i])
+                     for i, r in enumerate(q_deg)) + "\n"
+
+
+def test_design_warns_on_radians_and_joint_limits_like_calibrate(tmp_path, capsys):
+    g = torch.Generator().manual_seed(4)
+    lim = torch.rad2deg(tc.puma560().limits_tensor())
+    q = (lim[:, 0] + (lim[:, 1] - lim[:, 0]) * torch.rand(30, 6, generator=g, dtype=torch.float64)).tolist()
+    q[7][4] = 150.0  # joint 5 limits: [-100, 100] deg (the paper)
+    data = _csv(tmp_path, f"{HEADER},x_mm,y_mm,z_mm\n" + _points_csv_rows(q), "cand.csv")
+    rc, _, err = _run(capsys, ["design", "--candidates", data, "--select", "5", "--out", tmp_path / "sel.csv"])
+    assert rc == 0, err
+    assert f"warning: {data}, row 8 (line 9): q5_deg = 150 deg is outside the joint limits [-100, 100] deg" in err
+    rad = [[math.radians(v) / 20 for v in r] for r in q]  # radians written under _deg names
+    data = _csv(tmp_path, f"{HEADER},x_mm,y_mm,z_mm\n" + _points_csv_rows(rad), "rad.csv")
+    rc, _, err = _run(capsys, ["design", "--candidates", data, "--select", "5", "--out", tmp_path / "sel.csv"])
+    assert rc == 0, err
+    assert f"warning: {data}: columns" in err and "values look like radians; the column names say degrees" in err
+
+
+def test_design_model_physical_designs_for_the_physical_model_with_drawn_candidates(tmp_path, capsys):
+    res = {}
+    for model in ("geometric", "physical"):
+        rc, out, err = _run(capsys, ["design", "--candidates", "80", "--select", "12", "--model", model,
+                                     "--out", tmp_path / f"{model}.csv", "--json"])
+        assert rc == 0, err
+        res[model] = json.loads(out)
+    assert res["geometric"]["n_params"] == 27  # the PUMA's identifiable set (the paper)
+    assert res["physical"]["n_params"] > 27 and res["physical"]["model"] == "physical"
+    assert any(p.startswith("grav.") for p in res["physical"]["params"])
+
+
+def _ipa_candidates(tmp_path, n=60):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "data" / "real" / "ipa_ur10" / "Series_C"
+    folder = tmp_path / "cand"
+    folder.mkdir()
+    raw = (root / "measurements_random_poses.csv").read_bytes().split(b"\r\n")
+    path = folder / "c.csv"
+    path.write_bytes(b"\r\n".join(raw[: n + 1]) + b"\r\n")
+    (folder / "Trafo_TM_F_init.txt").write_bytes((root / "Trafo_TM_F_init.txt").read_bytes())
+    return path, raw[: n + 1]
+
+
+UR10_DH_SPEC = "dh:" + os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                   "data", "real", "ipa_ur10", "ur10_cb3_dh.json")
+
+
+def test_design_out_is_the_candidate_lines_byte_for_byte(tmp_path, capsys):
+    cand, lines = _ipa_candidates(tmp_path)
+    sel = tmp_path / "sel"
+    sel.mkdir()
+    out = sel / "poses.csv"
+    rc, stdout, err = _run(capsys, ["design", "--robot", UR10_DH_SPEC, "--candidates", f"ipa:{cand}", "--select", "8",
+                                    "--out", out, "--json"])
+    assert rc == 0, err
+    rows = json.loads(stdout)["rows"]
+    assert out.read_bytes() == b"\r\n".join([lines[0]] + [lines[r] for r in rows]) + b"\r\n"
+    assert b"2,02011E+13;" in out.read_bytes()  # the Timestamp as the file has it, not 0
+    assert (sel / "Trafo_TM_F_init.txt").read_bytes() == (cand.parent / "Trafo_TM_F_init.txt").read_bytes()
+    # torchcal's CSV and the mocap format alike
+    text = "q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg,x_mm,y_mm,z_mm\n" + "\n".join(
+        f"{i},{-25.960025 + i},{3 * i}.50,{i % 7},{-i},{2 * i},{i}.1,{i * 1e-3},1e2" for i in range(40)) + "\n"
+    data = _csv(tmp_path, text, "own.csv")
+    rc, stdout, err = _run(capsys, ["design", "--candidates", data, "--select", "6", "--out", sel / "own.csv",
+                                    "--json"])
+    assert rc == 0, err
+    rows = json.loads(stdout)["rows"]
+    src = text.splitlines(keepends=True)
+    assert (sel / "own.csv").read_text() == src[0] + "".join(src[r] for r in rows)
+
+
+def test_design_ipa_tool_file_in_the_out_folder_is_not_overwritten(tmp_path, capsys, monkeypatch):
+    import torchcal.design as design
+
+    cand, _ = _ipa_candidates(tmp_path, 30)
+    sel = tmp_path / "sel"
+    sel.mkdir()
+    other = sel / "Trafo_TM_F_init.txt"
+    other.write_text("1 0 0 0\n0 1 0 0\n0 0 1 -120\n0 0 0 1\n")
+    monkeypatch.setattr(design, "select_poses", _boom)
+    rc, _, err = _run(capsys, ["design", "--robot", UR10_DH_SPEC, "--candidates", f"ipa:{cand}", "--select", "5",
+                               "--out", sel / "p.csv"])
+    assert rc == 2 and f"--out {sel / 'p.csv'}: {other} exists and differs from the candidates' " in err
+    assert other.read_text().startswith("1 0 0 0")
+
+
+def test_design_marker_mm_with_pose_candidates_is_refused(tmp_path, capsys):
+    cand, _ = _ipa_candidates(tmp_path, 20)
+    rc, _, err = _run(capsys, ["design", "--robot", UR10_DH_SPEC, "--candidates", f"ipa:{cand}", "--select", "3",
+                               "--marker-mm", "0,0,100", "--out", tmp_path / "p.csv"])
+    assert rc == 2 and "--marker-mm is the tool point of point data" in err and "pose measurements" in err
+
+
+def test_design_test_poses_need_the_test_criterion(tmp_path, capsys):
+    poses = _csv(tmp_path, f"{HEADER}\n0,0,0,0,0,0\n")
+    rc, _, err = _run(capsys, ["design", "--candidates", "20", "--select", "3", "--test-poses", poses,
+                               "--out", tmp_path / "o.csv"])
+    assert rc == 2 and "--test-poses is used by --criterion test only" in err and "--criterion d" in err
+
+
+# ---------------------------------------------------------------------------------------------
+# 10. scenario and campaign numbers that cannot be
+# ---------------------------------------------------------------------------------------------
+
+def test_negative_true_error_std_is_refused_naming_the_field(tmp_path, capsys):
+    from torchcal.scenario import CampaignConfig
+
+    with pytest.raises(ValueError, match=r"CampaignConfig.true_error_std\['length'\] must be a number >= 0 \(m\), "
+                                         r"got -0.001"):
+        CampaignConfig(true_errors="random", true_error_std={"length": -1e-3, "angle": 1e-4})
+    with pytest.raises(ValueError, match=r"CampaignConfig.true_error_std needs the keys \['angle', 'length'\]"):
+        CampaignConfig(true_errors="random", true_error_std={"length": 1e-3})
+    from pathlib import Path
+
+    sc = json.loads((Path(tc.__file__).parent / "data" / "ur10_marker.json").read_text())
+    for value, shown in ((-0.5, "-0.5"), ("0.5", "'0.5'"), (None, "None")):
+        sc["true_robot"]["error_std"]["length_mm"] = value
+        path = _csv(tmp_path, json.dumps(sc), "s.json")
+        rc, _, err = _run(capsys, ["campaign", "--scenario", path, "--meas", "front", "--volume", "", "--eval",
+                                   "front", "--trials", "1"])
+        assert rc == 2 and f"scenario {path}: true_robot.error_std.length_mm must be a number >= 0 (mm), got " \
+                           f"{shown}" in err, err
+
+
+# ---------------------------------------------------------------------------------------------
+# 11. messages that named no option or file (issue 20 item 6, the VAGUE cases)
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("argv, expected", [
+    (["design", "--candidates", "-5", "--select", "2"], "--candidates needs a number N >= 1 of configurations to "
+                                                        "draw or FORMAT:PATH of a data file, got '-5'"),
+    (["design", "--candidates", "0", "--select", "2"], "--candidates needs a number N >= 1"),
+    (["design", "--candidates", "no_such_file.csv", "--select", "2"],
+     "--candidates no_such_file.csv: no such file; expected FORMAT:PATH of a data file (FORMAT csv, ipa or mocap; "
+     "a bare path is torchcal's CSV) or a number N of configurations to draw"),
+    (["design", "--candidates", "xls:cand.xls", "--select", "2"],
+     "--candidates xls:cand.xls: unknown format 'xls'; expected one of csv, ipa, mocap"),
+    (["design", "--robot", "dh:no_such_robot.json", "--candidates", "5", "--select", "2"],
+     "--robot dh:no_such_robot.json: no such file"),
+    (["campaign", "--trials", "0"], "--trials needs a number >= 1, got 0"),
+    (["campaign", "--repeats", "0", "--trials", "1"], "--repeats needs a number >= 1, got 0"),
+    (["campaign", "--R-mm", "-1", "--trials", "1"], "--R-mm needs a repeatability >= 0 in mm, got -1"),
+    (["campaign", "--R-mm", "nan", "--trials", "1"], "--R-mm needs a repeatability >= 0 in mm, got nan"),
+    (["campaign", "--meas", "XX", "--trials", "1"], "--meas 'XX': unknown measurement region; the scenario "
+                                                    "has ['S1', 'S2', 'S3', 'random']"),
+    (["campaign", "--volume", "V9", "--trials", "1"], "--volume 'V9': unknown measurement volume"),
+    (["campaign", "--eval", "E9", "--trials", "1"], "--eval 'E9': unknown evaluation region"),
+    (["campaign", "--eval", ",", "--trials", "1"], "--eval needs at least one region name, got ','"),
+    (["campaign", "--models", "xyz", "--trials", "1"], "--models: model spec 'xyz'"),
+    (["campaign", "--scenario", "no_such.json", "--trials", "1"], "--scenario no_such.json: no such file"),
+    (["campaign", "--robot", UR10_DH_SPEC, "--marker-mm", "0,0,100", "--trials", "1", "--box-mm", "a,b,c,d,e,f"],
+     "--box-mm needs xmin,xmax,ymin,ymax,zmin,zmax in mm, got 'a,b,c,d,e,f'"),
+    (["campaign", "--robot", UR10_DH_SPEC, "--marker-mm", "0,0,100", "--trials", "1", "--box-mm", "1,2,3"],
+     "--box-mm needs xmin,xmax,ymin,ymax,zmin,zmax in mm, got '1,2,3'"),
+    (["campaign", "--robot", UR10_DH_SPEC, "--marker-mm", "0,0,100", "--trials", "1", "--box-mm",
+      "300,-300,-900,-500,200,700"], "--box-mm 300,-300,-900,-500,200,700: xmin must be < xmax, got 300 >= -300"),
+    (["campaign", "--robot", UR10_DH_SPEC, "--marker-mm", "0,0,100", "--trials", "1", "--R-mm", "-2"],
+     "--R-mm needs a repeatability >= 0 in mm, got -2"),
+    (["campaign", "--scenario", "no_such_name", "--trials", "1"],
+     "--scenario no_such_name: no shipped scenario 'no_such_name'; shipped scenarios are ["),
+    # options the other kind of campaign used to ignore without a word
+    (["campaign", "--marker-mm", "0,0,100", "--trials", "1"], "--marker-mm: not used by a campaign on a scenario"),
+    (["campaign", "--robot", UR10_DH_SPEC, "--marker-mm", "0,0,100", "--models", "pruned", "--meas", "S1",
+      "--trials", "1"], "--meas, --models: not used by a campaign on --robot"),
+    (["design", "--candidates", "20", "--select", "3", "--criterion", "test", "--test-poses", "nope.csv"],
+     "--test-poses nope.csv: no such file"),
+])
+def test_messages_name_the_option(tmp_path, capsys, monkeypatch, argv, expected):
+    import torchcal.campaign as campaign
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(campaign, "run_campaign", _boom)  # every one is refused before the work
+    argv = argv + (["--out", tmp_path / "o.csv"] if argv[0] == "design" else [])
+    rc, out, err = _run(capsys, argv)
+    assert rc == 2 and out == "" and "Traceback" not in err
+    assert expected in err, err
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("q1_deg;q2_deg;q3_deg;q4_deg;q5_deg;q6_deg\n0;0;0;0;0;0\n",
+     "the header is one column ('q1_deg;q2_deg;q3_deg;q4_deg;q5_deg;q6_deg'...)"),
+    ("0,0,0,0,0,0\n10,20,30,40,50,60\n", "line 1 holds numbers, not column names: the header is missing; expected a "
+                                         "header with the columns ['q1_deg'"),
+])
+def test_poses_header_problems_are_named(tmp_path, capsys, text, expected):
+    poses = _csv(tmp_path, text)
+    for command in ("fk", "identifiability"):
+        rc, _, err = _run(capsys, [command, "--poses", poses])
+        assert rc == 2 and f"{poses}: {expected}" in err, err
+        assert "';'" in err or "line 1 holds numbers" in err
+
+
+def test_design_reader_warnings_are_printed(tmp_path, capsys):
+    cand, lines = _ipa_candidates(tmp_path, 30)
+    cand.write_bytes(b"\r\n".join(lines + lines[1:11]) + b"\r\n")
+    rc, _, err = _run(capsys, ["design", "--robot", UR10_DH_SPEC, "--candidates", f"ipa:{cand}", "--select", "5",
+                               "--out", tmp_path / "p.csv"])
+    assert rc == 0, err
+    assert f"warning: {cand}: 10 sample(s) repeat an earlier one exactly" in err
+    assert "UserWarning" not in err and "DataWarning" not in err

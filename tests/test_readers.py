@@ -259,7 +259,7 @@ def test_ipa_round_trip_without_extras(tmp_path, series_b):
     back = read_ipa(write_ipa(plain, tmp_path / "plain.csv"))
     torch.testing.assert_close(back.poses, plain.poses, rtol=1e-9, atol=1e-12)
     assert back.tool_nominal is None
-    assert float(back.point_std.abs().max()) == 0.0             # the format has no "unknown": zeros
+    assert back.point_std is None and back.rotation_std is None  # unknown stds are left out, not written as 0
 
 
 @pytest.mark.parametrize("path", [TIAGO_TRAIN, TIAGO_VALID])
@@ -279,7 +279,11 @@ def test_csv_round_trip(tmp_path, source, series_c, tiago_train):
         m = Measurements(joint_names=sub.joint_names, q=sub.q, kind="point", points=sub.points[:, :1],
                          point_std=sub.point_std[:, :1], rows=sub.rows, meta=sub.meta)
     path = write_csv(m, tmp_path / "own.csv")
-    back = read_csv(path)
+    if source == "point":  # the subset repeats sample 1: the reader says so
+        with pytest.warns(UserWarning, match=r"row 4 \(line 5\) = row 2 \(line 3\)"):
+            back = read_csv(path)
+    else:
+        back = read_csv(path)
     m_no_tool = Measurements(**{**{f: getattr(m, f) for f in m.__dataclass_fields__}, "tool_nominal": None})
     assert_same(m_no_tool, back)
     if source == "mocap":
@@ -381,3 +385,162 @@ def test_missing_file_and_wrong_kind(tmp_path, tiago_train):
     with pytest.raises(ValueError, match="no measurement columns"):
         (tmp_path / "q_only.csv").write_text("q1_deg,q2_deg\n1,2\n")
         read_csv(tmp_path / "q_only.csv")
+
+
+# ------------------------------------------------------------------ noise figures, duplicates, malformed headers
+# (issue 20, item 6: silent cases in the readers)
+
+def _ipa_lines(n=40):
+    return SERIES_C.read_text().splitlines()[: n + 1]
+
+
+def _write_ipa_lines(path: Path, lines):
+    path.write_bytes(("\r\n".join(lines) + "\r\n").encode())
+    return path
+
+
+def _set_ipa_cells(lines, column, fn):
+    header = lines[0].split(";")
+    j = header.index(column)
+    out = [lines[0]]
+    for i, line in enumerate(lines[1:]):
+        cells = line.split(";")
+        cells[j] = fn(i, cells[j])
+        out.append(";".join(cells))
+    return out
+
+
+def _ipa_float(cell):
+    return float(cell.replace(",", "."))
+
+
+def test_ipa_partial_std_columns_keep_the_rest_and_warn(tmp_path):
+    """One position std column missing: the other two and the three rotation stds are kept (the missing
+    axis takes the mean of the present ones of its sample), with a warning naming the missing column."""
+    lines = _ipa_lines()
+    header = lines[0].split(";")
+    j = header.index("measurement_std_x")
+    path = _write_ipa_lines(tmp_path / "no_std_x.csv", [";".join(c for k, c in enumerate(line.split(";")) if k != j)
+                                                        for line in lines])
+    with pytest.warns(UserWarning, match=r"no_std_x\.csv: std column\(s\) \['measurement_std_x'\] missing") as rec:
+        m = read_ipa(path)
+    msg = str(rec[0].message)
+    assert "measurement_std_y" in msg and "measurement_std_z" in msg and "mean" in msg
+    assert m.meta["warnings"] == [msg]
+    # expected values typed from the file's row 1: std_y 0,022023, std_z 0,0055848 (mm); rotation stds
+    close(m.point_std[0], [[(0.022023 + 0.0055848) / 2 * 1e-3, 0.022023e-3, 0.0055848e-3]])
+    close(m.rotation_std[0], [math.radians(v) for v in (0.0024569, 0.0065397, 0.008348)])
+    # a whole group missing is not a partial set: no warning, that group None
+    lines = _ipa_lines()
+    keep = [k for k, c in enumerate(lines[0].split(";")) if c not in ("measurement_std_rx", "measurement_std_ry",
+                                                                     "measurement_std_rz")]
+    path = _write_ipa_lines(tmp_path / "no_rot_std.csv", [";".join(line.split(";")[k] for k in keep) for line in lines])
+    import warnings as w
+
+    with w.catch_warnings():
+        w.simplefilter("error")
+        m = read_ipa(path)
+    assert m.rotation_std is None and m.point_std is not None
+
+
+@pytest.mark.parametrize("column, value", [("measurement_std_y", "0"), ("measurement_std_rz", "-0,002"),
+                                           ("measurement_std_x", "0,0")])
+def test_ipa_zero_or_negative_std_is_refused(tmp_path, column, value):
+    lines = _set_ipa_cells(_ipa_lines(), column, lambda i, c: value if i == 6 else c)
+    path = _write_ipa_lines(tmp_path / "std.csv", lines)
+    with pytest.raises(ValueError, match=rf"std\.csv, row 7 \(line 8\), column '{column}': {value!r} is not a "
+                                         r"standard deviation > 0"):
+        read_ipa(path)
+
+
+def test_ipa_all_position_stds_zero_is_refused(tmp_path):
+    lines = _ipa_lines()
+    for c in ("measurement_std_x", "measurement_std_y", "measurement_std_z"):
+        lines = _set_ipa_cells(lines, c, lambda i, cell: "0")
+    with pytest.raises(ValueError, match=r"zeros\.csv, row 1 \(line 2\), column 'measurement_std_x': '0' is not"):
+        read_ipa(_write_ipa_lines(tmp_path / "zeros.csv", lines))
+
+
+def test_mocap_and_csv_zero_std_is_refused(tmp_path):
+    df = pd.read_csv(TIAGO_TRAIN, dtype=str)
+    df.loc[4, "marker_std_mm"] = "0"
+    df.to_csv(tmp_path / "m.csv", index=False)
+    with pytest.raises(ValueError, match=r"m\.csv, row 5 \(line 6\), column 'marker_std_mm': '0' is not a standard"):
+        read_mocap(tmp_path / "m.csv")
+    path = tmp_path / "own.csv"
+    path.write_text("q1_deg,x_mm,y_mm,z_mm,x_std_mm,y_std_mm,z_std_mm\n1,2,3,4,0.1,0.1,0.1\n5,6,7,8,0.1,-0.1,0.1\n")
+    with pytest.raises(ValueError, match=r"own\.csv, row 2 \(line 3\), column 'y_std_mm': '-0.1' is not a standard"):
+        read_csv(path)
+
+
+def test_csv_partial_std_columns_keep_the_rest_and_warn(tmp_path):
+    path = tmp_path / "own.csv"
+    path.write_text("q1_deg,x_mm,y_mm,z_mm,x_std_mm,z_std_mm\n1,2,3,4,0.1,0.3\n5,6,7,8,0.2,0.2\n")
+    with pytest.warns(UserWarning, match=r"own\.csv: std column\(s\) \['y_std_mm'\] missing"):
+        m = read_csv(path)
+    close(m.point_std[:, 0], [[1e-4, 2e-4, 3e-4], [2e-4, 2e-4, 2e-4]])
+
+
+def test_write_ipa_leaves_unknown_stds_out_and_reads_them_back_as_missing(tmp_path, series_b):
+    """Round trip without noise figures, temperature or commanded poses: nothing becomes 0."""
+    sub = series_b.subset([0, 5, 700, 1494])
+    plain = Measurements(joint_names=sub.joint_names, q=sub.q, kind="pose", poses=sub.poses)
+    out = write_ipa(plain, tmp_path / "plain.csv")
+    header = out.read_text().splitlines()[0].split(";")
+    assert not [c for c in header if "std" in c or c.startswith("Goal") or "temperature" in c]
+    back = read_ipa(out)
+    assert back.point_std is None and back.rotation_std is None and back.temperature is None
+    assert "goal" not in back.meta
+    # only the position stds known: those are written, the rotation stds are not
+    half = Measurements(joint_names=sub.joint_names, q=sub.q, kind="pose", poses=sub.poses, point_std=sub.point_std)
+    back = read_ipa(write_ipa(half, tmp_path / "half.csv"))
+    torch.testing.assert_close(back.point_std, sub.point_std, rtol=1e-12, atol=0)
+    assert back.rotation_std is None
+
+
+def test_duplicate_samples_are_warned_naming_the_rows(tmp_path):
+    """Every sample twice halves the variance estimate (SDs sqrt(2) too small): warned, rows named."""
+    lines = _ipa_lines(20)
+    path = _write_ipa_lines(tmp_path / "twice.csv", lines + lines[1:])
+    with pytest.warns(UserWarning, match=r"twice\.csv: 20 sample\(s\) repeat an earlier one exactly") as rec:
+        m = read_ipa(path)
+    msg = str(rec[0].message)
+    assert "row 21 (line 22) = row 1 (line 2)" in msg and "row 30 (line 31) = row 10 (line 11) and 10 more" in msg
+    assert len(m) == 40 and m.meta["warnings"] == [msg]
+    text = TIAGO_TRAIN.read_text().splitlines()
+    (tmp_path / "m.csv").write_text("\n".join(text + [text[5]]) + "\n")
+    with pytest.warns(UserWarning, match=r"m\.csv: 1 sample\(s\) repeat .*row 38 \(line 39\) = row 5 \(line 6\)"):
+        read_mocap(tmp_path / "m.csv")
+    (tmp_path / "own.csv").write_text("q1_deg,x_mm,y_mm,z_mm\n1,2,3,4\n1,2,3,5\n1,2,3,4\n")
+    with pytest.warns(UserWarning, match=r"own\.csv: 1 sample\(s\) repeat .*row 3 \(line 4\) = row 1 \(line 2\)"):
+        read_csv(tmp_path / "own.csv")
+    # the real files hold no duplicates
+    import warnings as w
+
+    with w.catch_warnings():
+        w.simplefilter("error")
+        for reader, p in ((read_ipa, SERIES_B), (read_mocap, TIAGO_VALID)):
+            assert not reader(p).meta.get("warnings")
+
+
+@pytest.mark.parametrize("reader, src, wrong, right", [
+    (read_ipa, SERIES_C, ",", ";"),
+    (read_mocap, TIAGO_TRAIN, ";", ","),
+])
+def test_wrong_separator_is_named(tmp_path, reader, src, wrong, right):
+    text = src.read_text().splitlines()[:6]
+    swapped = [line.replace(",", ".").replace(";", ",") if wrong == "," else line.replace(",", ";") for line in text]
+    path = tmp_path / "sep.csv"
+    path.write_text("\n".join(swapped) + "\n")
+    with pytest.raises(ValueError, match=rf"sep\.csv: the header is one column .* separated by {wrong!r}; this "
+                                         rf"format is separated by {right!r}"):
+        reader(path)
+
+
+@pytest.mark.parametrize("reader, src", [(read_ipa, SERIES_C), (read_mocap, TIAGO_TRAIN)])
+def test_missing_header_is_named(tmp_path, reader, src):
+    path = tmp_path / "nohead.csv"
+    path.write_text("\n".join(src.read_text().splitlines()[1:6]) + "\n")
+    with pytest.raises(ValueError, match=r"nohead\.csv: line 1 holds numbers, not column names: the header is "
+                                         r"missing; expected a header with the columns \["):
+        reader(path)

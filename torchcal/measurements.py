@@ -22,9 +22,15 @@ import torch
 
 from .errors import ShapeError, check_choice
 
-__all__ = ["KINDS", "Measurements"]
+__all__ = ["KINDS", "Measurements", "DataWarning"]
 
 KINDS = ("point", "markers", "pose")
+
+
+class DataWarning(UserWarning):
+    """Something in a measurement file that is read anyway but the user should know about (a partial
+    set of noise-figure columns, samples repeated exactly); the readers also keep the messages in
+    ``Measurements.meta["warnings"]``, and the command line prints them."""
 
 
 @dataclass(frozen=True)
@@ -108,6 +114,23 @@ class Measurements:
         return replace(self, q=self.q[idx], points=pick(self.points), poses=pick(self.poses),
                        point_std=pick(self.point_std), rotation_std=pick(self.rotation_std),
                        temperature=pick(self.temperature), rows=tuple(self.rows[i] for i in idx.tolist()))
+
+    def duplicates(self) -> list[tuple[int, int]]:
+        """``(i, j)`` for every sample ``i`` whose joint readings and measurement equal those of an earlier
+        sample ``j`` exactly (positions 0..N-1; ``j`` the first occurrence). Independent measurements are
+        never bit-identical: such samples are copies."""
+        meas = self.poses if self.kind == "pose" else self.points
+        key = torch.cat([self.q.reshape(len(self), -1), meas.reshape(len(self), -1)], 1).to(torch.float64)
+        key = torch.where(key == 0, torch.zeros_like(key), key)  # -0.0 == 0.0
+        first: dict[bytes, int] = {}
+        out = []
+        for i, row in enumerate(key.detach().cpu().contiguous().numpy()):
+            b = row.tobytes()
+            if b in first:
+                out.append((i, first[b]))
+            else:
+                first[b] = i
+        return out
 
     def joints_for(self, names: Sequence[str]) -> torch.Tensor:
         """Joint readings in the order of ``names`` (a robot's joint names), ``(N, len(names))``.

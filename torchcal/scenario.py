@@ -191,6 +191,14 @@ class Scenario:
         plan = sc.get("plan", {})
         truth = sc.get("true_robot", {})
         std = truth.get("error_std")
+        if std is not None:
+            if not isinstance(std, Mapping):
+                raise ValueError(f"true_robot.error_std must be an object {{\"length_mm\": ..., \"angle_deg\": ...}}, "
+                                 f"got {std!r}")
+            for key, unit in (("length_mm", "mm"), ("angle_deg", "deg")):
+                v = std.get(key)
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or not math.isfinite(v):
+                    raise ValueError(f"true_robot.error_std.{key} must be a number >= 0 ({unit}), got {v!r}")
         common = dict(
             name=sc.get("name", "scenario"), raw=sc,
             true_errors=dict(to_si(k, v) for k, v in truth.get("errors", {}).items()),
@@ -329,6 +337,15 @@ class CampaignConfig:
         if self.joint_noise_std is not None and any(not (s >= 0) for s in self.joint_noise_std):
             raise ValueError(f"CampaignConfig.joint_noise_std must be values >= 0 (rad), got {self.joint_noise_std}")
         check_choice("CampaignConfig.true_errors", self.true_errors, ("fixed", "random"))
+        if not isinstance(self.true_error_std, Mapping) or set(self.true_error_std) != {"length", "angle"}:
+            raise ValueError("CampaignConfig.true_error_std needs the keys ['angle', 'length'] (rad, m), got "
+                             f"{dict(self.true_error_std) if isinstance(self.true_error_std, Mapping) else self.true_error_std!r}")
+        for key, unit in (("length", "m"), ("angle", "rad")):
+            v = self.true_error_std[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"CampaignConfig.true_error_std[{key!r}] must be a number >= 0 ({unit}), got {v!r}")
+        if not self.eval_regions:
+            raise ValueError("CampaignConfig.eval_regions must name at least one evaluation region")
         if not self.models:
             raise ValueError("CampaignConfig.models must name at least one model")
         for m in self.models:

@@ -12,8 +12,11 @@ One row per sample, ``,``-separated, decimal points, units in the column names:
   (``x1_std_mm ...`` for markers), ``rx_std_deg, ry_std_deg, rz_std_deg``, and ``temperature_degC``.
 
 Other columns are ignored (their names are kept in ``meta["ignored_columns"]``). Inside, everything is
-SI (m, rad). :func:`write_csv` writes every field a :class:`Measurements` carries, so write -> read
-round-trips.
+SI (m, rad). Noise figures must be > 0 (0 or below is refused naming row and column); of a partial set
+of std columns the present ones are kept, each missing one takes the mean of the present ones of its
+sample, and a :class:`~torchcal.measurements.DataWarning` names the missing ones; samples repeated
+exactly (same joints and measurement) are warned about (messages also in ``meta["warnings"]``).
+:func:`write_csv` writes every field a :class:`Measurements` carries, so write -> read round-trips.
 
 The helpers (:func:`load_table`, :func:`require_columns`, :func:`numeric_columns`, the Euler-angle
 conversions) are shared with the instrument readers in this package.
@@ -62,17 +65,44 @@ def load_table(path: str | Path, sep: str = ",") -> pd.DataFrame:
         raise FileNotFoundError(f"{path}: no such file")
     try:
         df = pd.read_csv(path, sep=sep, dtype=str, keep_default_na=False)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+    except pd.errors.EmptyDataError:
+        raise ValueError(f"{path}: the file is empty; expected a header line of column names "
+                         f"separated by {sep!r} and one row per sample") from None
+    except (pd.errors.ParserError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: cannot read the table: {e}") from e
     df.columns = [str(c).strip() for c in df.columns]
+    if len(df.columns) == 1:
+        other = [s for s in (",", ";", "\t") if s != sep and s in df.columns[0]]
+        if other:
+            raise ValueError(f"{path}: the header is one column ({df.columns[0][:60]!r}...) separated by "
+                             f"{other[0]!r}; this format is separated by {sep!r}")
     if len(df) == 0:
         raise ValueError(f"{path}: the file holds a header but no data rows")
     return df.fillna("")
 
 
+def _is_number(text: str) -> bool:
+    """True for a number, also with a decimal comma or pandas' ``.1`` suffix of a repeated header name."""
+    for t in (text, re.sub(r"\.\d+$", "", text)):
+        try:
+            float(t.replace(",", "."))
+            return True
+        except ValueError:
+            continue
+    return False
+
+
 def require_columns(df: pd.DataFrame, columns: Sequence[str], path: str | Path) -> None:
     """Raise ValueError naming the file and the columns of ``columns`` it lacks."""
     missing = [c for c in columns if c not in df.columns]
+    if missing and len(df.columns) == 1:
+        seps = [s for s in (",", ";", "\t") if s in str(df.columns[0])]
+        if seps:
+            raise ValueError(f"{path}: the header is one column ({str(df.columns[0])[:60]!r}...) that holds "
+                             f"{seps[0]!r}: a wrong separator? expected the columns {list(columns)}")
+    if missing and len(df.columns) and all(_is_number(str(c)) for c in df.columns):
+        raise ValueError(f"{path}: line 1 holds numbers, not column names: the header is missing; expected a "
+                         f"header with the columns {list(columns)}")
     if missing:
         raise ValueError(f"{path}: missing column(s) {missing}; the file has columns {list(df.columns)}")
 
@@ -98,6 +128,65 @@ def numeric_columns(df: pd.DataFrame, columns: Sequence[str], path: str | Path,
                              f"a finite number")
         out[:, j] = values
     return torch.from_numpy(out)
+
+
+def std_columns(df: pd.DataFrame, group: Sequence[str], path: str | Path, decimal: str = ".",
+                messages: list | None = None) -> torch.Tensor | None:
+    """The noise figures ``group`` (one axis a column, in the file's unit) as float64 ``(N, len(group))``.
+
+    None when no column of the group is present. Every value must be a standard deviation > 0: 0 or
+    below is refused naming file, row and column (it would weight the sample infinitely, or be an
+    "unknown" written as 0). A partial group keeps the present columns; each missing axis takes, per
+    sample, the mean of the present ones of its group (one instrument's per-axis noise figures are of
+    one magnitude), and a message naming the missing columns is appended to ``messages``.
+    """
+    present = [c for c in group if c in df.columns]
+    if not present:
+        return None
+    values = numeric_columns(df, present, path, decimal=decimal)
+    bad = ~(values > 0)
+    if bool(bad.any()):
+        i, j = (int(v) for v in bad.nonzero()[0])
+        raise ValueError(f"{path}, row {i + 1} (line {i + 2}), column {present[j]!r}: {df[present[j]].iloc[i]!r} is "
+                         "not a standard deviation > 0; fix the value, or remove the std columns to read the file "
+                         "without noise figures")
+    missing = [c for c in group if c not in present]
+    if not missing:
+        return values
+    if messages is not None:
+        messages.append(f"{path}: std column(s) {missing} missing; {present} present: the file's other noise "
+                        "figures are kept and each missing axis takes, per sample, the mean of the present ones")
+    out = values.mean(1, keepdim=True).expand(-1, len(group)).clone()
+    out[:, [group.index(c) for c in present]] = values
+    return out
+
+
+def duplicate_message(meas: Measurements, path: str | Path) -> str | None:
+    """A warning naming the samples that repeat an earlier one exactly (same joint readings and
+    measurement), or None. Rows are the file's data rows (1 = first, with its line number)."""
+    pairs = meas.duplicates()
+    if not pairs:
+        return None
+    shown = ", ".join(f"row {i + 1} (line {i + 2}) = row {j + 1} (line {j + 2})" for i, j in pairs[:10])
+    more = f" and {len(pairs) - 10} more" if len(pairs) > 10 else ""
+    return (f"{path}: {len(pairs)} sample(s) repeat an earlier one exactly (same joint readings and measurement): "
+            f"{shown}{more}; a copy counts as an independent measurement and makes the standard deviations too "
+            "small (by sqrt(2) when every sample is there twice); remove the copies unless they are real repeats")
+
+
+def finish(meas: Measurements, path: str | Path, messages: list) -> Measurements:
+    """``meas`` with the readers' checks done: the duplicate samples warned about, every message in
+    ``messages`` issued as a :class:`~torchcal.measurements.DataWarning` and kept in ``meta["warnings"]``."""
+    import warnings
+
+    from ..measurements import DataWarning
+
+    dup = duplicate_message(meas, path)
+    messages = list(messages) + ([dup] if dup else [])
+    for m in messages:
+        warnings.warn(m, DataWarning, stacklevel=3)
+    meas.meta["warnings"] = messages
+    return meas
 
 
 def integer_column(df: pd.DataFrame, column: str, path: str | Path) -> tuple[int, ...]:
@@ -260,8 +349,10 @@ def read_csv(path: str | Path, joint_names: Sequence[str] | None = None) -> Meas
     scale = torch.tensor([_MM if p else _DEG for _, _, p in joints], dtype=torch.float64)
     q = q * scale
 
+    messages: list[str] = []
+
     def block(names):
-        return numeric_columns(df, names, path) if any(n in cols for n in names) else None
+        return std_columns(df, names, path, messages=messages)
 
     points = poses = point_std = rotation_std = None
     if kind == "markers":
@@ -284,9 +375,9 @@ def read_csv(path: str | Path, joint_names: Sequence[str] | None = None) -> Meas
     used = taken | {c for _, c, _ in joints}
     meta = {"prismatic": tuple(n for n, _, p in joints if p), "columns": cols,
             "ignored_columns": [c for c in cols if c not in used]}
-    return Measurements(joint_names=tuple(n for n, _, _ in joints), q=q, kind=kind, points=points, poses=poses,
-                        point_std=point_std, rotation_std=rotation_std, temperature=temperature, rows=rows,
-                        source=str(path), meta=meta)
+    return finish(Measurements(joint_names=tuple(n for n, _, _ in joints), q=q, kind=kind, points=points,
+                               poses=poses, point_std=point_std, rotation_std=rotation_std, temperature=temperature,
+                               rows=rows, source=str(path), meta=meta), path, messages)
 
 
 def write_csv(meas: Measurements, path: str | Path, prismatic: Sequence[str] | None = None) -> Path:

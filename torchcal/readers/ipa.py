@@ -27,12 +27,14 @@ from ..errors import ShapeError
 from ..measurements import Measurements
 from .csv import (
     check_kind,
+    finish,
     format_number,
     load_table,
     matrix_to_euler_xyz,
     numeric_columns,
     poses_from_xyz_euler,
     require_columns,
+    std_columns,
     write_table,
 )
 
@@ -91,10 +93,18 @@ def read_ipa(path: str | Path) -> Measurements:
         ``point_std (N, 1, 3)`` m and ``rotation_std (N, 3)`` rad (when the std columns exist),
         ``temperature (N,)`` deg C, ``tool_nominal (4, 4)`` m when ``Trafo_TM_F_init.txt`` sits next to the
         file; ``meta["goal"] (N, 6)``: commanded x, y, z (m), roll, pitch, yaw (rad).
+
+    Noise figures (:func:`~torchcal.readers.csv.std_columns`): a std of 0 or below is refused naming
+    the row and column; of a partial set of the three position (or rotation) std columns the present
+    ones are kept and each missing axis takes the mean of the present ones, with a
+    :class:`~torchcal.measurements.DataWarning` naming the missing columns (also for a partial set of
+    Goal columns, which are then not kept). Samples repeated exactly are warned about.
+    ``meta["warnings"]`` holds the messages.
     """
     path = Path(path)
     df = load_table(path, sep=";")
     require_columns(df, UR10_JOINTS + _POS + _ROT, path)
+    messages: list[str] = []
 
     def num(cols):
         return numeric_columns(df, cols, path, decimal=",")
@@ -104,58 +114,78 @@ def read_ipa(path: str | Path) -> Measurements:
 
     q = num(UR10_JOINTS)
     poses = poses_from_xyz_euler(num(_POS) * _MM, num(_ROT) * _DEG)
-    pos_std, rot_std = optional(_POS_STD), optional(_ROT_STD)
+    pos_std = std_columns(df, _POS_STD, path, ",", messages)
+    rot_std = std_columns(df, _ROT_STD, path, ",", messages)
     temperature = optional((_TEMPERATURE,))
     goal = optional(GOAL_COLUMNS)
+    partial_goal = [c for c in GOAL_COLUMNS if c not in df.columns]
+    if goal is None and len(partial_goal) < len(GOAL_COLUMNS):
+        messages.append(f"{path}: Goal column(s) {partial_goal} missing: the commanded poses are not kept")
     tool_path = path.parent / TOOL_FILE
     tool = read_tool_file(tool_path) if tool_path.is_file() else None
     meta = {"prismatic": (), "columns": list(df.columns), "tool_file": str(tool_path) if tool is not None else None}
     if goal is not None:
         meta["goal"] = goal
         meta["goal_columns"] = ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")
-    return Measurements(joint_names=UR10_JOINTS, q=q, kind="pose", poses=poses,
-                        point_std=None if pos_std is None else pos_std[:, None, :] * _MM,
-                        rotation_std=None if rot_std is None else rot_std * _DEG,
-                        temperature=None if temperature is None else temperature[:, 0],
-                        source=str(path), tool_nominal=tool, meta=meta)
+    return finish(Measurements(joint_names=UR10_JOINTS, q=q, kind="pose", poses=poses,
+                               point_std=None if pos_std is None else pos_std[:, None, :] * _MM,
+                               rotation_std=None if rot_std is None else rot_std * _DEG,
+                               temperature=None if temperature is None else temperature[:, 0],
+                               source=str(path), tool_nominal=tool, meta=meta), path, messages)
 
 
-def _goal(meas: Measurements, N: int) -> torch.Tensor:
-    """The commanded poses ``(N, 6)`` from ``meta["goal"]``, zeros when absent or not of this data's size."""
+def _goal(meas: Measurements, N: int) -> torch.Tensor | None:
+    """The commanded poses ``(N, 6)`` from ``meta["goal"]``; None when absent or not of this data's size."""
     goal = meas.meta.get("goal")
     if goal is None:
-        return torch.zeros(N, 6, dtype=torch.float64)
+        return None
     goal = torch.as_tensor(goal, dtype=torch.float64)
     if goal.shape != (N, 6):
         warnings.warn(f"write_ipa: meta['goal'] has shape {tuple(goal.shape)}, not ({N}, 6) (a subset?); "
-                      "writing zeros to the Goal columns", stacklevel=3)
-        return torch.zeros(N, 6, dtype=torch.float64)
+                      "leaving the Goal columns out", stacklevel=3)
+        return None
     return goal
 
 
 def write_ipa(meas: Measurements, path: str | Path) -> Path:
-    """Write pose measurements in the IPA format (same header, ``;``, decimal commas); returns the path.
+    """Write pose measurements in the IPA format (``;``, decimal commas, the file's column names and
+    order); returns the path.
 
-    Needs the joints :data:`UR10_JOINTS`. Timestamp is written as 0; Goal columns come from
-    ``meta["goal"]`` (zeros without it); missing stds and temperature are written as 0 (the format
-    has no "unknown"). When ``meas.tool_nominal`` is set, ``Trafo_TM_F_init.txt`` is (over)written
-    next to the file in the file's own convention (the flange seen from the probe, mm).
+    Needs the joints :data:`UR10_JOINTS`. Timestamp is written as 0 (the files' own is unusable). What
+    the data do not carry is left out, never written as 0 (the reader would take a 0 std as a noise
+    figure): the Goal columns without ``meta["goal"]``, ``measurement_temperature`` without a
+    temperature, the three position / rotation std columns without ``point_std`` / ``rotation_std``;
+    :func:`read_ipa` reads such a file back with those fields None. When ``meas.tool_nominal`` is
+    set, ``Trafo_TM_F_init.txt`` is (over)written next to the file in the file's own convention (the
+    flange seen from the probe, mm).
     """
     path = Path(path)
     check_kind(meas, "pose", path, "ipa")
     N = len(meas)
-    zeros3 = torch.zeros(N, 3, dtype=torch.float64)
     pos = meas.poses[:, :3, 3].to(torch.float64) / _MM
     rot = matrix_to_euler_xyz(meas.poses[:, :3, :3].to(torch.float64)) / _DEG
     if meas.point_std is not None and meas.point_std.shape != (N, 1, 3):
         raise ShapeError(f"write_ipa: point_std must have shape ({N}, 1, 3), got {tuple(meas.point_std.shape)}")
-    pos_std = zeros3 if meas.point_std is None else meas.point_std[:, 0, :].to(torch.float64) / _MM
-    rot_std = zeros3 if meas.rotation_std is None else meas.rotation_std.to(torch.float64) / _DEG
-    temp = torch.zeros(N, 1, dtype=torch.float64) if meas.temperature is None else meas.temperature.reshape(N, 1)
-    paired = torch.stack([torch.cat([pos, rot], 1), torch.cat([pos_std, rot_std], 1)], dim=2).reshape(N, 12)
-    values = torch.cat([torch.zeros(N, 1, dtype=torch.float64), _goal(meas, N),
-                        meas.joints_for(UR10_JOINTS).to(torch.float64), temp.to(torch.float64), paired], dim=1)
-    write_table(path, HEADER, values, sep=";", decimal=",", line_end="\r\n", integer=("Timestamp",))
+    pos_std = None if meas.point_std is None else meas.point_std[:, 0, :].to(torch.float64) / _MM
+    rot_std = None if meas.rotation_std is None else meas.rotation_std.to(torch.float64) / _DEG
+    goal = _goal(meas, N)
+    cols, blocks = ["Timestamp"], [torch.zeros(N, 1, dtype=torch.float64)]
+    if goal is not None:
+        cols += list(GOAL_COLUMNS)
+        blocks.append(goal)
+    cols += list(UR10_JOINTS)
+    blocks.append(meas.joints_for(UR10_JOINTS).to(torch.float64))
+    if meas.temperature is not None:
+        cols.append(_TEMPERATURE)
+        blocks.append(meas.temperature.reshape(N, 1).to(torch.float64))
+    for names, std_names, values, std in ((_POS, _POS_STD, pos, pos_std), (_ROT, _ROT_STD, rot, rot_std)):
+        for k in range(3):
+            cols.append(names[k])
+            blocks.append(values[:, k:k + 1])
+            if std is not None:
+                cols.append(std_names[k])
+                blocks.append(std[:, k:k + 1])
+    write_table(path, cols, torch.cat(blocks, dim=1), sep=";", decimal=",", line_end="\r\n", integer=("Timestamp",))
     if meas.tool_nominal is not None:
         write_tool_file(meas.tool_nominal, path.parent / TOOL_FILE)
     return path

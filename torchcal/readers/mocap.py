@@ -19,7 +19,7 @@ import torch
 
 from ..errors import ShapeError
 from ..measurements import Measurements
-from .csv import check_kind, load_table, numeric_columns, require_columns, write_table
+from .csv import check_kind, finish, load_table, numeric_columns, require_columns, std_columns, write_table
 
 __all__ = ["TIAGO_JOINTS", "MARKER_NAMES", "read_mocap", "write_mocap"]
 
@@ -49,7 +49,9 @@ def read_mocap(path: str | Path) -> Measurements:
     Returns:
         kind ``"markers"``: ``points (N, 4, 3)`` m in the order BL, BR, TR, TL; ``q (N, 8)`` for
         :data:`TIAGO_JOINTS` (m for the torso, rad for the arm); ``point_std (N, 4, 3)`` m (the posture's
-        ``marker_std_mm`` on every marker and axis) when the column exists.
+        ``marker_std_mm`` on every marker and axis) when the column exists. A ``marker_std_mm`` of 0 or
+        below is refused naming the row; samples repeated exactly are warned about
+        (:class:`~torchcal.measurements.DataWarning`, also in ``meta["warnings"]``).
     """
     path = Path(path)
     df = load_table(path)
@@ -57,14 +59,14 @@ def read_mocap(path: str | Path) -> Measurements:
     points = numeric_columns(df, _POINT_COLS, path).reshape(-1, 4, 3)
     q = numeric_columns(df, TIAGO_JOINTS, path)
     point_std = None
-    if _STD in df.columns:
-        std = numeric_columns(df, [_STD], path)[:, 0] * _MM
-        point_std = std[:, None, None].expand(-1, 4, 3).clone()
+    std = std_columns(df, [_STD], path)  # each > 0, or refused naming the row
+    if std is not None:
+        point_std = (std[:, 0] * _MM)[:, None, None].expand(-1, 4, 3).clone()
     used = set(_POINT_COLS) | set(TIAGO_JOINTS) | {_STD}
     meta = {"prismatic": ("torso_lift_joint",), "markers": MARKER_NAMES, "columns": list(df.columns),
             "extra": _extra_columns(df, path, used)}
-    return Measurements(joint_names=TIAGO_JOINTS, q=q, kind="markers", points=points, point_std=point_std,
-                        source=str(path), meta=meta)
+    return finish(Measurements(joint_names=TIAGO_JOINTS, q=q, kind="markers", points=points, point_std=point_std,
+                               source=str(path), meta=meta), path, [])
 
 
 def _isotropic_std(meas: Measurements, path) -> torch.Tensor:
