@@ -445,6 +445,25 @@ def fit_warnings(fit: IdentificationResult, model: CalibrationModel, params: Seq
     return out
 
 
+VALIDATION_RATIO = 10.0  # validation error this many times the training residual: not data of this robot and setup
+
+
+def _validation_warnings(m: CalibrationModel, x: torch.Tensor, train_res: torch.Tensor,
+                         validation: Measurements) -> list[str]:
+    """A validation set the calibrated model fits :data:`VALIDATION_RATIO` times worse than its training
+    data is another robot, another instrument placement or joints in another order: its choice of the
+    regularisation means nothing."""
+    qv = joint_readings(m.chain, validation)
+    v = residual_report(m, qv, x, measured_tensor(validation), data_context(m, validation)).mean()
+    t = train_res.mean()
+    if float(v) > VALIDATION_RATIO * float(t):
+        return [f"the validation data {validation.source or ''} are fitted {float(v / t):.0f} times worse than the "
+                f"training data (mean {float(v) * 1e3:.3f} mm against {float(t) * 1e3:.3f} mm): are they of another "
+                "robot, another instrument placement, or joints in another order? The regularisation chosen on "
+                "them is not meaningful"]
+    return []
+
+
 def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, regularization: float | str = 0.0,
               validation: Measurements | None = None, robust: str | None = None, robust_rounds: int = 5,
               setup: MeasurementSetup | None = None, tool: torch.Tensor | None = None, max_iter: int = 100,
@@ -530,6 +549,8 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     flagged = _flag_outliers(res)
     outliers = tuple(data.rows[i] for i in flagged.nonzero()[:, 0].tolist())
     notes += fit_warnings(fit, m, params)
+    if validation is not None:
+        notes += _validation_warnings(m, x, res, validation)
     return Calibration(model=m, name=model, params=params, x=x, sd=sd, reduction=reduction, fit=fit,
                        regularization=float(regularization), cv=cv_table, residuals=res, outliers=outliers,
                        weights=weights, data=data, warnings=tuple(notes))

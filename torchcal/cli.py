@@ -712,17 +712,22 @@ def _calibrate_inputs(args) -> _CalibrateInputs:
     if args.max_iter < 1:
         raise ValueError(f"--max-iter must be at least 1, got {args.max_iter}")
     marker = _marker(args)
+    _check_robot_file(args)
     chain = _chain_for_data(args)
-    data = _read_data("--data", args.data)
+    warnings: list = []  # every reader's warnings reach RESULT.json too
+    data = _read_data("--data", args.data, warnings)
     if marker is not None and data.kind != "point":
         raise ValueError(f"--marker-mm is the tool point of point data; --data {args.data} holds {data.kind} "
                          "measurements, whose tool comes from the file (a probe frame or a marker body)")
-    warnings: list = []
+    for k in args.drift or ():
+        if getattr(data, k, None) is None:
+            raise ValueError(f"--drift {k}: --data {args.data} has no per-sample {k} (ipa: measurement_temperature; "
+                             "csv: temperature_degC)")
     q = joint_readings(chain, data)
     checked = _check_data_joints(chain, data, q, warnings)
     validation = None
     if args.validate:
-        validation = _read_data("--validate", args.validate)
+        validation = _read_data("--validate", args.validate, warnings)
         if validation.kind != data.kind or validation.n_markers != data.n_markers:
             raise ValueError(f"--validate {args.validate}: {validation.kind} data ({validation.n_markers} point(s) a "
                              f"sample) cannot validate a calibration on the {data.kind} data of --data "
@@ -731,7 +736,7 @@ def _calibrate_inputs(args) -> _CalibrateInputs:
     evals = []
     for item in args.evaluate or []:
         spec, _, flag = item.rpartition("@") if item.endswith("@register") else (item, "", "")
-        ev = _read_data("--evaluate", spec)
+        ev = _read_data("--evaluate", spec, warnings)
         _check_evaluation(chain, data, ev, flag == "register", spec, warnings)
         evals.append((ev, flag == "register"))
     qp = _read_poses(args.predict, chain.n_joints, chain, warnings) if args.predict else None
@@ -813,13 +818,13 @@ def _cmd_calibrate(args) -> int:
     if failed:
         print(f"torchcal calibrate: error: could not write {failed[0]}", file=sys.stderr)
         return 2
-    outputs = []
+    outputs, failed_evals = [], []
     for ev_data, rereg in inp.evals:
         try:
             ev = evaluate(cal, ev_data, reregister=rereg)
-        except (ValueError, RuntimeError) as exc:
+        except (ValueError, RuntimeError) as exc:  # the fit is saved; the others are still evaluated
             result["evaluations"].append({"path": ev_data.source, "error": str(exc)})
-            result["warnings"].append(f"--evaluate {ev_data.source}: {exc}")
+            failed_evals.append(f"--evaluate {ev_data.source}: {exc}")
             continue
         entry = ev.summary()
         if ev_data.kind == "markers":  # each point of the body, in the file's order (e.g. BL, BR, TR, TL)
@@ -851,9 +856,11 @@ def _cmd_calibrate(args) -> int:
         print(f"  {e['path']}{' (re-registered)' if e['reregistered'] else ''}: mean {e['position_mean_mm']:.3f} mm, "
               f"rms {e['position_rms_mm']:.3f}, max {e['position_max_mm']:.3f}" +
               (f", rotation mean {e['rotation_mean_deg']:.4f} deg" if "rotation_mean_deg" in e else ""))
-    if failed:
-        for f in failed:
-            print(f"torchcal calibrate: error: could not write {f}", file=sys.stderr)
+    for f in failed:
+        print(f"torchcal calibrate: error: could not write {f}", file=sys.stderr)
+    for f in failed_evals:
+        print(f"torchcal calibrate: error: {f} (RESULT.json holds the fit)", file=sys.stderr)
+    if failed or failed_evals:
         return 2
     return 0 if result["success"] else 1
 
