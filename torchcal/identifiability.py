@@ -441,8 +441,9 @@ def identifiable_parameters(model, data: str = "position", *, params: Sequence[s
     Rule (deterministic): over ``n_poses`` configurations uniform inside the joint limits, the
     columns of the column-normalised identification Jacobian are taken in model order (base to
     tool) and a parameter is kept unless its column lies within ``rtol`` of the span of the
-    columns already kept (distance by a least-squares fit, not Gram-Schmidt, which loses
-    orthogonality on near-dependent columns). Then the kept set itself is checked: while its
+    columns already kept (its distance to an orthonormal basis of the kept columns, grown one
+    column at a time by Gram-Schmidt applied twice -- orthogonal to rounding even for nearly
+    dependent columns -- so the whole pass costs one QR factorisation, not one per column). Then the kept set itself is checked: while its
     smallest singular value is below ``rtol`` times its largest, the parameter with the largest
     weight in the null direction (the last in model order among ties) is removed too. So the
     kept set's own rank always equals its size. ``rtol`` defaults to
@@ -462,25 +463,29 @@ def identifiable_parameters(model, data: str = "position", *, params: Sequence[s
     rt = rtol if rtol is not None else max(DEFAULT_REDUCTION_RTOL, 1000 * torch.finfo(dtype).eps)
     Jn = J / norms.clamp_min(torch.finfo(dtype).tiny)
     kept, removed, groups = [], [], []
+    M = Jn.shape[0]
+    Q = torch.zeros(M, len(names), dtype=torch.float64)  # orthonormal basis of the kept columns
     for i, n in enumerate(names):
         if float(norms[i]) == 0.0:
             removed.append(n)
             groups.append((n,))
             continue
-        col = Jn[:, i:i + 1].double()
-        if kept:
-            Q = torch.linalg.qr(Jn[:, kept].double())[0]  # Householder: orthogonal to rounding
-            resid = col - Q @ (Q.T @ col)
-            dist = float((resid - Q @ (Q.T @ resid)).norm())
-        else:
-            dist = 1.0
+        col = Jn[:, i].double()
+        k = len(kept)
+        # distance to the span of the kept columns: classical Gram-Schmidt twice (orthogonal to rounding,
+        # unlike one pass of Gram-Schmidt on near-dependent columns), one column at a time
+        Qk = Q[:, :k]
+        c1 = Qk.T @ col
+        resid = col - Qk @ c1
+        c2 = Qk.T @ resid
+        resid = resid - Qk @ c2
+        dist = float(resid.norm()) if k else 1.0
         if dist > rt:
+            Q[:, k] = resid / resid.norm()
             kept.append(i)
         else:
-            coef = torch.linalg.lstsq(Jn[:, kept].double(), col).solution
-            partners = [names[k] for k, c in zip(kept, coef[:, 0].tolist()) if abs(c) > 1e-3]
             removed.append(n)
-            groups.append(tuple([n] + partners))
+            groups.append(i)  # its partners are named once the kept set is final (below)
     while True:  # the kept set's own rank, from its singular values
         U, s, Vh = torch.linalg.svd(Jn[:, kept].double(), full_matrices=False)
         if float(s[-1]) > rt * float(s[0]) or len(kept) <= 1:
@@ -491,5 +496,10 @@ def identifiable_parameters(model, data: str = "position", *, params: Sequence[s
         removed.append(names[kept[k]])
         groups.append(tuple([names[kept[k]]] + partners))
         del kept[k]
+    for g, i in enumerate(groups):  # a dependent column's least-squares coefficients on the final kept columns
+        if isinstance(i, int):      # before it name the parameters it duplicates (a well-conditioned fit:
+            prev = [k for k in kept if k < i]  # the kept set's rank is its size)
+            coef = torch.linalg.lstsq(Jn[:, prev].double(), Jn[:, i:i + 1].double()).solution
+            groups[g] = tuple([names[i]] + [names[j] for j, c in zip(prev, coef[:, 0].tolist()) if abs(c) > 1e-3])
     return Reduction(kept=tuple(names[k] for k in kept), removed=tuple(removed), groups=tuple(groups),
                      rank=len(kept), cond=float(s[0] / s[-1]), data=data, rtol=rt)
