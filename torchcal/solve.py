@@ -216,13 +216,20 @@ def _at_noise_level(JtJ: torch.Tensor, g: torch.Tensor, free: torch.Tensor, rnor
                     tol: float) -> torch.Tensor:
     """``(n,)`` bool: the full Gauss-Newton step of each problem changes chi^2 by at most ``tol``:
     ``g^T (J^T J)^+ g <= tol |r|^2 / dof`` (scaled ``JtJ (n, P, P)`` and ``g (n, P)`` of the free
-    columns, ``free (n, P)`` as 0/1). Directions the data cannot see (rounding-level eigenvalues of
-    ``J^T J``) carry no step. No degrees of freedom left: never."""
-    lam, V = torch.linalg.eigh(JtJ + torch.diag_embed(1.0 - free))
-    floor = lam.amax(-1, keepdim=True) * JtJ.shape[-1] * torch.finfo(JtJ.dtype).eps * 10
-    gv = (V.transpose(1, 2) @ g[..., None])[..., 0]
-    dec = torch.where(lam > floor, gv * gv / lam.clamp_min(torch.finfo(JtJ.dtype).tiny), torch.zeros_like(lam)).sum(-1)
-    return (dof > 0) & (dec <= tol * rnorm * rnorm / dof.clamp_min(1).to(JtJ.dtype))
+    columns, ``free (n, P)`` as 0/1). A ridge of ``10 P eps`` times the largest diagonal entry keeps the
+    Cholesky factorisation defined where the data cannot see a direction (``g`` has no part there); a
+    problem whose factorisation still fails is never at the noise level. No degrees of freedom left: never."""
+    d = torch.diagonal(JtJ, dim1=1, dim2=2)
+    ridge = d.amax(-1, keepdim=True).clamp_min(torch.finfo(JtJ.dtype).tiny) * (10 * JtJ.shape[-1] * torch.finfo(JtJ.dtype).eps)
+    A = JtJ.clone()
+    A.diagonal(dim1=1, dim2=2).add_(ridge * free + (1.0 - free))
+    L, info = torch.linalg.cholesky_ex(A)
+    ok = info == 0
+    if not bool(ok.all()):
+        L = torch.where(ok[:, None, None], L, torch.eye(JtJ.shape[-1], dtype=JtJ.dtype, device=JtJ.device))
+    step = torch.cholesky_solve(g[..., None], L)[..., 0]
+    dec = (g * step).sum(-1)
+    return ok & (dof > 0) & (dec <= tol * rnorm * rnorm / dof.clamp_min(1).to(JtJ.dtype))
 
 
 def least_squares(
