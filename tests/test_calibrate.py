@@ -203,10 +203,10 @@ def test_tiago_marker_body_recovery_from_simulated_mocap_files(tiago, tmp_path):
 def test_evaluate_matches_hand_composed_prediction_on_series_b(ur10, c_offsets_cal, series_b):
     cal = c_offsets_cal
     fr = cal.frames()
-    assert set(fr) == {"instrument", "tool"}
+    assert set(fr) == {"instrument_from_base", "tool"}  # the keys of RESULT.json's frames
     e = chain_errors_of(cal, ur10)
     q = series_b.q                                   # UR10 joints in the chain's order
-    T = fr["instrument"] @ forward_kinematics(ur10, q, e) @ fr["tool"]
+    T = fr["instrument_from_base"] @ forward_kinematics(ur10, q, e) @ fr["tool"]
     my_pos = (T[:, :3, 3] - series_b.poses[:, :3, 3]).norm(dim=-1)
     my_rot = angle_between(T[:, :3, :3], series_b.poses[:, :3, :3])
 
@@ -234,11 +234,11 @@ def test_evaluate_markers_matches_hand_composition_and_has_no_rotation(tiago, ti
     tr, va = tiago_data
     cal = calibrate(tiago, tr, "registration")
     fr = cal.frames()
-    assert "instrument" in fr
+    assert "instrument_from_base" in fr
     d = cal.model.as_dict(cal.x)
     markers = cal.model.setup.tool + torch.tensor(
         [[d[f"marker{k + 1}.{a}"] for a in "xyz"] for k in range(4)], dtype=DT)
-    F = fr["instrument"] @ forward_kinematics(tiago, va.joints_for(TIAGO_JOINTS), chain_errors_of(cal, tiago))
+    F = fr["instrument_from_base"] @ forward_kinematics(tiago, va.joints_for(TIAGO_JOINTS), chain_errors_of(cal, tiago))
     pred = (F[:, None, :3, :3] @ markers[None, :, :, None])[..., 0] + F[:, None, :3, 3]
     mine = (pred - va.points).norm(dim=-1)
     ev = evaluate(cal, va)

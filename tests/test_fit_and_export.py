@@ -302,3 +302,34 @@ def test_validation_data_of_another_robot_get_a_warning(ur10):
     assert any("another robot" in w and "times worse than the training data" in w for w in cal.warnings)
     fine = calibrate(ur10, train, "geometric", regularization="cv", validation=other)
     assert not any("times worse" in w for w in fine.warnings)
+
+
+def test_predict_takes_prismatic_joints_in_mm_by_name_and_frames_match_result_json(tmp_path, capsys, tiago,
+                                                                                    tiago_train):
+    """--predict reads joints as the data readers do (the TIAGo torso in mm, by joint name): the file's
+    numbers, converted here by hand, give the API's prediction; RESULT.json's frames are frames()."""
+    import json
+
+    q_deg_mm = torch.tensor([[150.0, 10, 20, 30, 40, 50, 60, 70], [300.0, -10, -20, -30, 40, 50, -60, 70]], dtype=DT)
+    names = tiago.meta["joints"]
+    header = ",".join(f"{n}_mm" if n == "torso_lift_joint" else f"{n}_deg" for n in names)
+    (tmp_path / "q.csv").write_text(header + "\n" + "\n".join(",".join(f"{v:g}" for v in row) for row in q_deg_mm.tolist()) + "\n")
+    rc, _, err = _cli(capsys, ["calibrate", "--robot", f"urdf:{TIAGO_URDF}", "--tip", "wrist_ft_tool_link",
+                               "--data", f"mocap:{TIAGO_TRAIN}", "--model", "offsets", "--out", tmp_path / "r.json",
+                               "--predict", tmp_path / "q.csv", "--predict-out", tmp_path / "p.csv"])
+    assert rc == 0, err
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cal = calibrate(tiago, tiago_train, "offsets")
+    q = q_deg_mm.clone()
+    q[:, 0] *= 1e-3
+    q[:, 1:] *= math.pi / 180
+    want = cal.model.predict(q, cal.x).reshape(2, -1) * 1e3
+    got = torch.tensor([[float(v) for v in line.split(",")] for line in (tmp_path / "p.csv").read_text().split()[1:]],
+                       dtype=DT)
+    assert float((got - want).abs().max()) < 1e-6  # mm, the file's 9 decimals
+    result = json.loads((tmp_path / "r.json").read_text())
+    fr = cal.frames()
+    assert set(result["frames"]) == set(fr) | {"tool"}
+    assert torch.allclose(torch.tensor(result["frames"]["instrument_from_base"], dtype=DT), fr["instrument_from_base"],
+                          rtol=0, atol=1e-12)

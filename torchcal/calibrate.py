@@ -316,7 +316,8 @@ class Calibration:
         return torch.zeros(1, 3, dtype=self.x.dtype)
 
     def frames(self) -> dict[str, torch.Tensor]:
-        """Calibrated instrument-from-base and tip-to-tool transforms, ``(4, 4)`` m."""
+        """Calibrated ``instrument_from_base`` (``T_ib``: a base point ``p`` is measured at ``T_ib p``) and
+        ``tool`` (tip-to-tool) transforms, ``(4, 4)`` m; the keys of RESULT.json's ``frames``."""
         from .kinematics import forward_kinematics as fk
 
         w = self.model.wrapped
@@ -324,13 +325,13 @@ class Calibration:
         e = e[0] if e.ndim > 1 else e
         names = w.error_names
         out = {}
-        for link in ("instrument", "tool"):
+        for link, key in (("instrument", "instrument_from_base"), ("tool", "tool")):
             ls = [L for L in w.links if L.name == link]
             if not ls:
                 continue
             sub = Chain((ls[0],), None, name=link)
             idx = [names.index(n) for n in sub.error_names]
-            out[link] = fk(sub, torch.zeros(0, dtype=e.dtype), e[idx] if idx else None)
+            out[key] = fk(sub, torch.zeros(0, dtype=e.dtype), e[idx] if idx else None)
         return out
 
 
@@ -420,9 +421,9 @@ def reading_warnings(chain: Chain, q: torch.Tensor, data: Measurements) -> list[
         if bool(out_.any()):
             i, j = (int(v) for v in out_.nonzero()[0])
             more = f" ({int(out_.sum()) - 1} more reading(s) outside the limits)" if int(out_.sum()) > 1 else ""
-            out.append(f"{src}, row {rows[i]}: joint {names[j]} = {float(q[i, j]):.6g} is outside its limits "
-                       f"[{float(lim[j, 0]):.6g}, {float(lim[j, 1]):.6g}] (rad, m for prismatic){more}; "
-                       "calibrating anyway")
+            f, unit = (180 / math.pi, "deg") if bool(revolute[j]) else (1e3, "mm")  # reports in deg and mm
+            out.append(f"{src}, row {rows[i]}: joint {names[j]} = {float(q[i, j]) * f:.6g} {unit} is outside its "
+                       f"limits [{float(lim[j, 0]) * f:.6g}, {float(lim[j, 1]) * f:.6g}] {unit}{more}; calibrating anyway")
     return out
 
 

@@ -123,6 +123,43 @@ def _read_poses(path: str, n_joints: int, chain=None, warnings: list | None = No
     return torch.deg2rad(q)
 
 
+def _joint_table(path: str, chain, warnings: list) -> torch.Tensor:
+    """Joint readings of ``chain`` from a CSV, SI ``(N, n_joints)``: per joint ``q<j>_deg`` or
+    ``<joint name>_deg`` (revolute), ``q<j>_mm`` or ``<joint name>_mm`` (prismatic), as the data readers
+    take them. Radians in degree columns and readings past the stated limits are warned about."""
+    import types
+
+    import torch
+
+    from .calibrate import reading_warnings
+    from .readers.csv import load_table, numeric_columns, require_columns
+
+    names = chain.meta.get("joints") or [None] * chain.n_joints
+    prismatic = [False] * chain.n_joints
+    for el in chain.elementaries:
+        if el.joint is not None:
+            prismatic[el.joint] = not el.kind.startswith("r")
+    _check_nonempty(path, "a header with one column per joint and one row per pose")
+    df = load_table(path)
+    cols = []
+    for j, (n, pri) in enumerate(zip(names, prismatic)):
+        unit = "mm" if pri else "deg"
+        options = [f"q{j + 1}_{unit}"] + ([f"{n}_{unit}"] if n else [])
+        hit = [c for c in options if c in df.columns]
+        if not hit:
+            require_columns(df, [" or ".join(options)], path)
+        cols.append(hit[0] if hit else options[0])
+    q = numeric_columns(df, cols, path)
+    deg = [j for j, pri in enumerate(prismatic) if not pri]
+    checks = _PoseChecks(path, [cols[j] for j in deg])
+    checks.update(q[:, deg])
+    checks.report(warnings)
+    scale = torch.tensor([1e-3 if pri else math.pi / 180 for pri in prismatic], dtype=q.dtype)
+    q = q * scale
+    warnings += reading_warnings(chain, q, types.SimpleNamespace(source=path, rows=tuple(range(1, len(q) + 1))))
+    return q
+
+
 def _iter_poses(path: str, chain, chunk_rows: int, warnings: list | None = None):
     """``(first row, q rad (n, n_joints))`` chunk by chunk (at most ``chunk_rows`` rows in memory)."""
     import torch
@@ -739,7 +776,7 @@ def _calibrate_inputs(args) -> _CalibrateInputs:
         ev = _read_data("--evaluate", spec, warnings)
         _check_evaluation(chain, data, ev, flag == "register", spec, warnings)
         evals.append((ev, flag == "register"))
-    qp = _read_poses(args.predict, chain.n_joints, chain, warnings) if args.predict else None
+    qp = _joint_table(args.predict, chain, warnings) if args.predict else None
     tool = None if marker is None else torch.tensor([marker], dtype=torch.float64)
     return _CalibrateInputs(chain, data, validation, evals, qp, tool, reg, warnings, not checked)
 
@@ -759,7 +796,7 @@ def _calibration_result(args, inp: _CalibrateInputs, cal, rep) -> dict:
         warnings.append(f"{len(cal.outliers)} sample(s) with residuals far above the fit's (median + 5 MAD): "
                         f"rows {list(cal.outliers)[:20]} of {data.source}")
     warnings += _large_length_errors(inp.chain, m, cal.params, cal.fit.x[0].tolist())
-    frames = {k: v.tolist() for k, v in cal.frames().items()}
+    frames = {k: v.tolist() for k, v in cal.frames().items()}  # instrument_from_base, tool
     return {
         "robot": args.robot, "model": args.model, "data": args.data, "n_points": len(data), "n_params": len(cal.params),
         "status": str(cal.fit.solver.messages[0]), "success": bool(cal.success),
@@ -770,7 +807,7 @@ def _calibration_result(args, inp: _CalibrateInputs, cal, rep) -> dict:
                     "unit": "rad" if m.param_is_rotation[m.names.index(n)] else "m"}
                    for n, v, sd in zip(cal.params, cal.fit.x[0].tolist(), cal.sd.tolist())],
         "errors": m.as_dict(cal.x),
-        "frames": {"instrument_from_base": frames.get("instrument"), "tool": frames.get("tool")},
+        "frames": {"instrument_from_base": frames.get("instrument_from_base"), "tool": frames.get("tool")},
         "tool_points_mm": (cal.tool_points() * 1e3).tolist() if m.kind != "pose" else None,
         "terms": [type(t).__name__ for t in m.terms],
         "selection": _selection_summary(getattr(cal, "selection", None)),
@@ -850,6 +887,9 @@ def _cmd_calibrate(args) -> int:
     print(f"{args.model}: {len(cal.params)} parameters from {len(inp.data)} samples: rms residual "
           f"{result['rms_residual_mm']:.4f} mm, cond {rep.cond_scaled:.3g}; {result['status']} "
           f"({result['n_iter']} iterations); wrote {args.out}")
+    if cal.cv:
+        on = f"the validation data {inp.validation.source}" if inp.validation is not None else "5-fold cross-validation"
+        print(f"  regularisation: prior weight {cal.regularization:g} chosen by {on}")
     for e in result["evaluations"]:
         if "error" in e:
             continue
@@ -1194,7 +1234,8 @@ def _parser() -> argparse.ArgumentParser:
                    "(TIAGo motion capture); a bare path is torchcal's CSV (q1_deg..qn_deg,x_mm,y_mm,z_mm)")
     p.add_argument("--model", default="geometric", choices=("registration", "offsets", "geometric", "physical", "hybrid"),
                    help="registration | offsets | geometric (default) | physical | hybrid (+ learned terms where CV says they pay)")
-    p.add_argument("--validate", help="FORMAT:PATH of data to choose the regularisation on (with --regularization cv)")
+    p.add_argument("--validate", help="FORMAT:PATH of held-out data to choose the regularisation on: turns on "
+                   "--regularization cv (the prior weight with the lowest error on these data), unless a weight is given")
     p.add_argument("--evaluate", action="append", help="FORMAT:PATH[@register] to evaluate on (repeatable); "
                    "@register re-registers the instrument frame only")
     p.add_argument("--regularization", default=None, help="prior weight toward the nominal, or cv (default 0; "
@@ -1203,7 +1244,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--drift", action="append", choices=("temperature",),
                    help="also identify joint offsets drifting linearly with this measured per-sample scalar")
     p.add_argument("--out", required=True, help="result JSON")
-    p.add_argument("--predict", help="CSV of joint readings q1_deg..qn_deg to predict the marker at")
+    p.add_argument("--predict", help="CSV of joint readings to predict the measured point(s) at: per joint "
+                   "q<j>_deg or <joint>_deg (prismatic: q<j>_mm or <joint>_mm)")
     p.add_argument("--predict-out", dest="predict_out", default="predicted.csv")
     p.add_argument("--urdf-out", dest="urdf_out", help="write the calibrated URDF here (URDF robots): joint origins "
                    "corrected, the measured point(s) and the instrument frame as fixed links named in RESULT.json")

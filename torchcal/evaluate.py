@@ -93,7 +93,7 @@ def evaluate(calibration, data: Measurements, *, reregister: bool = False) -> Ev
         from .measurement_setup import MeasurementSetup
 
         s = m.setup
-        inst_now = calibration.frames()["instrument"]
+        inst_now = calibration.frames()["instrument_from_base"]
         setup = MeasurementSetup(s.kind, T @ inst_now, s.tool, s.identify_instrument, s.identify_tool,
                                  s.rotation_weight)
         # the tool keeps its calibrated values: carry x over, instrument increments restart at zero
