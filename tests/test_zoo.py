@@ -141,6 +141,9 @@ def test_zoo_reaches_the_noise_floor(case, zoo_runs):
     assert cal.success, row.status
     assert row.kept == row.rank == zoo.expected_parameters(sim), row.kept_names
     assert row.before_mean > 20 * row.floor_mean  # the perturbation is far above the noise
+    # the floor is a floor: the true model's fit equals the linearised minimum-norm fit over all its
+    # parameters (no reduction, no solver) to 10 % (measured 0.95-1.01)
+    assert abs(row.floor_mean / row.floor_lin_mean - 1) < 0.1, zoo.format_row(row)
     assert row.after_mean <= TARGET * row.floor_mean, zoo.format_row(row)
 
 
@@ -207,8 +210,8 @@ def _given_tool_checks(case, tmp_path, marker_mm, true_offsets_mm, noise_seeds=(
         cal = det["cal"]
         # the model is built on the given point; registration's estimate only starts its errors
         assert torch.equal(cal.model.setup.tool, given), (cal.model.setup.tool, given)
-        ref = identifiable_parameters(CalibrationModel(det["chain"], MeasurementSetup("point", cal.model.setup.instrument,
-                                                                                        given)))
+        setup = MeasurementSetup("point", cal.model.setup.instrument, given)
+        ref = identifiable_parameters(CalibrationModel(det["chain"], setup))
         assert tuple(cal.params) == ref.kept
         kept.add(tuple(cal.params))
         rows.append(row)

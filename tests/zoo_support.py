@@ -280,7 +280,8 @@ UR10_DH = {"convention": "standard", "joint_names": [f"q{i}" for i in range(1, 7
                     [0.0, 0.163941, 0.0, math.pi / 2], [0.0, 0.1157, 0.0, -math.pi / 2], [0.0, 0.0922, 0.0, 0.0]]}
 # the Stanford arm (RRPRRR; Corke's table), the prismatic joint 0.3-1.27 m
 STANFORD_DH = {"convention": "standard", "joint_types": "RRPRRR", "joint_names": [f"s{i}" for i in range(1, 7)],
-               "rows": [[0.0, 0.412, 0.0, -math.pi / 2], [0.0, 0.154, 0.0, math.pi / 2], [-math.pi / 2, 0.0, 0.0203, 0.0],
+               "rows": [[0.0, 0.412, 0.0, -math.pi / 2], [0.0, 0.154, 0.0, math.pi / 2],
+                        [-math.pi / 2, 0.0, 0.0203, 0.0],
                         [0.0, 0.0, 0.0, -math.pi / 2], [0.0, 0.0, 0.0, math.pi / 2], [0.0, 0.263, 0.0, 0.0]],
                "limits": [[-2.7, 2.7], [-1.7, 1.7], [0.3048, 1.27], [-2.7, 2.7], [-1.7, 1.7], [-2.7, 2.7]]}
 DH_TABLES = {"ur10_dh": UR10_DH, "stanford_dh": STANFORD_DH}
@@ -497,7 +498,8 @@ def simulate(case: Case, n_train: int = N_TRAIN, n_held: int = N_HELD_OUT, *, ma
     q_train, q_held = draw(n_train), draw(n_held)
     gn = g if noise_seed is None else torch.Generator().manual_seed(noise_seed)
     noise = NOISE_STD * torch.randn(n_train, marker.shape[0], 3, generator=gn, dtype=DT)
-    return Sim(case, text, true_text, cfg, truth, nominal, names, pris, marker, mt, offsets, T_bi, q_train, q_held, noise)
+    return Sim(case, text, true_text, cfg, truth, nominal, names, pris, marker, mt, offsets, T_bi, q_train, q_held,
+               noise)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -519,9 +521,13 @@ def write_inputs(sim: Sim, folder: Path) -> dict:
         f["robot_true"] = folder / "true.urdf"
         f["robot_true"].write_text(sim.true_text)
     f["train"] = write_csv(sim.train, folder / "train.csv")
-    # --predict takes q1_deg..qn_deg (a prismatic joint's metres as if they were radians)
-    lines = [",".join(f"q{j + 1}_deg" for j in range(len(sim.joint_names)))]
-    lines += [",".join(repr(v) for v in row) for row in torch.rad2deg(sim.q_held).tolist()]
+    # --predict: q<j>_deg per joint (before issue 20 a prismatic joint's metres went there as if they
+    # were radians), and <joint>_mm for a prismatic joint (after: q<j>_mm or <joint>_mm, which wins)
+    pris = [j for j, n in enumerate(sim.joint_names) if n in sim.prismatic]
+    lines = [",".join([f"q{j + 1}_deg" for j in range(len(sim.joint_names))] +
+                      [f"{sim.joint_names[j]}_mm" for j in pris])]
+    lines += [",".join(repr(v) for v in deg + [row[j] / MM for j in pris])
+              for deg, row in zip(torch.rad2deg(sim.q_held).tolist(), sim.q_held.tolist())]
     f["held"] = folder / "held_out_poses.csv"
     f["held"].write_text("\n".join(lines) + "\n")
     sim.files = f
@@ -610,6 +616,27 @@ def expected_parameters(sim: Sim) -> int:
     return 4 * R + 2 * len(sim.prismatic) + 3 * sim.marker.shape[0]
 
 
+def linear_floor(sim: Sim, floor) -> torch.Tensor:
+    """The noise floor without a reduction or a solver: one Gauss-Newton step of the floor's model (the
+    true robot) from its start over *all* its parameters, the minimum-norm least-squares step of the
+    column-normalised Jacobian (singular values below 1e-10 of the largest dropped) -- predictions do not
+    depend on which identifiable basis a fit uses. Per pose and point held-out error, m, ``(N_held, K)``."""
+    from torchcal.identifiability import sample_jacobian
+
+    m = floor.model
+    x0 = m.zeros()
+    qt, qh = sim.q_train_true, sim.q_held_true
+    Jt = sample_jacobian(m, qt, None, x=x0).reshape(-1, m.n_params)
+    Jh = sample_jacobian(m, qh, None, x=x0).reshape(-1, m.n_params)
+    r0 = (m.predict(qt, x0) - sim.train_floor.points).reshape(-1)
+    n = Jt.norm(dim=0).clamp_min(torch.finfo(DT).tiny)
+    U, s, Vh = torch.linalg.svd(Jt / n, full_matrices=False)
+    k = s > 1e-10 * s[0]
+    dx = -(Vh[k].T @ ((U[:, k].T @ r0) / s[k])) / n
+    pred = m.predict(qh, x0).reshape(-1) + Jh @ dx
+    return (pred.reshape(sim.held_truth.shape) - sim.held_truth).norm(dim=-1)
+
+
 @dataclass
 class Row:
     name: str
@@ -624,6 +651,7 @@ class Row:
     after_max: float = float("nan")
     floor_mean: float = float("nan")
     floor_max: float = float("nan")
+    floor_lin_mean: float = float("nan")
     cli_after_mean: float = float("nan")
     predict_out: float = float("nan")
     urdf_plain: float = float("nan")
@@ -659,6 +687,7 @@ def run_api(sim: Sim) -> tuple[Row, dict]:
               before_mean=float(e_before.mean()) / MM, before_max=float(e_before.max()) / MM,
               after_mean=float(e_after.mean()) / MM, after_max=float(e_after.max()) / MM,
               floor_mean=float(e_floor.mean()) / MM, floor_max=float(e_floor.max()) / MM,
+              floor_lin_mean=float(linear_floor(sim, floor).mean()) / MM,
               iterations=int(cal.fit.solver.n_iter[0]), status=str(cal.fit.solver.messages[0]),
               kept_names=tuple(cal.params))
     row.seconds = time.perf_counter() - t0
@@ -763,7 +792,8 @@ def run_case(case: Case, folder: Path, cli: bool = True, **sim_kw) -> tuple[Row,
 
 
 HEADER = ("robot", "joints", "kept", "rank", "cond", "before mean / max mm", "after mean / max mm",
-          "floor mean / max mm", "after / floor", "CLI after mm", "predict-out mm", "URDF plain / pk / CLI mm",
+          "floor mean / max mm", "linear floor mm", "after / floor", "CLI after mm", "predict-out mm",
+          "URDF plain / pk / CLI mm",
           "iter", "status", "s")
 
 
@@ -776,7 +806,8 @@ def format_row(r: Row) -> str:
 
     return "| " + " | ".join([
         r.name, r.joints, str(r.kept), str(r.rank), f"{r.cond:.3g}", f"{f(r.before_mean, 3)} / {f(r.before_max, 3)}",
-        f"{f(r.after_mean)} / {f(r.after_max)}", f"{f(r.floor_mean)} / {f(r.floor_max)}", f(r.ratio, 2),
+        f"{f(r.after_mean)} / {f(r.after_max)}", f"{f(r.floor_mean)} / {f(r.floor_max)}", f(r.floor_lin_mean),
+        f(r.ratio, 2),
         f(r.cli_after_mean), e(r.predict_out), f"{e(r.urdf_plain)} / {e(r.urdf_pk)} / {e(r.cli_urdf)}",
         str(r.iterations), r.status.split(":")[0], f"{r.seconds:.1f}"]) + " |"
 
