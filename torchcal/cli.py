@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 import warnings as warnings_module
@@ -1273,6 +1274,20 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+class _StderrLog(logging.Handler):
+    """torchcal's log lines (what a long step is doing) on the current ``sys.stderr``."""
+
+    def emit(self, record):
+        print(f"torchcal: {record.getMessage()}", file=sys.stderr, flush=True)
+
+
+def _show_progress_log() -> None:
+    lg = logging.getLogger("torchcal")
+    if not any(isinstance(h, _StderrLog) for h in lg.handlers):
+        lg.addHandler(_StderrLog(logging.INFO))
+    lg.setLevel(logging.INFO)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code (2 for bad input, with the reason on stderr)."""
     ap = _parser()
@@ -1280,6 +1295,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         ap.print_help()
         return 0
+    if args.command in ("calibrate", "design"):  # their selection loops say what they do
+        _show_progress_log()
     try:
         _marker(args)  # --marker-mm checked before anything is read or computed
         return int(args.func(args) or 0)

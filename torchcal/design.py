@@ -50,6 +50,7 @@ from a data file (the output is the selected rows in the file's own format, read
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Sequence
@@ -58,6 +59,8 @@ from dataclasses import dataclass, field
 import torch
 
 from .errors import check_choice
+
+log = logging.getLogger("torchcal")
 
 __all__ = ["CRITERIA", "Design", "select_poses", "select_from_blocks", "design_blocks", "criterion_values",
            "draw_candidates", "DesignCondition", "RIDGE"]
@@ -298,6 +301,8 @@ def _exchange(Js, sel, criterion, G, ridge, chunk, rounds, pool):
         new[i] = c
         A_new = _info(Js, new, ridge)
         v_new = float(criterion_values(A_new, len(new), criterion, G))
+        log.info("design: exchange %d: candidate %d for %d, %s %.6g -> %.6g", n_swaps + 1, c, sel[i], criterion,
+                 value, v_new)
         if not v_new > value:  # rounding: the exact value does not improve
             break
         sel, A, value = new, A_new, v_new

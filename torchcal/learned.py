@@ -32,7 +32,9 @@ selection says so.
 
 from __future__ import annotations
 
+import logging
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -44,6 +46,18 @@ from .model import CalibrationModel
 
 __all__ = ["gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "select", "fit_hybrid", "HybridFit",
            "physical_candidates", "NET_GRID", "linearize"]
+
+log = logging.getLogger("torchcal")
+
+
+def _progress(total: int, desc: str):
+    """A tqdm bar on a terminal (None elsewhere: logs and CI get the log lines only)."""
+    if not sys.stderr.isatty():
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, leave=False)
+
 
 # (kind, hidden) x weight decays tried by the selection
 NET_GRID = {"kinds": ("joint", "cartesian"), "hidden": (4, 16), "weight_decay": (1e-5, 1e-4, 1e-3)}
@@ -270,7 +284,9 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
     mK = meas.expand((folds,) + meas.shape).contiguous()
     sets = physical_candidates(chain, physical, q)
     fits, errs = {}, {}
+    bar = _progress(len(sets) + len(nets["kinds"]) * len(nets["hidden"]), "hybrid: cross-validated selection")
     for name, terms in sets.items():
+        log.info("hybrid selection: physical terms %r, %d-fold CV", name, folds)
         m = CalibrationModel(chain, setup, terms)
         params = reduction_of(m).kept
         # every fold starts from the fit on all training samples (a start only: each fold converges to its
@@ -283,6 +299,8 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
         e = _pos_err(rows, m.kind)
         errs[name] = (e * Tm).sum(-1) / ntest  # (folds,) mm
         fits[name] = (m, fit)
+        if bar is not None:
+            bar.update(1)
     # physical: walk from the simplest; a richer set replaces the current one only when it pays
     chosen = list(sets)[0]
     phys_table = []
@@ -307,6 +325,8 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
         wds = torch.tensor(nets["weight_decay"], dtype=q.dtype)
         Gw = len(wds)
         for hidden in nets["hidden"]:
+            log.info("hybrid selection: %s network, %d hidden units, %d weight decays x %d folds", kind, hidden,
+                     len(nets["weight_decay"]), folds)
             # features standardised on each fold's training samples
             mu = torch.stack([(feats_all * W[k, :, None]).sum(0) / W[k].sum() for k in range(folds)])
             sd = torch.stack([(((feats_all - mu[k]) ** 2) * W[k, :, None]).sum(0) / W[k].sum() for k in range(folds)]).sqrt()
@@ -329,6 +349,10 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
                 net_table.append(row)
                 if best is None or row["cv_mean_mm"] < best["cv_mean_mm"]:
                     best = row
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
     learned, reason = None, None
     if best is not None and best["gain_mm"] > z * best["se_mm"] and best["gain_mm"] > min_rel_gain * float(base.mean()):
         learned = {k: best[k] for k in ("kind", "hidden", "weight_decay")}

@@ -647,11 +647,18 @@ def run_experiments(experiments: Sequence[Experiment], out: str | Path = "result
             except (OSError, ValueError, AttributeError):
                 cached = False
         plans.append((e, conds, key, cached and not force))
-    todo = sum(len(c) for _, c, _, skip in plans if not skip)
-    bar = tqdm(total=todo, desc="reproduce", disable=(not sys.stderr.isatty()) if progress is None else not progress)
+    # progress: on a terminal one tqdm line per experiment (its conditions, the time so far); elsewhere
+    # (a log, CI) one plain line per finished experiment on stderr; progress=False: silent
+    tty = sys.stderr.isatty() if progress is None else bool(progress)
+    lines = progress is None and not tty
     results = {}
-    for e, conds, key, skip in plans:
+    t_start = time.perf_counter()
+    for i, (e, conds, key, skip) in enumerate(plans):
         t0 = time.perf_counter()
+        tag = f"[{i + 1}/{len(plans)}] {e.name}"
+        bar = tqdm(total=0 if skip else len(conds), desc=tag, disable=not tty, leave=True)
+        if lines and not skip:
+            print(f"{tag}: running {len(conds)} condition(s)", file=sys.stderr, flush=True)
         if skip:
             cfg = json.loads((out / e.name / "config.json").read_text())
             frame = _with_timings(_read_results(out / e.name / "results.csv"), out / e.name, cfg.get("columns"))
@@ -685,10 +692,14 @@ def run_experiments(experiments: Sequence[Experiment], out: str | Path = "result
             except BaseException:
                 shutil.rmtree(tmp, ignore_errors=True)
                 raise
+        bar.close()
+        if lines:
+            what = "cached" if skip else f"{len(conds)} condition(s)"
+            print(f"{tag}: {what} in {time.perf_counter() - t0:.1f} s ({time.perf_counter() - t_start:.1f} s so far)",
+                  file=sys.stderr, flush=True)
         claims = list(e.claims(frame)) if e.claims is not None else []
         results[e.name] = {"frame": frame, "prediction": pred, "claims": claims,
                            "seconds": time.perf_counter() - t0, "cached": skip, "title": e.title, "notes": e.notes}
-    bar.close()
     write_report(out, experiments, results)
     return results
 
