@@ -32,21 +32,11 @@ from .zoo_support import MM, TARGET
 
 # Known misses of the 1.3x target, each a strict xfail (it fails loudly once it passes).
 KNOWN_MISSES = {
-    "stanford_dh": "dh_chain gives Hayati's beta only to a revolute joint whose axis is parallel to the next: the "
-                   "Stanford arm's prismatic joint 3 is parallel to joint 4, so the tilt of joint 4's axis about y3 "
-                   "is not in the model (24 parameters kept, the complete model has 25); held-out 0.157 mm against "
-                   "a floor of 0.0070 (22x); with that tilt zeroed in the truth the zoo reaches the floor",
-    "so101": "identifiable_parameters keeps 22 of the 23 identifiable parameters on the given tool (20, 30, 40) mm: "
-             "the URDF's rounded angles (3.14159, 1.5708, 4.18e-17) leave shoulder_lift.rx/.ry/.rz and wrist_roll.ry "
-             "1e-6..3e-5 from the span of the columns before them, just above rtol 1e-6, so the greedy pass keeps "
-             "24 and the singular-value pass then removes two (instrument.rz, shoulder_lift.rz); the full Jacobian "
-             "has rank 23. Held-out 0.108 mm against a floor of 0.0059 (18x); the registered tool of today's code "
-             "before a868c72 happened to give 23",
 }
-ON_AXIS_MISS = ("a marker given on the last joint's axis: wrist_3_joint.ry and .q have Jacobian columns of norm 9e-12 "
-                "(a lever of 6e-13 m, from the URDF's rounded rpy -1.57079632679) that identifiable_parameters "
-                "normalises to unit length, so it keeps wrist_3_joint.ry and drops tool.x as its duplicate; the true "
-                "marker's 0.5 mm x offset stays at registration's start: the first draw ends 0.278 mm (47x its floor)")
+# Fixed (the on-axis marker): wrist_3_joint.ry and .q have Jacobian columns of norm 9e-12 (a lever of 6e-13 m
+# from the URDF's rounded rpy -1.57079632679); the reduction took them for unit columns and dropped tool.x.
+# identifiable_parameters now treats a column below rtol x the largest as zero (and rtol is 1e-4, which also
+# fixes the SO-101, whose rounded angles left dependent columns 1e-6..3e-5 apart).
 
 # pytorch-kinematics 0.10 stores every parsed origin in float32 (to(dtype=float64) converts the rounded
 # numbers): on the nominal URDFs of the zoo it agrees with the float64 FK to 1.6e-7 m in position and
@@ -228,8 +218,7 @@ NEAR_AXIS_OFFSETS_MM = ((0.5, 0.3, 0.2), (-0.8, 0.4, -0.3), (0.1, -0.9, 0.5))
 
 
 @pytest.mark.parametrize("marker_mm", [pytest.param((0.6, 0.0, 120.0), id="0.6mm_off_axis"),
-                                       pytest.param((0.0, 0.0, 120.0), id="on_axis",
-                                                    marks=pytest.mark.xfail(strict=True, reason=ON_AXIS_MISS))])
+                                       pytest.param((0.0, 0.0, 120.0), id="on_axis")])
 def test_tool_point_close_to_the_last_axis(tmp_path, marker_mm):
     # the UR5's tool0 z axis is its last joint's axis: the marker the user gives lies 0.6 mm from it
     # (or on it), the true marker up to 1 mm away -- registration's estimate is then 0.1-1.5 mm from

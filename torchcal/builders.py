@@ -5,8 +5,9 @@ Error models
 ------------
 * ``dh_chain`` (standard or modified DH): per link the four DH errors ``dtheta_i dd_i da_i
   dalpha_i``; where two consecutive joint axes are parallel (or within ``parallel_tol`` of it)
-  DH is discontinuous, so the link gets Hayati's ``beta_i`` (a rotation about y) and loses
-  ``dd_i`` (standard DH; the paper's eq. 22 does the same for the PUMA's joint 2). A base frame
+  DH is discontinuous, so the link gets Hayati's ``beta_i`` (a rotation about y) and, for a revolute
+  joint, loses ``dd_i`` (standard DH; the paper's eq. 22 does the same for the PUMA's joint 2; a
+  prismatic joint keeps ``dd_i``, its offset). A base frame
   with 6 errors and a tool point with 3 (+3 orientation) errors close the chain.
 * ``urdf_chain``: the *complete* model -- every movable joint's origin carries all six errors,
   translations ``<joint>.x .y .z`` and small rotations ``<joint>.rx .ry .rz`` about the origin's
@@ -100,6 +101,9 @@ def dh_chain(rows: Sequence[Sequence[float]], *, convention: str = "standard", j
             parallel = abs(math.sin(al)) < math.sin(parallel_tol) and i < n - 1
             if parallel and revolute:  # Hayati: beta about y replaces the ill-defined d error
                 els = (joint, E("tz", d), E("tx", a, error=f"da{j}"), E("rx", al, error=f"dalpha{j}"),
+                       E("ry", 0.0, error=f"dbeta{j}"))
+            elif parallel:  # a prismatic joint's d error is its offset: it stays, and beta adds the tilt
+                els = (joint, slide, E("tx", a, error=f"da{j}"), E("rx", al, error=f"dalpha{j}"),
                        E("ry", 0.0, error=f"dbeta{j}"))
             else:
                 els = (joint, slide, E("tx", a, error=f"da{j}"), E("rx", al, error=f"dalpha{j}"))

@@ -407,7 +407,7 @@ def identifiability(model, q: torch.Tensor, params: Sequence[str] | None = None,
 # ----------------------------------------------------------------------------------------------
 # Reduction of a complete (redundant) model to an identifiable set
 # ----------------------------------------------------------------------------------------------
-DEFAULT_REDUCTION_RTOL = 1e-6  # float64; float32 uses 1000 eps (1.2e-4)
+DEFAULT_REDUCTION_RTOL = 1e-4  # float64 and float32 (1000 eps = 1.2e-4 there)
 
 
 @dataclass(frozen=True)
@@ -446,8 +446,11 @@ def identifiable_parameters(model, data: str = "position", *, params: Sequence[s
     dependent columns -- so the whole pass costs one QR factorisation, not one per column). Then the kept set itself is checked: while its
     smallest singular value is below ``rtol`` times its largest, the parameter with the largest
     weight in the null direction (the last in model order among ties) is removed too. So the
-    kept set's own rank always equals its size. ``rtol`` defaults to
-    ``max(1e-6, 1000 eps(dtype))``.
+    kept set's own rank always equals its size. ``rtol`` defaults to ``max(1e-4, 1000 eps(dtype))``:
+    a column closer than that to the span of the others moves the measurement independently by less
+    than 1e-4 of its own effect (0.1 um for an error that moves the point by 1 mm) -- nothing an
+    instrument sees -- and URDF angles rounded to 5 digits (``1.5708``, ``3.14159``) leave exactly
+    dependent columns 1e-6..3e-5 apart.
 
     Args:
         model: a :class:`~torchcal.model.CalibrationModel` or a chain.
@@ -465,8 +468,9 @@ def identifiable_parameters(model, data: str = "position", *, params: Sequence[s
     kept, removed, groups = [], [], []
     M = Jn.shape[0]
     Q = torch.zeros(M, len(names), dtype=torch.float64)  # orthonormal basis of the kept columns
-    for i, n in enumerate(names):
-        if float(norms[i]) == 0.0:
+    dead = norms <= rt * norms.max()  # moves the measurement by less than rtol of the strongest column, per unit:
+    for i, n in enumerate(names):       # zero (e.g. a rotation about an axis through the point, to rounding)
+        if bool(dead[i]):
             removed.append(n)
             groups.append((n,))
             continue
