@@ -59,11 +59,30 @@ def test_every_ik_solution_reaches_its_point_inside_the_limits(scenario, region)
     assert plan.q.shape == (32, 6)
 
 
-def test_plan_is_reproducible(scenario):
-    chain = scenario.chain()
-    a = plan_poses(chain, scenario.measurement_box("S2", "V3"), 24, seed=5)
-    b = plan_poses(chain, scenario.measurement_box("S2", "V3"), 24, seed=5)
-    assert torch.equal(a.q, b.q)
+def test_plan_is_reproducible(scenario, monkeypatch):
+    # computed twice from scratch (neither cache may serve the second: the in-process one cleared,
+    # the disk one off), and against an independent expectation: the pose policy written as a plain
+    # loop over seeds and redraw rounds (tests/test_plan_fast.py)
+    from torchcal.plan import _plan_puma, clear_plan_cache
+
+    from .test_plan_fast import _ref_plan
+
+    monkeypatch.setenv("TORCHCAL_CACHE", "off")
+    chain, box = scenario.chain(), scenario.measurement_box("S2", "V3")
+    plans = []
+    for _ in range(2):
+        clear_plan_cache()
+        plans.append(plan_poses(chain, box, 24, seed=5, layers=scenario.layers))
+    a, b = plans
+    assert torch.equal(a.q, b.q) and torch.equal(a.points, b.points)
+    pts = box_surface_points(box, 24, scenario.layers)
+    q_ref, found, which, redraw = _ref_plan(chain, pts, 5)
+    assert torch.equal(a.points, pts) and bool(found.all())
+    q, _, which_, redraw_ = _plan_puma(chain, pts, 5, 20)
+    assert torch.equal(a.q, q) and torch.equal(which_, which) and torch.equal(redraw_, redraw)  # the same choices
+    assert torch.equal(a.q[:, 3:], q_ref[:, 3:])  # the wrist angles: the same draws from the same stream
+    # the arm angles, Newton-solved to a 1e-12 m residual by another loop: rad per m ~ 1, so 1e-12 rad
+    assert float((a.q - q_ref).abs().max()) <= 1e-12
 
 
 def test_unreachable_points_are_named(scenario):
@@ -216,6 +235,29 @@ def test_plans_are_read_back_from_the_disk_cache_by_a_later_process(disk_planned
     plan_module.clear_plan_cache()
     with pytest.raises(AssertionError, match="planned again"):
         tc.plan_poses(chain, box, 12, seed=4)
+
+
+def test_a_plan_on_disk_is_served_only_under_the_cpu_capability_that_computed_it(disk_planned, monkeypatch):
+    # another capability (AVX2 / AVX512 / DEFAULT) rounds the same code differently: its plan is its own
+    import torchcal.disk_cache as disk_cache
+
+    plan_module, chain, box = disk_planned
+    first = tc.plan_poses(chain, box, 12, seed=3)
+
+    def no_planning(*args, **kwargs):
+        raise AssertionError("planned again instead of reading the disk cache")
+
+    monkeypatch.setattr(plan_module, "_run_policies", no_planning)
+    plan_module.clear_plan_cache()
+    assert torch.equal(tc.plan_poses(chain, box, 12, seed=3).q, first.q)  # the same capability: read back
+    cpu = disk_cache.torch.backends.cpu
+    for other in (lambda mp: mp.setattr(cpu, "get_cpu_capability", lambda: "ANOTHER"),
+                  lambda mp: mp.setenv("ATEN_CPU_CAPABILITY", "another")):  # the capability asked for is part of it
+        with monkeypatch.context() as mp:
+            other(mp)
+            plan_module.clear_plan_cache()
+            with pytest.raises(AssertionError, match="planned again"):
+                tc.plan_poses(chain, box, 12, seed=3)
 
 
 def test_an_unreadable_disk_entry_is_recomputed_and_the_cache_can_be_switched_off(disk_planned, tmp_path,

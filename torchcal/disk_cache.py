@@ -7,6 +7,14 @@ hashes the source of the modules that compute it and the torch version: edit the
 entries are never read again. Writes are atomic (a temporary file, then a rename), so concurrent
 processes see a whole entry or none; an entry that cannot be read is ignored and recomputed.
 
+The fingerprint also holds what moves the last digits of the same code's results: the CPU
+capability ATen dispatches to (``torch.backends.cpu.get_cpu_capability()``, e.g. AVX512 / AVX2 /
+DEFAULT, and ``$ATEN_CPU_CAPABILITY`` as set) and the machine's architecture -- a plan computed
+under AVX2 and served under another capability moved results by 4e-10 mm. The thread count is not
+part of it: the plans stored here are computed on one intra-op thread whatever the caller's count
+(:func:`torchcal.plan.one_thread`); a caller storing results computed on several threads must put
+the count in its key.
+
 Where: ``$TORCHCAL_CACHE`` if set (``off``, ``0`` or empty disables the cache), else
 ``$XDG_CACHE_HOME/torchcal`` or ``~/.cache/torchcal``. Nothing here knows what it stores.
 """
@@ -38,8 +46,19 @@ def cache_dir() -> Path | None:
     return Path(base) / "torchcal"
 
 
+def _platform() -> str:
+    """What, beside the code, decides the bits of a result: the CPU capability in use, the one asked
+    for (``$ATEN_CPU_CAPABILITY``, as written) and the architecture."""
+    import platform
+
+    asked = os.environ.get("ATEN_CPU_CAPABILITY")
+    return "\0".join((torch.backends.cpu.get_cpu_capability(), "unset" if asked is None else f"env={asked}",
+                      platform.machine()))
+
+
 def _fingerprint(modules) -> str:
     h = hashlib.sha256(torch.__version__.encode())
+    h.update(_platform().encode())
     for name in modules:
         h.update(Path(sys.modules[name].__file__).read_bytes())
     return h.hexdigest()
