@@ -17,6 +17,8 @@ from torchcal.identifiability import identifiable_parameters
 from torchcal.cli import main
 from torchcal.identifiability import random_joint_configurations
 
+from .conftest import frames_agree
+
 deg = math.radians
 PUMA_DH = [(deg(90), 0.67183, 0, deg(90)), (0, 0, 0.4318, 0), (0, 0.14909, 0.02032, deg(-90)),
            (0, 0.43307, 0, deg(90)), (0, 0, 0, deg(-90)), (0, 0, 0, 0)]
@@ -246,9 +248,9 @@ def test_robot_campaign_trials_do_not_depend_on_the_number_of_trials(tmp_path):
     assert main(args + ["--trials", "2", "--out", str(tmp_path / "a.csv")]) == 0
     assert main(args + ["--trials", "4", "--out", str(tmp_path / "b.csv")]) == 0
     a, b = pd.read_csv(tmp_path / "a.csv"), pd.read_csv(tmp_path / "b.csv")
-    b01 = b[b.trial < 2].reset_index(drop=True)
-    assert len(a) == len(b01) > 0
-    pd.testing.assert_frame_equal(a.drop(columns=["cond_scaled"]), b01.drop(columns=["cond_scaled"]), rtol=1e-9)
+    # the draws to the bit (seeds, before / floor errors), the calibrated errors to what the solver's
+    # stop defines (batches of 2 and 4 problems; iteration counts may differ)
+    frames_agree(a, b[b.trial < 2])
 
 
 def test_xarm7_with_rounded_angles_reduces_to_4n_plus_3(tmp_path, capsys):

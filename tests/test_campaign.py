@@ -11,6 +11,8 @@ from torchcal.errors import UnknownParameterError
 from torchcal.scenario import CampaignConfig, load_scenario, parse_model
 from torchcal.simulate import measure
 
+from .conftest import frames_agree
+
 
 @pytest.fixture(scope="module")
 def scenario():
@@ -80,10 +82,11 @@ def test_same_seed_same_frame_and_trials_independent_of_batch(scenario):
     cfg = CampaignConfig(trials=6, models=("27", "27-dpz3"), eval_regions=("E1", "E2"))
     a = run_campaign(scenario, cfg).frame
     b = run_campaign(scenario, cfg).frame
-    assert a.equals(b)
+    assert a.equals(b)  # the same configuration in the same process: the same arithmetic, to the bit
+    # 3 trials instead of 6: the draws of trials 0-2 to the bit, their fits (a batch of 6 problems, not
+    # 12) to what the solver's stop defines
     c = run_campaign(scenario, CampaignConfig(trials=3, models=("27", "27-dpz3"), eval_regions=("E1", "E2"))).frame
-    first = a[a.trial < 3].reset_index(drop=True)
-    assert (first.value_mm - c.value_mm).abs().max() < 1e-9
+    frames_agree(a[a.trial < 3], c)
 
 
 def test_predicted_covariance_matches_monte_carlo(scenario):

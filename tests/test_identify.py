@@ -11,7 +11,7 @@ from torchcal.identify import identify
 from torchcal.kinematics import Chain, Elementary, Link
 from torchcal.solve import Status, least_squares
 
-from .conftest import random_q
+from .conftest import EPS, assert_same_fit, assert_steps_above_rounding, random_q
 
 PARAMS = tc.puma560_params("position")
 
@@ -69,12 +69,20 @@ def test_batch_equals_loop(chain, true_errors, scale):
     problems = [_noisy_problem(chain, true_errors * f, 32, 30 + k) for k, f in enumerate((1.0, 0.5, -1.0))]
     q = torch.stack([p[0] for p in problems])
     meas = torch.stack([p[1] for p in problems])
+    # three fixed Levenberg-Marquardt steps (no stopping test): the same arithmetic to rounding
+    fixed = dict(ftol=0, xtol=0, gtol=0, max_iter=3, history=True)
+    batched = identify(chain, q, meas, PARAMS, scale=scale, **fixed)
+    assert_steps_above_rounding(batched)
+    for b in range(3):
+        assert_same_fit(batched, identify(chain, q[b], meas[b], PARAMS, scale=scale, **fixed), b, 0, converged=False)
+    # converged: each problem where its own stopping test put it (4 or 7 iterations: a decision at
+    # rounding level), within what the stop defines of the other
     batched = identify(chain, q, meas, PARAMS, scale=scale)
+    assert bool(batched.success.all()), batched.solver.messages
     for b in range(3):
         single = identify(chain, q[b], meas[b], PARAMS, scale=scale)
-        torch.testing.assert_close(batched.x[b], single.x[0], rtol=0, atol=1e-12)
-        assert int(batched.status[b]) == int(single.status[0])
-        assert int(batched.solver.n_iter[b]) == int(single.solver.n_iter[0])
+        assert bool(single.success[0]), single.solver.messages
+        assert_same_fit(batched, single, b, 0)
 
 
 def test_degenerate_problems_are_marked_and_the_others_solved(chain, true_errors, scale):
@@ -89,7 +97,7 @@ def test_degenerate_problems_are_marked_and_the_others_solved(chain, true_errors
     assert res.status[1:].tolist() == [int(Status.RANK_DEFICIENT), int(Status.NONFINITE)]
     assert torch.isfinite(res.x[:2]).all()
     alone = identify(chain, q0, m0, PARAMS, scale=scale)
-    torch.testing.assert_close(res.x[0], alone.x[0], rtol=0, atol=1e-12)
+    assert_same_fit(res, alone, 0, 0)  # converged in a batch of 3, and alone
     assert int(res.solver.rank[1]) == 3  # one point seen 32 times: 3 independent equations
 
 
@@ -211,19 +219,28 @@ def test_one_jacobian_for_a_shared_start_equals_one_per_problem(chain):
     truth = chain.errors_from_dict(tc.true_errors_si())
     g = torch.Generator().manual_seed(22)
     meas = tc.tcp_position(chain, q, truth) + 5e-5 * torch.randn(4, 32, 3, generator=g, dtype=torch.float64)
-    kw = dict(ftol=0, xtol=0, gtol=0, max_iter=3)
+    kw = dict(ftol=0, xtol=0, gtol=0, max_iter=3, history=True)
     shared = tc.identify(chain, q, meas, params, **kw)
     apart = tc.identify(chain, q.expand(4, 32, 6).clone(), meas, params, **kw)
-    z_s, z_a = shared.x / shared.scale, apart.x / apart.scale
-    assert float((z_s - z_a).abs().max() / z_a.abs().max()) < 1e-12
+    assert_steps_above_rounding(apart)
+    assert_same_fit(shared, apart, converged=False)
     # problem 0 measured exactly at the nominal model: it stops at x0 (gtol) while the others move,
-    # so the solver updates a subset of the shared Jacobian (its copy-before-write path)
+    # so the solver updates a subset of the shared Jacobian (its copy-before-write path). Three fixed
+    # steps for the others (ftol = xtol = 0): the same linearisation points in both, so the same
+    # Jacobians to rounding; then converged, each where its own stop put it
     meas = meas.clone()
     meas[0] = tc.tcp_position(chain, q)
     for scaling in ("jac", "extreme"):
-        a = tc.identify(chain, q, meas, params, scaling=scaling, return_jac=True)
-        b = tc.identify(chain, q.expand(4, 32, 6).clone(), meas, params, scaling=scaling, return_jac=True)
-        assert int(a.solver.n_iter[0]) == 0 and bool((a.solver.n_iter[1:] > 0).all())
-        assert bool(a.success[1:].all()) and torch.equal(a.status, b.status)
-        torch.testing.assert_close(a.cost, b.cost, rtol=1e-12, atol=1e-30)
-        torch.testing.assert_close(a.solver.jac, b.solver.jac, rtol=0, atol=1e-9)
+        for kw in (dict(ftol=0, xtol=0, max_iter=3), {}):
+            a = tc.identify(chain, q, meas, params, scaling=scaling, return_jac=True, **kw)
+            b = tc.identify(chain, q.expand(4, 32, 6).clone(), meas, params, scaling=scaling, return_jac=True, **kw)
+            assert int(a.solver.n_iter[0]) == 0 and bool((a.solver.n_iter[1:] > 0).all())
+            assert int(a.status[0]) == int(Status.GTOL)
+            if kw:
+                assert a.status.tolist() == b.status.tolist() == [int(Status.GTOL)] + [int(Status.MAX_ITER)] * 3
+                assert_same_fit(a, b, converged=False)
+                # the Jacobians at the same points, O(1) m per m or rad, computed by one kernel: rounding
+                torch.testing.assert_close(a.solver.jac, b.solver.jac, rtol=0, atol=1e3 * EPS)
+            else:
+                assert bool(a.success.all() & b.success.all())
+                assert_same_fit(a, b)

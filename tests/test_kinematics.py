@@ -12,7 +12,7 @@ from torchcal.errors import JointLimitError, NonFiniteError, ShapeError, Unknown
 from torchcal.kinematics import rx, ry, rz, tx, ty, tz
 from torchcal.urdf import chain_to_urdf
 
-from .conftest import random_q
+from .conftest import EPS, random_q
 
 deg = math.radians
 
@@ -84,8 +84,10 @@ def test_single_translation_errors_shift_tcp_along_hand_derived_axes(eq25, dpz5_
     for name, direction in {**_SHIFT_AT_ZERO, "dpz5": dpz5_dir}.items():
         e = chain.errors_from_dict({name: 1e-3})
         shift = tc.tcp_position(chain, q, e) - p0
-        torch.testing.assert_close(shift, 1e-3 * torch.tensor(direction, dtype=torch.float64), atol=1e-15, rtol=0,
-                                   msg=name)
+        # two positions of ~1 m, each rounded over some 30 elementary transforms: 1000 eps |p| (2e-13 m);
+        # a shift along another axis is off by 1e-3 m
+        torch.testing.assert_close(shift, 1e-3 * torch.tensor(direction, dtype=torch.float64), rtol=0,
+                                   atol=1e3 * EPS * float(p0.abs().max()), msg=name)
 
 
 def _rot(axis, a, v):
@@ -177,9 +179,12 @@ def test_batch_equals_loop(chain, true_errors):
     q = random_q(chain, 12, seed=4).reshape(3, 4, 6)
     E = true_errors * torch.linspace(0.5, 1.5, 3, dtype=torch.float64)[:, None]
     batched = tc.forward_kinematics(chain, q, E[:, None, :])
+    # the same arithmetic in another layout (vectorised or not): rounding of ~1 m positions and unit
+    # rotations over some 30 elementary transforms, 1000 eps |T| (2e-13 m); robots' errors swapped: ~1e-3 m
+    tol = 1e3 * EPS * float(batched.abs().max())
     for b in range(3):
         for n in range(4):
-            torch.testing.assert_close(batched[b, n], tc.forward_kinematics(chain, q[b, n], E[b]), rtol=0, atol=1e-15)
+            torch.testing.assert_close(batched[b, n], tc.forward_kinematics(chain, q[b, n], E[b]), rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("qshape, eshape", [((), ()), ((5,), ()), ((2, 3), (2, 1)), ((4, 1, 2), (3, 1)), ((1,), (7,))])

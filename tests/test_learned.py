@@ -13,13 +13,21 @@ from torchcal.learned import LearnedCartesianTerm, LearnedJointTerm, gravity_fea
 from torchcal.measurement_setup import MeasurementSetup
 from torchcal.model import CalibrationModel
 from torchcal.nongeometric import GravityCompliance, JointHarmonics
+from torchcal.plan import one_thread
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """The fits here are many tiny ops: one intra-op thread, restored after each test (a bare
+    torch.set_num_threads(1) in a fixture ran every later module on one thread)."""
+    with one_thread():
+        yield
+
+
 @pytest.fixture(scope="module")
 def ur10():
-    torch.set_num_threads(1)
     return load_robot(f"dh:{ROOT / 'data/real/ipa_ur10/ur10_cb3_dh.json'}", with_tool=False)
 
 
@@ -107,7 +115,9 @@ def test_learned_terms_enter_predict_and_the_jacobian_residual_consistently(ur10
         d = (m.predict(q, x) - base.predict(q, x))[:, 0]
         assert float(d.norm(dim=-1).min()) > 1e-7  # the net moves the prediction
         if cls is LearnedCartesianTerm:
-            assert torch.allclose(d, net.cartesian_offset(q), atol=1e-15)
+            # the offset added to ~1 m positions and taken off again: their rounding, 1000 eps |p| (~2e-13 m)
+            tol = 1e3 * torch.finfo(torch.float64).eps * float(base.predict(q, x).abs().max())
+            torch.testing.assert_close(d, net.cartesian_offset(q), rtol=0, atol=tol)
         r = m.residual(q[None], x[None], meas)
         r2, J = m.residual_and_jacobian(q[None], x[None], meas, list(range(5)))
         assert torch.allclose(r, r2, atol=1e-14)

@@ -131,10 +131,30 @@ def test_solve_points_equals_the_seed_loop(scenario):
     assert bool(q[~found].isnan().all())
 
 
-def test_plan_does_not_change_the_thread_count(scenario):
+def test_plan_runs_on_one_thread_and_restores_the_thread_count(scenario, monkeypatch):
+    import torchcal.plan as plan_module
+
+    monkeypatch.setenv("TORCHCAL_CACHE", "off")  # plan for real: neither cache may serve it
+    plan_module.clear_plan_cache()
+    seen, solve = [], plan_module._run_policies
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        if len(seen) > 1:
+            raise RuntimeError("planning failed half-way")
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(plan_module, "_run_policies", spy)
     n = torch.get_num_threads()
-    plan_poses(scenario.chain(), scenario.measurement_box("S2", "V1"), 8)
-    assert torch.get_num_threads() == n
+    torch.set_num_threads(3)  # more than one thread whatever the machine or OMP_NUM_THREADS: a real check
+    try:
+        plan_poses(scenario.chain(), scenario.measurement_box("S2", "V1"), 8)
+        assert seen == [1] and torch.get_num_threads() == 3
+        with pytest.raises(RuntimeError, match="half-way"):  # restored when planning fails, too
+            plan_poses(scenario.chain(), scenario.measurement_box("S2", "V1"), 8, seed=1)
+        assert seen == [1, 1] and torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(n)
 
 
 def test_unreachable_points_still_raise_naming_them(scenario):

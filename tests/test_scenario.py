@@ -8,6 +8,8 @@ import torch
 
 import torchcal as tc
 
+from .conftest import frames_agree
+
 
 def test_both_layouts_load_through_one_reader():
     puma = tc.load_scenario()
@@ -23,10 +25,14 @@ def test_both_layouts_load_through_one_reader():
 def test_trial_t_is_the_same_whatever_the_number_of_trials_for_a_dh_scenario():
     sc = tc.load_scenario("ur10_marker")
     common = dict(meas_region="random", meas_volume=None, eval_regions=("random",), models=("identifiable",), seed=5)
-    a = tc.run_campaign(sc, tc.CampaignConfig(trials=2, **common)).frame
-    b = tc.run_campaign(sc, tc.CampaignConfig(trials=4, **common)).frame
-    b = b[b.trial < 2].reset_index(drop=True)
-    assert a.drop(columns=["cond_scaled"]).equals(b.drop(columns=["cond_scaled"]))
+    a = tc.run_campaign(sc, tc.CampaignConfig(trials=2, **common))
+    b = tc.run_campaign(sc, tc.CampaignConfig(trials=4, **common))
+    # the draws of trials 0-1 to the bit: true robots, plans, seeds, before / floor errors; the
+    # calibrated errors to what the solver's stop defines (solved in a batch of 2 or of 4)
+    assert torch.equal(a.truth, b.truth[:2]) and torch.equal(a.plan.q, b.plan.q)
+    assert all(torch.equal(a.eval_plans[r].q, b.eval_plans[r].q) for r in a.eval_plans)
+    assert a.model_params == b.model_params
+    frames_agree(a.frame, b.frame[b.frame.trial < 2])
 
 
 def test_configs_are_checked_against_the_scenario_before_any_work():
@@ -67,11 +73,17 @@ def test_pruned1_removes_exactly_one_parameter_and_names_it():
 def test_adding_a_model_or_spelling_out_a_default_never_redraws_the_data():
     sc = tc.load_scenario()
     base = dict(trials=3, eval_regions=("E2",))
-    a = tc.run_campaign(sc, tc.CampaignConfig(models=("27",), **base)).summary()
-    b = tc.run_campaign(sc, tc.CampaignConfig(models=("27", "pruned", "27-dpz3"), threshold=50.0, **base)).summary()
-    c = tc.run_campaign(sc, tc.CampaignConfig(models=("27",), repeatability=sc.repeatability, **base)).summary()
-    row = lambda s: s[s.model == "27"].iloc[0]  # noqa: E731
-    assert row(a).after_mean_mm == row(b).after_mean_mm == row(c).after_mean_mm
+    a = tc.run_campaign(sc, tc.CampaignConfig(models=("27",), **base))
+    b = tc.run_campaign(sc, tc.CampaignConfig(models=("27", "pruned", "27-dpz3"), threshold=50.0, **base))
+    c = tc.run_campaign(sc, tc.CampaignConfig(models=("27",), repeatability=sc.repeatability, **base))
+    # the same data to the bit (true robots, plans, evaluation draws: before / floor errors); the
+    # 27-parameter fits, solved in a batch of 3 or of 9 problems, to what the solver's stop defines
+    for other in (b, c):
+        assert torch.equal(a.truth, other.truth) and torch.equal(a.plan.q, other.plan.q)
+        assert a.model_params["27"] == other.model_params["27"]
+        f = other.frame
+        frames_agree(a.frame, f[f.model == "27"])
+    assert torch.equal(a.estimates, c.estimates)  # spelling out a default: the same batch, the same numbers
 
 
 def test_a_scenario_error_names_the_file(tmp_path):

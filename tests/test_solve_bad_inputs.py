@@ -8,6 +8,8 @@ import torch
 from torchcal.solve import Status, least_squares
 
 F64 = torch.float64
+EPS = torch.finfo(F64).eps
+FTOL = 1e-10  # least_squares' default ftol and xtol
 
 
 def _rosenbrock(x):
@@ -30,11 +32,23 @@ def _exp(x):
 
 
 def _assert_same_problem(batched, single, b):
-    """Problem ``b`` of ``batched`` is bit-identical to problem 0 of ``single``."""
-    assert torch.equal(batched.x[b], single.x[0])
-    assert torch.equal(batched.cost[b], single.cost[0])
-    for name in ("status", "n_iter", "nfev", "njev"):
-        assert int(getattr(batched, name)[b]) == int(getattr(single, name)[0]), name
+    """Problem ``b`` of ``batched`` is problem 0 of ``single``: both converged, to the same point within
+    what the problem and the stopping tests define -- another batch size may round ``J^T J`` differently
+    (issue 20 item 5), so not to the bit, and not in the same number of iterations. Each stops within
+    ``sqrt(2 ftol cost) / s_min`` (ftol) or ``xtol |x|`` (xtol) of the minimum, two of them twice that,
+    plus the rounding of a solve, ``1000 eps cond |x|``. A problem disturbed by another of the batch
+    (a NaN, an uphill direction, an overshoot) lands elsewhere or fails."""
+    assert bool(batched.success[b]) and bool(single.success[0]), (batched.messages[b], single.messages[0])
+    sv, x = single.singular_values[0], single.x[0]
+    s_min = sv[int(single.rank[0]) - 1]
+    cond = float(sv[0] / s_min)
+    tol = float(2 * ((2 * FTOL * single.cost[0]).sqrt() / s_min + FTOL * (FTOL + x.norm()))
+                + 1e3 * EPS * cond * (1 + x.abs().max()))
+    d = float((batched.x[b] - x).norm())
+    assert d <= tol, f"problem {b}: {d:.3e} from the same problem solved alone (tolerance {tol:.3e})"
+    # the cost at points within tol: its stop (ftol) and the change of 0.5 |r|^2 over tol
+    c_tol = 3 * FTOL * float(single.cost[0]) + float(sv[0]) * tol * (float((2 * single.cost[0]).sqrt()) + float(sv[0]) * tol)
+    assert abs(float(batched.cost[b] - single.cost[0])) <= c_tol
 
 
 def test_gn_does_not_accept_a_step_that_raises_the_cost():

@@ -56,19 +56,29 @@ def test_run_campaign_restores_the_thread_count_and_its_numbers_do_not_depend_on
     from torchcal.scenario import CampaignConfig
 
     cfg = CampaignConfig(trials=3, eval_regions=("E2",))
+    seen, identify = [], campaign_module.identify
+
+    def spy(*args, **kwargs):  # the thread count the campaign's solve runs on
+        seen.append(torch.get_num_threads())
+        return identify(*args, **kwargs)
+
+    monkeypatch.setattr(campaign_module, "identify", spy)
     n = torch.get_num_threads()
-    a = run_campaign(scenario, cfg)
-    assert torch.get_num_threads() == n
-    with monkeypatch.context() as mp:  # restored when the campaign fails half-way, too
-        mp.setattr(campaign_module, "_draw_trials", lambda *args, **kwargs: (_ for _ in ()).throw(RuntimeError("x")))
-        with pytest.raises(RuntimeError):
-            run_campaign(scenario, cfg)
-    assert torch.get_num_threads() == n
-    torch.set_num_threads(1)
+    torch.set_num_threads(3)  # more than one thread whatever the machine or OMP_NUM_THREADS: a real check
     try:
+        a = run_campaign(scenario, cfg)
+        assert seen == [1] and torch.get_num_threads() == 3
+        with monkeypatch.context() as mp:  # restored when the campaign fails half-way, too
+            mp.setattr(campaign_module, "_draw_trials", lambda *args, **kwargs: (_ for _ in ()).throw(RuntimeError("x")))
+            with pytest.raises(RuntimeError):
+                run_campaign(scenario, cfg)
+        assert torch.get_num_threads() == 3
+        torch.set_num_threads(1)
         b = run_campaign(scenario, cfg)
+        assert seen == [1, 1] and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(n)
+    # both solved on one thread, in one batch layout: the same arithmetic, to the bit
     assert a.frame.equals(b.frame) and torch.equal(a.estimates, b.estimates) and a.cond_plan == b.cond_plan
     assert a.prediction.equals(b.prediction)
 

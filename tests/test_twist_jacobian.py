@@ -14,7 +14,7 @@ from torchcal.identifiability import column_scale, identifiable_parameters
 from torchcal.jacobian import joint_jacobian
 from torchcal.kinematics import Chain, Elementary as E, Link
 
-from .conftest import random_q
+from .conftest import assert_same_fit, assert_steps_above_rounding, random_q
 
 
 def _odd_chain():
@@ -111,16 +111,18 @@ def test_identify_is_the_same_on_either_kernel(chain, data):
     for jac in ("twist", "autograd"):
         # the same fixed sequence of Levenberg-Marquardt steps (no stopping test, not yet at the
         # rounding floor), and the converged solutions
-        fixed = tc.identify(chain, q, meas, params, data=data, jacobian=jac, ftol=0, xtol=0, gtol=0, max_iter=3)
+        fixed = tc.identify(chain, q, meas, params, data=data, jacobian=jac, ftol=0, xtol=0, gtol=0, max_iter=3,
+                            history=True)
         conv = tc.identify(chain, q, meas, params, data=data, jacobian=jac)
         runs[jac] = fixed, conv
     (fa, ca), (fb, cb) = runs["twist"], runs["autograd"]
-    assert float(((fa.x - fb.x) / fa.scale).abs().max() / (fb.x / fb.scale).abs().max()) < 1e-12
-    assert bool(ca.success.all() & cb.success.all())  # (xtol alone or with ftol: decided at rounding level)
-    torch.testing.assert_close(ca.cost, cb.cost, rtol=1e-12, atol=0)
-    # at the minimum the cost is flat: x is defined to ~ sqrt(eps) relative by the cost (and by
-    # ftol = 1e-10 here); both land within that, far inside the 1-sigma uncertainty (~1e-2)
-    assert float(((ca.x - cb.x) / ca.scale).abs().max() / (cb.x / cb.scale).abs().max()) < 1e-6
+    assert_steps_above_rounding(fb)
+    assert_same_fit(fa, fb, converged=False)
+    # converged: each where its stopping test put it (xtol alone or with ftol, after 7 or 8
+    # iterations: decided at rounding level), within what that test defines of the other -- far
+    # inside the 1-sigma uncertainty of the parameters (~0.1 scaled unit)
+    assert bool(ca.success.all() & cb.success.all())
+    assert_same_fit(ca, cb)
 
 
 def test_models_with_terms_and_markers_identify_the_same(chain):
@@ -137,6 +139,7 @@ def test_models_with_terms_and_markers_identify_the_same(chain):
     params = list(identifiable_parameters(m).kept)
     scale = column_scale(m, params, "extreme", n_poses=2000)  # eq. 33 units, fewer poses than identify's
     a = tc.identify(m, q, meas, params, jacobian="twist", scale=scale, ftol=0, xtol=0, gtol=0, max_iter=3)
-    b = tc.identify(m, q, meas, params, jacobian="autograd", scale=scale, ftol=0, xtol=0, gtol=0, max_iter=3)
-    za, zb = a.x / a.scale, b.x / b.scale
-    assert float((za - zb).abs().max() / zb.abs().max()) < 1e-12
+    b = tc.identify(m, q, meas, params, jacobian="autograd", scale=scale, ftol=0, xtol=0, gtol=0, max_iter=3,
+                    history=True)
+    assert_steps_above_rounding(b)
+    assert_same_fit(a, b, converged=False)
