@@ -23,8 +23,11 @@ setup: $(VENV)/.installed
 run: setup
 	$(BIN)/python -m torchcal reproduce $(ARGS)
 
+# the notebook's kernel keeps its plan cache in build/test-cache (git-ignored, emptied first), never in
+# ~/.cache/torchcal; the tests themselves use a folder of their own per run (tests/conftest.py)
 test: setup
-	$(BIN)/python -m pytest -q --nbmake tests notebooks
+	rm -rf build/test-cache
+	TORCHCAL_CACHE="$(CURDIR)/build/test-cache" $(BIN)/python -m pytest -q --nbmake tests notebooks
 
 bench: setup
 	for f in benchmarks/bench_*.py; do $(BIN)/python $$f || exit 1; done
