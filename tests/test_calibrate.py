@@ -6,7 +6,6 @@ published accuracy targets of the real data sets), never from the code under tes
 
 import json
 import math
-import time
 import warnings
 from pathlib import Path
 
@@ -339,13 +338,17 @@ def test_as_many_equations_as_parameters_leaves_no_dof(ur10):
     assert cal.dof == 0
 
 
-def test_cli_refuses_missing_out_folder_before_computing(tmp_path, capsys):
+def test_cli_refuses_missing_out_folder_before_computing(tmp_path, capsys, monkeypatch):
+    import torchcal.calibrate as cal_mod
     from torchcal.cli import main
 
-    t0 = time.perf_counter()
+    def no_fit(*a, **k):
+        raise AssertionError("the fit started before the output folder was checked")
+
+    monkeypatch.setattr(cal_mod, "calibrate", no_fit)
     rc = main(["calibrate", "--robot", f"dh:{UR10_DH}", "--data", f"ipa:{SERIES_C}",
                "--out", str(tmp_path / "missing" / "r.json")])
-    assert rc == 2 and time.perf_counter() - t0 < 2.0
+    assert rc == 2
     assert "--out" in capsys.readouterr().err
     assert not (tmp_path / "missing").exists()
 
@@ -353,7 +356,7 @@ def test_cli_refuses_missing_out_folder_before_computing(tmp_path, capsys):
 def _write_subset(data, idx, folder):
     folder.mkdir()
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # Goal columns of a subset are written as zeros
+        warnings.simplefilter("ignore")  # what the subset does not carry is left out
         return write_ipa(data.subset(idx), folder / "measurements.csv")
 
 
@@ -408,8 +411,9 @@ def test_batched_residual_report_equals_one_problem_at_a_time(tiago, tiago_data)
     x = torch.randn(5, m.n_params, generator=g, dtype=DT) * 1e-3
     idx = torch.stack([torch.randperm(len(train), generator=g)[:20] for _ in range(5)])  # (5, 20) sample sets
     batched = _batched_residual_report(m, q[idx], x, meas[idx])
-    for b in range(5):
-        assert torch.equal(batched[b], residual_report(m, q[idx[b]], x[b], meas[idx[b]]))
+    for b in range(5):  # one problem's rows are the same sums in another batch layout: to rounding of the points
+        torch.testing.assert_close(batched[b], residual_report(m, q[idx[b]], x[b], meas[idx[b]]), rtol=0,
+                                   atol=1000 * torch.finfo(DT).eps * float(meas.abs().max()))
 
 
 def test_reduction_memo_returns_the_plain_reduction_and_tells_setups_apart(ur10, c_subsets):

@@ -210,7 +210,7 @@ def test_urdf_of_the_tiago_marker_body_fit_is_the_model(tiago, tiago_train):
     want = cal.model.predict(q, x_geo)
     assert float((got - want).norm(dim=-1).max()) < 1e-9
     assert torch.allclose(cal.tool_points(), got.new_tensor([[geo[f"marker{k + 1}.{a}"] for a in "xyz"]
-                                                             for k in range(K)]) + cal.model.setup.tool, atol=1e-15)
+                                                             for k in range(K)]) + cal.model.setup.tool, rtol=0, atol=1e-15)
     # comments of the source URDF (its licence) are kept
     assert "<!--" in TIAGO_URDF.read_text() and "<!--" in out.text
 

@@ -24,13 +24,14 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import platform
 import sys
 import tempfile
 from pathlib import Path
 
 import torch
 
-__all__ = ["cache_dir", "load", "save"]
+__all__ = ["cache_dir", "load", "save", "platform_key"]
 
 log = logging.getLogger("torchcal")
 
@@ -46,11 +47,9 @@ def cache_dir() -> Path | None:
     return Path(base) / "torchcal"
 
 
-def _platform() -> str:
+def platform_key() -> str:
     """What, beside the code, decides the bits of a result: the CPU capability in use, the one asked
     for (``$ATEN_CPU_CAPABILITY``, as written) and the architecture."""
-    import platform
-
     asked = os.environ.get("ATEN_CPU_CAPABILITY")
     return "\0".join((torch.backends.cpu.get_cpu_capability(), "unset" if asked is None else f"env={asked}",
                       platform.machine()))
@@ -58,7 +57,7 @@ def _platform() -> str:
 
 def _fingerprint(modules) -> str:
     h = hashlib.sha256(torch.__version__.encode())
-    h.update(_platform().encode())
+    h.update(platform_key().encode())
     for name in modules:
         h.update(Path(sys.modules[name].__file__).read_bytes())
     return h.hexdigest()

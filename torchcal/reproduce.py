@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+from .disk_cache import platform_key
 from .errors import check_choice
 
 __all__ = ["Mode", "RealCalibrationCondition", "repository_root", "CampaignCondition", "RobotCampaignCondition", "NonGeometricCondition",
@@ -639,6 +640,7 @@ def run_experiments(experiments: Sequence[Experiment], out: str | Path = "result
     for e in experiments:
         conds = list(e.conditions(mode))
         key = _hash({"experiment": e.name, "version": __version__, "code": code_fingerprint(e),
+                     "platform": platform_key(),  # another CPU capability moves the last digits: recompute
                      "conditions": [c.to_dict() for c in conds]})
         cached = False
         if (out / e.name / "config.json").is_file() and (out / e.name / "results.csv").is_file():
