@@ -333,3 +333,27 @@ def test_predict_takes_prismatic_joints_in_mm_by_name_and_frames_match_result_js
     assert set(result["frames"]) == set(fr) | {"tool"}
     assert torch.allclose(torch.tensor(result["frames"]["instrument_from_base"], dtype=DT), fr["instrument_from_base"],
                           rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["ur5", "panda", "tiago_arm"])
+def test_recalibrating_from_the_calibrated_urdf_changes_nothing(name, tmp_path):
+    """A user calibrates, later recalibrates starting from the calibrated URDF (its tool link as the tip,
+    the calibrated point at its origin): the fit converges at once and predicts what the first did.
+    Before the reduction tolerance was 1e-4, the slightly non-parallel axes of such a URDF kept columns
+    1e-3 apart and the fits ran to the iteration limit (cond up to 5.7e5)."""
+    from tests import zoo_support as zoo
+    from torchcal.builders import urdf_chain
+
+    if zoo.erd_robots() is None:
+        pytest.skip("example-robot-data is not installed")
+    sim = zoo.simulate(zoo.CASE_BY_NAME[name])
+    zoo.write_inputs(sim, tmp_path)
+    chain = zoo.load_chain(sim)
+    first = zoo.api_calibrate(chain, sim.train, sim.marker)
+    out = export_urdf(first.model, first.x)
+    (tmp_path / "calibrated.urdf").write_text(out.text)
+    again_chain = urdf_chain(tmp_path / "calibrated.urdf", out.tool_links[0], tool=None)
+    second = zoo.api_calibrate(again_chain, sim.train, torch.zeros(1, 3, dtype=DT))
+    assert second.success and int(second.fit.solver.n_iter[0]) <= 5, second.fit.solver.messages[0]
+    moved = (zoo.predict(second, sim.q_held) - zoo.predict(first, sim.q_held)).norm(dim=-1)
+    assert float(moved.max()) < 1e-6, float(moved.max())  # m: 1 um, a tenth of the 0.01 mm noise
