@@ -612,8 +612,10 @@ def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust,
         raise ValueError("model='hybrid' does not support a robust loss yet; use robust=None")
     meas = measured_tensor(data)
     reg = 0.0 if regularization == "cv" else float(regularization)
+    # the selection ranks candidates by CV differences of a few um, below what the noise-level stop leaves
+    # undecided: its fits converge by MINPACK's tests (noise_tol=None); the final fit stops at the noise level
     sel = select(chain, setup, q, meas, folds=folds, seed=seed, prior_weight=reg, max_iter=max_iter, start=start,
-                 noise_tol=noise_tol)
+                 noise_tol=None)
     cv_table = ()
     if regularization == "cv":
         m = CalibrationModel(chain, setup, physical_candidates(chain, (sel["physical"],), q)[sel["physical"]])

@@ -429,8 +429,10 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
                rtol: float = 1e-4, start: dict | None = None, noise_tol: float | None = None) -> HybridFit:
     """Fit the selected model on all of ``q, meas``: LM; then (with a learned term) alternately the
     network on the linearised residual the LM leaves and the LM with the network as a fixed offset,
-    until the cost falls by less than ``rtol`` (relative) or after ``rounds`` rounds. ``start`` and
-    ``noise_tol`` as in :func:`select`."""
+    until the cost falls by less than ``rtol`` (relative) or after ``rounds`` rounds. ``start`` as in
+    :func:`select`. The alternation compares costs to ``rtol``, so its LM fits converge by MINPACK's tests;
+    with ``noise_tol`` the chosen fit is then finished by the noise-level stop (no step where it has
+    converged; a fit that ran to ``max_iter`` goes on until no step could matter)."""
     from .calibrate import reduction_of
     from .identify import identify
 
@@ -439,11 +441,12 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
     reduction = reduction_of(m0)
     params = reduction.kept
     fit = identify(m0, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter, return_jac=True,
-                   errors0=m0.vector(start or {}, q.dtype), noise_tol=noise_tol)
+                   errors0=m0.vector(start or {}, q.dtype))
     history = [float(fit.cost[0])]
     spec = selection.get("learned")
     if not spec:
-        return HybridFit(m0, params, fit, reduction, tuple(history), selection)
+        return HybridFit(m0, params, _finish(m0, q, meas, params, fit, prior_weight, max_iter, noise_tol), reduction,
+                         tuple(history), selection)
     kind, hidden, wd = spec["kind"], int(spec["hidden"]), float(spec["weight_decay"])
     trig = periodic_joints(chain, q)
     feats = gravity_features(chain, q, trig_joints=trig)
@@ -463,11 +466,22 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
                   hi=X[0].amax(0), trig_joints=trig, support=X[0])
         m1 = m0.with_terms(net)
         fit1 = identify(m1, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter,
-                        return_jac=True, errors0=best_fit.errors[0], noise_tol=noise_tol)
+                        return_jac=True, errors0=best_fit.errors[0])
         history.append(float(fit1.cost[0]))
         improved = float(fit1.cost[0]) < float(best_fit.cost[0]) * (1 - rtol)
         if float(fit1.cost[0]) < float(best_fit.cost[0]):
             best_model, best_fit = m1, fit1
         if not improved:
             break
+    best_fit = _finish(best_model, q, meas, params, best_fit, prior_weight, max_iter, noise_tol)
     return HybridFit(best_model, params, best_fit, reduction, tuple(history), selection)
+
+
+def _finish(model, q, meas, params, fit, prior_weight, max_iter, noise_tol):
+    """``fit`` continued from its solution with the noise-level stop (None: ``fit`` as it is)."""
+    from .identify import identify
+
+    if noise_tol is None:
+        return fit
+    return identify(model, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter,
+                    return_jac=True, errors0=fit.errors[0], noise_tol=noise_tol)
