@@ -22,6 +22,7 @@ B_KEY = "Series_B/measurements_joint_configurations.csv"
 MODELS = ("geometric", "physical", "hybrid")
 # issue 13's targets (held-out mean position error of the probe origin, mm)
 TARGETS = {"half": 0.33, "B": 0.60}
+SAME_MM = 1e-6  # two fits of one model are "the same" to this, mm
 
 
 def conditions(mode):
@@ -54,7 +55,9 @@ def claims(frame):
               "nothing chosen on Series B"),
         Claim(f"UR10, {n_min} training poses: no selected model worse than geometry alone",
               "issue target: hybrid <= geometric", ", ".join(f"{m} {small[m]:.3f}" for m in MODELS) + " mm",
-              small["hybrid"] <= small["geometric"], "the selection falls back to simpler models when CV shows no gain"),
+              # the same model fitted twice stops at points that agree to ~1e-8 mm (MINPACK's tests against the
+              # noise-level stop): "no worse" is judged to 1e-6 mm, far below anything measured
+              small["hybrid"] <= small["geometric"] + SAME_MM, "the selection falls back to simpler models when CV shows no gain"),
     ]
 
 
