@@ -357,3 +357,17 @@ def test_recalibrating_from_the_calibrated_urdf_changes_nothing(name, tmp_path):
     assert second.success and int(second.fit.solver.n_iter[0]) <= 5, second.fit.solver.messages[0]
     moved = (zoo.predict(second, sim.q_held) - zoo.predict(first, sim.q_held)).norm(dim=-1)
     assert float(moved.max()) < 1e-6, float(moved.max())  # m: 1 um, a tenth of the 0.01 mm noise
+
+
+def test_a_subset_keeps_its_commanded_poses_and_writes_them_back(tmp_path):
+    """meta['goal'] (one commanded pose per sample) follows a subset, so write_ipa of a subset keeps it."""
+    from torchcal.readers import write_ipa
+
+    c = read_ipa(SERIES_C)
+    idx = torch.tensor([5, 0, 17])
+    sub = c.subset(idx)
+    assert torch.equal(sub.meta["goal"], c.meta["goal"][idx])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "leaving the Goal columns out"
+        back = read_ipa(write_ipa(sub, tmp_path / "sub.csv"))
+    torch.testing.assert_close(back.meta["goal"], sub.meta["goal"], rtol=0, atol=1e-9)

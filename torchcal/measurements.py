@@ -103,7 +103,8 @@ class Measurements:
         return self.points if self.points is not None else self.poses[:, None, :3, 3]
 
     def subset(self, index: Sequence[int] | torch.Tensor) -> Measurements:
-        """The samples ``index`` (positions 0..N-1, in the given order), rows and source kept."""
+        """The samples ``index`` (positions 0..N-1, in the given order), rows and source kept; tensors of
+        ``meta`` with one row per sample (the IPA file's commanded poses, ``meta["goal"]``) are subset too."""
         idx = torch.as_tensor(index, dtype=torch.long)
         if idx.ndim != 1 or (idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= len(self))):
             raise IndexError(f"subset: indices must lie in 0..{len(self) - 1}, got {idx.tolist()[:10]}")
@@ -111,9 +112,13 @@ class Measurements:
         def pick(t):
             return None if t is None else t[idx]
 
+        N = len(self)
+        meta = {k: v[idx] if isinstance(v, torch.Tensor) and v.ndim >= 1 and v.shape[0] == N else v
+                for k, v in self.meta.items()}
         return replace(self, q=self.q[idx], points=pick(self.points), poses=pick(self.poses),
                        point_std=pick(self.point_std), rotation_std=pick(self.rotation_std),
-                       temperature=pick(self.temperature), rows=tuple(self.rows[i] for i in idx.tolist()))
+                       temperature=pick(self.temperature), rows=tuple(self.rows[i] for i in idx.tolist()),
+                       meta=meta)
 
     def duplicates(self) -> list[tuple[int, int]]:
         """``(i, j)`` for every sample ``i`` whose joint readings and measurement equal those of an earlier
