@@ -371,3 +371,16 @@ def test_a_subset_keeps_its_commanded_poses_and_writes_them_back(tmp_path):
         warnings.simplefilter("error")  # no "leaving the Goal columns out"
         back = read_ipa(write_ipa(sub, tmp_path / "sub.csv"))
     torch.testing.assert_close(back.meta["goal"], sub.meta["goal"], rtol=0, atol=1e-9)
+
+
+def test_float32_calibration_succeeds_and_agrees_with_float64(ur10, c1000):
+    """issue 23 item 6: float32 data give a converged fit (before: 'no step lowered the cost' at float32's
+    rounding floor, success False), whose predictions agree with the float64 fit's to what float32 holds:
+    eps32 x cond x |p| (the sensitivity of the solution to a relative perturbation of eps32)."""
+    q = joint_readings(ur10, c1000)
+    a = calibrate(ur10, c1000, "geometric")
+    b = calibrate(ur10, c1000.to(torch.float32), "geometric")
+    assert b.x.dtype == torch.float32 and b.success, b.fit.solver.messages[0]
+    pa, pb = a.model.predict(q, a.x)[..., :3, 3], a.model.predict(q, b.x.double())[..., :3, 3]
+    bound = torch.finfo(torch.float32).eps * float(a.fit.cond_scaled[0]) * float(pa.norm(dim=-1).max())
+    assert float((pa - pb).norm(dim=-1).max()) < bound

@@ -218,7 +218,8 @@ def _at_noise_level(JtJ: torch.Tensor, g: torch.Tensor, free: torch.Tensor, rnor
     ``g^T (J^T J)^+ g <= tol |r|^2 / dof`` (scaled ``JtJ (n, P, P)`` and ``g (n, P)`` of the free
     columns, ``free (n, P)`` as 0/1). A ridge of ``10 P eps`` times the largest diagonal entry keeps the
     Cholesky factorisation defined where the data cannot see a direction (``g`` has no part there); a
-    problem whose factorisation still fails is never at the noise level. No degrees of freedom left: never."""
+    problem whose factorisation still fails is never at the noise level. No degrees of freedom left: never.
+    The threshold is at least ``100 eps |r|^2``, the rounding of the cost in the problem's dtype."""
     d = torch.diagonal(JtJ, dim1=1, dim2=2)
     ridge = d.amax(-1, keepdim=True).clamp_min(torch.finfo(JtJ.dtype).tiny) * (10 * JtJ.shape[-1] * torch.finfo(JtJ.dtype).eps)
     A = JtJ.clone()
@@ -229,7 +230,11 @@ def _at_noise_level(JtJ: torch.Tensor, g: torch.Tensor, free: torch.Tensor, rnor
         L = torch.where(ok[:, None, None], L, torch.eye(JtJ.shape[-1], dtype=JtJ.dtype, device=JtJ.device))
     step = torch.cholesky_solve(g[..., None], L)[..., 0]
     dec = (g * step).sum(-1)
-    return ok & (dof > 0) & (dec <= tol * rnorm * rnorm / dof.clamp_min(1).to(JtJ.dtype))
+    r2 = rnorm * rnorm
+    # and never below what the dtype resolves of the cost: in float32 a chi^2 change of 1e-4 over
+    # thousands of rows is below the rounding of |r|^2 (float64: 100 eps |r|^2 is far below tol |r|^2 / dof)
+    floor = 100 * torch.finfo(JtJ.dtype).eps * r2
+    return ok & (dof > 0) & (dec <= torch.maximum(tol * r2 / dof.clamp_min(1).to(JtJ.dtype), floor))
 
 
 def least_squares(
