@@ -384,3 +384,21 @@ def test_float32_calibration_succeeds_and_agrees_with_float64(ur10, c1000):
     pa, pb = a.model.predict(q, a.x)[..., :3, 3], a.model.predict(q, b.x.double())[..., :3, 3]
     bound = torch.finfo(torch.float32).eps * float(a.fit.cond_scaled[0]) * float(pa.norm(dim=-1).max())
     assert float((pa - pb).norm(dim=-1).max()) < bound
+
+
+def test_float32_campaign_draws_the_same_and_calibrates_to_what_float32_holds():
+    """issue 23 item 7: dtype='float32' identifies in float32 on the same draws (before / floor equal to the
+    bit) and moves calibrated errors by less than eps32 x cond x |p| (0.012 mm for the standard scenario)."""
+    import torchcal as tc
+
+    sc = tc.load_scenario()
+    runs = {dt: tc.run_campaign(sc, tc.CampaignConfig(meas_region="S2", trials=20, models=("27",), dtype=dt))
+            for dt in ("float64", "float32")}
+    a, b = (runs[d].frame.set_index(["trial", "model", "eval_region", "metric"]).value_mm for d in runs)
+    drawn = a.index.get_level_values("metric").str.startswith(("before", "floor"))
+    assert (a[drawn] == b[drawn]).all()
+    cond = float(runs["float64"].frame.cond_scaled.max())
+    bound_mm = torch.finfo(torch.float32).eps * cond * 1.0 * 1e3  # |p| <= 1 m for the PUMA
+    assert float((a[~drawn] - b[~drawn]).abs().max()) < bound_mm
+    with pytest.raises(ValueError, match="CampaignConfig.dtype"):
+        tc.CampaignConfig(dtype="float16")

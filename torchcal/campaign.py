@@ -274,10 +274,14 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     cb = (lambda it, x, cost, active: bar.update(1)) if bar is not None else None
     meas_b = measured[:, None].expand(T, K, n, 3).reshape(T * K, n, 3)
     mask_b = masks[None].expand(T, K, P).reshape(T * K, P)
-    res = identify(chain, plan.q, meas_b, base, mask=mask_b, scale=scale_all, max_iter=max_iter, callback=cb)
+    dt = getattr(torch, config.dtype)
+    # MINPACK's default tolerances (1e-10) lie below float32's rounding: there they are its eps x 10
+    tol = {} if dt == torch.float64 else {k: 10 * torch.finfo(dt).eps for k in ("ftol", "xtol", "gtol")}
+    res = identify(chain, plan.q.to(dt), meas_b.to(dt), base, mask=mask_b, scale=scale_all, max_iter=max_iter,
+                   callback=cb, **tol)
     if bar is not None:
         bar.close()
-    est = res.errors.reshape(T, K, -1)
+    est = res.errors.reshape(T, K, -1).to(torch.float64)
     evals, metrics = _evaluate(chain, eval_plans, truth, dq_eval, est)
 
     rows = []

@@ -298,6 +298,8 @@ class CampaignConfig:
             config's ``true_error_std``: ``{"length": m, "angle": rad}``).
         target: ``"tcp"`` or ``"flange"``.
         threshold: condition number for the ``"pruned"`` model.
+        dtype: ``"float64"`` (default) or ``"float32"``: the identification's arithmetic; the draws, the
+            truth and the evaluation stay float64, so a float32 campaign measures what float32 costs.
     """
 
     meas_region: str = "S2"
@@ -315,6 +317,7 @@ class CampaignConfig:
     true_error_std: Mapping[str, float] = field(default_factory=lambda: {"length": 1e-3, "angle": math.radians(0.05)})
     target: str = "tcp"
     threshold: float = 100.0
+    dtype: str = "float64"
 
     def __post_init__(self):
         if isinstance(self.models, str) or not all(isinstance(m, str) for m in self.models):
@@ -337,6 +340,7 @@ class CampaignConfig:
         if self.joint_noise_std is not None and any(not (s >= 0) for s in self.joint_noise_std):
             raise ValueError(f"CampaignConfig.joint_noise_std must be values >= 0 (rad), got {self.joint_noise_std}")
         check_choice("CampaignConfig.true_errors", self.true_errors, ("fixed", "random"))
+        check_choice("CampaignConfig.dtype", self.dtype, ("float64", "float32"))
         if not isinstance(self.true_error_std, Mapping) or set(self.true_error_std) != {"length", "angle"}:
             raise ValueError("CampaignConfig.true_error_std needs the keys ['angle', 'length'] (rad, m), got "
                              f"{dict(self.true_error_std) if isinstance(self.true_error_std, Mapping) else self.true_error_std!r}")
@@ -385,6 +389,7 @@ class CampaignConfig:
         """Seed base of this configuration (excluding ``trials``, so more trials extend a run)."""
         d = self.to_dict()
         d.pop("trials")
+        d.pop("dtype")  # how the identification computes, not what is drawn
         return derive_seed(d)
 
     def simulation_key(self, scenario: Scenario) -> int:
@@ -394,7 +399,7 @@ class CampaignConfig:
         identification ``models`` or the pruning ``threshold`` (adding a model to a comparison never
         redraws the others' data)."""
         d = self.to_dict()
-        for k in ("trials", "models", "threshold"):
+        for k in ("trials", "models", "threshold", "dtype"):
             d.pop(k)
         d["repeatability"] = scenario.repeatability if self.repeatability is None else self.repeatability
         d["joint_noise_std"] = list(self.joint_noise_std or scenario.joint_noise_std)
