@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine, median_time, table  # noqa: E402
 from bench_calibration import NumpyModel  # noqa: E402
 
-import torchcal.calibrate as calibrate_module  # noqa: E402
+import torchcal.identifiability as identifiability_module  # noqa: E402
 from torchcal.builders import load_robot  # noqa: E402
 from torchcal.calibrate import calibrate, joint_readings, measured_tensor  # noqa: E402
 from torchcal.evaluate import evaluate  # noqa: E402
@@ -110,7 +110,7 @@ def main():
     train, test = data.subset(perm[:h]), data.subset(perm[h:])
 
     def cold_calibrate():  # every timed call reduces the model afresh (no reduction memo from the last call)
-        getattr(calibrate_module, "_REDUCTIONS", {}).clear()
+        getattr(identifiability_module, "_REDUCTIONS", {}).clear()
         return calibrate(chain, train, "geometric")
 
     cal = cold_calibrate()

@@ -419,7 +419,8 @@ def test_batched_residual_report_equals_one_problem_at_a_time(tiago, tiago_data)
 def test_reduction_memo_returns_the_plain_reduction_and_tells_setups_apart(ur10, c_subsets):
     from dataclasses import replace
 
-    from torchcal.calibrate import build_model, reduction_of, register
+    from torchcal.calibrate import build_model, register
+    from torchcal.identifiability import reduction_of
     from torchcal.identifiability import identifiable_parameters
 
     setup = register(ur10, c_subsets[0])

@@ -30,13 +30,14 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from .errors import check_choice
-from .identifiability import Reduction, identifiable_parameters
+from .identifiability import Reduction, reduction_of
 from .identify import IdentificationResult, identify, residuals
 from .kinematics import Chain, forward_kinematics
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup
 from .measurements import Measurements
+from .learned import fit_hybrid, physical_candidates, select
 from .model import CalibrationModel
-from .nongeometric import GravityCompliance
+from .nongeometric import GravityCompliance, ScalarDrift
 from .registration import register_points, register_pose
 
 __all__ = ["MODELS", "Calibration", "calibrate", "joint_readings", "model_parameters", "build_model",
@@ -129,78 +130,6 @@ def registered_setup(chain: Chain, data: Measurements, q: torch.Tensor | None = 
     return setup, start
 
 
-_REDUCTIONS: dict = {}  # reduction memo: key -> (chain, Reduction); see reduction_of
-_REDUCTIONS_SIZE = 64
-
-
-def _tensor_key(t: torch.Tensor | None):
-    return None if t is None else (str(t.dtype), tuple(t.shape), t.detach().cpu().contiguous().numpy().tobytes())
-
-
-def _plain_key(v):
-    """A hashable copy of a term attribute made of numbers, strings, None and sequences of them;
-    None (not memoisable) for anything else (tensors, modules, ...)."""
-    if v is None or isinstance(v, (bool, int, float, str)):
-        return v
-    if isinstance(v, (tuple, list)):
-        items = tuple(_plain_key(x) for x in v)
-        return None if any(x is None and y is not None for x, y in zip(items, v)) else ("seq", items)
-    if isinstance(v, dict):
-        items = tuple((k, _plain_key(x)) for k, x in sorted(v.items(), key=lambda kv: str(kv[0])))
-        return None if any(x is None and y is not None for (_, x), y in zip(items, [v[k] for k, _ in items])) \
-            else ("map", items)
-    return None
-
-
-def _term_key(term, chain):
-    """What a physical term's regressors depend on: its class and its plain attributes (the chain
-    must be the model's own). None for a term that holds anything else (a learned network)."""
-    out = []
-    for k, v in sorted(vars(term).items()):
-        if k == "chain":
-            if v is not chain:
-                return None
-            continue
-        if k == "_memo":
-            continue
-        pk = _plain_key(v)
-        if pk is None and v is not None:
-            return None
-        out.append((k, pk))
-    return (type(term).__module__, type(term).__qualname__, tuple(out))
-
-
-def _reduction_key(model: CalibrationModel, params: Sequence[str] | None):
-    """Everything :func:`~torchcal.identifiability.identifiable_parameters` reads of ``model``
-    (its chain by identity, the setup's frames by value, the terms' definitions); None when a term
-    cannot be keyed."""
-    s = model.setup
-    terms = tuple(_term_key(t, model.chain) for t in model.terms)
-    if any(t is None for t in terms):
-        return None
-    return (id(model.chain), model.chain.error_names, s.kind, _tensor_key(s.instrument), _tensor_key(s.tool),
-            s.identify_instrument, s.identify_tool, float(s.rotation_weight), terms, model.names,
-            None if params is None else tuple(params))
-
-
-def reduction_of(model: CalibrationModel, params: Sequence[str] | None = None) -> Reduction:
-    """:func:`~torchcal.identifiability.identifiable_parameters` of ``model`` (over ``params``), computed
-    once per process for equal models: the reduction draws its own seeded poses, so it depends on the
-    model only, and one calibration study builds the same model many times (every model name of a
-    condition, the hybrid's candidates and its final fit). The same :class:`Reduction` object is returned."""
-    key = _reduction_key(model, params)
-    if key is None:
-        return identifiable_parameters(model, params=params)
-    hit = _REDUCTIONS.get(key)
-    if hit is not None and hit[0] is model.chain:
-        return hit[1]
-    red = identifiable_parameters(model, params=params)
-    _REDUCTIONS[key] = (model.chain, red)
-    while len(_REDUCTIONS) > _REDUCTIONS_SIZE:
-        del _REDUCTIONS[next(iter(_REDUCTIONS))]
-    return red
-
-
 def model_parameters(model: CalibrationModel, name: str, *, reduction: Reduction | None = None) -> tuple[str, ...]:
     """The parameters a named model identifies (:data:`MODELS`); ``geometric`` and ``physical``
     take the kept set of ``reduction`` (computed when not given)."""
@@ -235,8 +164,6 @@ def build_model(chain: Chain, setup: MeasurementSetup, name: str, scalars: Seque
     """The calibration model for a named model: ``physical`` adds gravity-driven deflections; every name
     in ``scalars`` (e.g. ``"temperature"``) adds joint offsets drifting linearly with that measured
     scalar (:class:`~torchcal.nongeometric.ScalarDrift`, referred to the mean of ``data``)."""
-    from .nongeometric import ScalarDrift
-
     check_choice("model", name, MODELS)
     terms = (GravityCompliance(chain),) if name == "physical" else ()
     for k in scalars:
@@ -246,8 +173,6 @@ def build_model(chain: Chain, setup: MeasurementSetup, name: str, scalars: Seque
             raise ValueError(f"{data.source or 'data'}: no per-sample {k!r} for a drift term")
         terms = terms + (ScalarDrift(chain, scalar=k, reference=0.0 if v is None else float(v.mean())),)
     if name == "hybrid":  # the richest physical candidate; calibrate() keeps what cross-validation selects
-        from .learned import physical_candidates
-
         terms = physical_candidates(chain, ("gravity+harmonics",))["gravity+harmonics"]
     return CalibrationModel(chain, setup, terms)
 
@@ -318,8 +243,6 @@ class Calibration:
     def frames(self) -> dict[str, torch.Tensor]:
         """Calibrated ``instrument_from_base`` (``T_ib``: a base point ``p`` is measured at ``T_ib p``) and
         ``tool`` (tip-to-tool) transforms, ``(4, 4)`` m; the keys of RESULT.json's ``frames``."""
-        from .kinematics import forward_kinematics as fk
-
         w = self.model.wrapped
         e = self.model.chain_errors(self.x)
         e = e[0] if e.ndim > 1 else e
@@ -331,7 +254,7 @@ class Calibration:
                 continue
             sub = Chain((ls[0],), None, name=link)
             idx = [names.index(n) for n in sub.error_names]
-            out[key] = fk(sub, torch.zeros(0, dtype=e.dtype), e[idx] if idx else None)
+            out[key] = forward_kinematics(sub, torch.zeros(0, dtype=e.dtype), e[idx] if idx else None)
         return out
 
 
@@ -606,8 +529,6 @@ def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust,
     """``hybrid``: geometry + physical terms + a learned residual, each kept only where the
     cross-validation on the training data shows a gain beyond its fold-to-fold noise
     (:mod:`torchcal.learned`); then one alternating fit (LM for the parameters, Adam for the network)."""
-    from .learned import fit_hybrid, physical_candidates, select
-
     if robust is not None:
         raise ValueError("model='hybrid' does not support a robust loss yet; use robust=None")
     meas = measured_tensor(data)

@@ -59,6 +59,7 @@ __all__ = [
     "Reduction",
     "identifiable_parameters",
     "DEFAULT_REDUCTION_RTOL",
+    "reduction_of",
 ]
 
 SCALINGS = ("extreme", "jac", "none")
@@ -507,3 +508,78 @@ def identifiable_parameters(model, data: str = "position", *, params: Sequence[s
             groups[g] = tuple([names[i]] + [names[j] for j, c in zip(prev, coef[:, 0].tolist()) if abs(c) > 1e-3])
     return Reduction(kept=tuple(names[k] for k in kept), removed=tuple(removed), groups=tuple(groups),
                      rank=len(kept), cond=float(s[0] / s[-1]), data=data, rtol=rt)
+
+
+# ----------------------------------------------------------------------------------------------
+# The reduction of a model, once per process
+# ----------------------------------------------------------------------------------------------
+_REDUCTIONS: dict = {}  # reduction memo: key -> (chain, Reduction); see reduction_of
+_REDUCTIONS_SIZE = 64
+
+
+def _tensor_key(t: torch.Tensor | None):
+    return None if t is None else (str(t.dtype), tuple(t.shape), t.detach().cpu().contiguous().numpy().tobytes())
+
+
+def _plain_key(v):
+    """A hashable copy of a term attribute made of numbers, strings, None and sequences of them;
+    None (not memoisable) for anything else (tensors, modules, ...)."""
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    if isinstance(v, (tuple, list)):
+        items = tuple(_plain_key(x) for x in v)
+        return None if any(x is None and y is not None for x, y in zip(items, v)) else ("seq", items)
+    if isinstance(v, dict):
+        items = tuple((k, _plain_key(x)) for k, x in sorted(v.items(), key=lambda kv: str(kv[0])))
+        return None if any(x is None and y is not None for (_, x), y in zip(items, [v[k] for k, _ in items])) \
+            else ("map", items)
+    return None
+
+
+def _term_key(term, chain):
+    """What a physical term's regressors depend on: its class and its plain attributes (the chain
+    must be the model's own). None for a term that holds anything else (a learned network)."""
+    out = []
+    for k, v in sorted(vars(term).items()):
+        if k == "chain":
+            if v is not chain:
+                return None
+            continue
+        if k == "_memo":
+            continue
+        pk = _plain_key(v)
+        if pk is None and v is not None:
+            return None
+        out.append((k, pk))
+    return (type(term).__module__, type(term).__qualname__, tuple(out))
+
+
+def _reduction_key(model: CalibrationModel, params: Sequence[str] | None):
+    """Everything :func:`~torchcal.identifiability.identifiable_parameters` reads of ``model``
+    (its chain by identity, the setup's frames by value, the terms' definitions); None when a term
+    cannot be keyed."""
+    s = model.setup
+    terms = tuple(_term_key(t, model.chain) for t in model.terms)
+    if any(t is None for t in terms):
+        return None
+    return (id(model.chain), model.chain.error_names, s.kind, _tensor_key(s.instrument), _tensor_key(s.tool),
+            s.identify_instrument, s.identify_tool, float(s.rotation_weight), terms, model.names,
+            None if params is None else tuple(params))
+
+
+def reduction_of(model: CalibrationModel, params: Sequence[str] | None = None) -> Reduction:
+    """:func:`~torchcal.identifiability.identifiable_parameters` of ``model`` (over ``params``), computed
+    once per process for equal models: the reduction draws its own seeded poses, so it depends on the
+    model only, and one calibration study builds the same model many times (every model name of a
+    condition, the hybrid's candidates and its final fit). The same :class:`Reduction` object is returned."""
+    key = _reduction_key(model, params)
+    if key is None:
+        return identifiable_parameters(model, params=params)
+    hit = _REDUCTIONS.get(key)
+    if hit is not None and hit[0] is model.chain:
+        return hit[1]
+    red = identifiable_parameters(model, params=params)
+    _REDUCTIONS[key] = (model.chain, red)
+    while len(_REDUCTIONS) > _REDUCTIONS_SIZE:
+        del _REDUCTIONS[next(iter(_REDUCTIONS))]
+    return red

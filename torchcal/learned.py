@@ -40,9 +40,12 @@ from dataclasses import dataclass
 
 import torch
 
+from .identifiability import reduction_of
+from .identify import identify
 from .kinematics import Chain
 from . import _kernels as kernels
 from .model import CalibrationModel
+from .nongeometric import GravityCompliance, JointHarmonics
 
 __all__ = ["gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "select", "fit_hybrid", "HybridFit",
            "physical_candidates", "NET_GRID", "linearize"]
@@ -236,8 +239,6 @@ def physical_candidates(chain: Chain, names: Sequence[str] = ("none", "gravity",
     (:class:`~torchcal.nongeometric.GravityCompliance`), ``gravity+harmonics`` (+ once/twice-per-turn
     :class:`~torchcal.nongeometric.JointHarmonics` of the joints whose training readings ``q`` span a
     whole turn, :func:`periodic_joints`; every revolute joint when ``q`` is None)."""
-    from .nongeometric import GravityCompliance, JointHarmonics
-
     def harmonics():
         joints = None if q is None else periodic_joints(chain, q)
         return (GravityCompliance(chain),) + ((JointHarmonics(chain, joints=joints),) if joints != () else ())
@@ -269,9 +270,6 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
     ``physical_cv`` / ``learned_cv`` (mean held-out position error, mm, per candidate; gains and their
     standard errors). ``start``: where the fits start, ``{name: value}`` SI (the registration's tool
     errors, :func:`torchcal.calibrate.registered_setup`); ``noise_tol``: the solver's noise-level stop."""
-    from .calibrate import reduction_of
-    from .identify import identify
-
     nets = NET_GRID if nets is None else nets
     N = q.shape[0]
     test = _folds(N, folds, seed)
@@ -433,9 +431,6 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
     :func:`select`. The alternation compares costs to ``rtol``, so its LM fits converge by MINPACK's tests;
     with ``noise_tol`` the chosen fit is then finished by the noise-level stop (no step where it has
     converged; a fit that ran to ``max_iter`` goes on until no step could matter)."""
-    from .calibrate import reduction_of
-    from .identify import identify
-
     terms = physical_candidates(chain, (selection["physical"],), q)[selection["physical"]]
     m0 = CalibrationModel(chain, setup, terms)
     reduction = reduction_of(m0)
@@ -479,8 +474,6 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
 
 def _finish(model, q, meas, params, fit, prior_weight, max_iter, noise_tol):
     """``fit`` continued from its solution with the noise-level stop (None: ``fit`` as it is)."""
-    from .identify import identify
-
     if noise_tol is None:
         return fit
     return identify(model, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter,
