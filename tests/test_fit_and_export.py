@@ -402,3 +402,20 @@ def test_float32_campaign_draws_the_same_and_calibrates_to_what_float32_holds():
     assert float((a[~drawn] - b[~drawn]).abs().max()) < bound_mm
     with pytest.raises(ValueError, match="CampaignConfig.dtype"):
         tc.CampaignConfig(dtype="float16")
+
+
+def test_inputs_on_another_device_are_named_and_models_convert():
+    """identify names the argument that sits on another device (the meta device stands in for a GPU);
+    Measurements, MeasurementSetup and CalibrationModel convert with .to()."""
+    import torchcal as tc
+
+    chain = tc.puma560()
+    q = torch.zeros(8, 6, dtype=DT)
+    with pytest.raises(TypeError, match=r"measured is on meta but q is on cpu"):
+        tc.identify(chain, q, torch.zeros(8, 3, dtype=DT, device="meta"))
+    setup = MeasurementSetup("point", torch.eye(4, dtype=DT), torch.tensor([[0.0, 0.0, 0.1]], dtype=DT))
+    m = CalibrationModel(chain, setup).to(torch.float32)
+    assert m.setup.instrument.dtype == torch.float32 and m.setup.tool.dtype == torch.float32
+    data = Measurements(q=q, joint_names=tuple(f"q{j + 1}" for j in range(6)), kind="point",
+                        points=torch.zeros(8, 1, 3, dtype=DT)).to(torch.float32)
+    assert data.q.dtype == torch.float32 and data.points.dtype == torch.float32

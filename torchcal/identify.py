@@ -159,6 +159,11 @@ def identify(
     if q.dtype != measured.dtype:
         raise TypeError(f"q ({q.dtype}) and measured ({measured.dtype}) must have one dtype; convert both "
                         "with .to(torch.float64)")
+    others = {"errors0": errors0, "mask": mask, "sample_weights": sample_weights, "scale": scale}
+    for name, t in (("measured", measured),) + tuple(others.items()):
+        if isinstance(t, torch.Tensor) and t.device != q.device:
+            raise TypeError(f"{name} is on {t.device} but q is on {q.device}: put every input on one device "
+                            f"(e.g. {name}.to(q.device), or Measurements.to / CalibrationModel.to)")
     params = tuple(check_names("params", params, m.names)) if params is not None else m.names
     P = len(params)
     tail = measurement_shape(m)

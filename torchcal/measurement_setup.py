@@ -30,7 +30,7 @@ noise, 0.01 mm to 0.005 deg). Pass ``rotation_weight=0`` to fit positions only.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -159,6 +159,13 @@ class MeasurementSetup:
         if len(links) == len(chain.links):
             return chain
         return Chain(tuple(links), chain.joint_limits, name=chain.name, meta=chain.meta)
+
+    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> MeasurementSetup:
+        """The same setup with its frames (``instrument``, ``tool``) in ``dtype`` on ``device`` (None: as they are)."""
+        def conv(t):
+            return None if t is None else t.to(device=device, dtype=dtype or t.dtype)
+
+        return replace(self, instrument=conv(self.instrument), tool=conv(self.tool))
 
     def marker_nominal(self, dtype=torch.float64) -> torch.Tensor:
         """Nominal marker points in the tip frame, m, ``(K, 3)``."""

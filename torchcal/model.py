@@ -116,6 +116,12 @@ class CalibrationModel:
         check_last_dim("x", x, self.n_params, "one value per model parameter")
         return {n: float(v) for n, v in zip(self.names, x.tolist())}
 
+    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> CalibrationModel:
+        """The same model with its setup's frames (and terms that have ``.to``) in ``dtype`` on ``device``;
+        the chain holds plain numbers and follows its inputs."""
+        terms = tuple(t.to(device=device, dtype=dtype) if callable(getattr(t, "to", None)) else t for t in self.terms)
+        return CalibrationModel(self.chain, self.setup.to(dtype, device), terms)
+
     def with_terms(self, *terms) -> CalibrationModel:
         return CalibrationModel(self.chain, self.setup, self.terms + tuple(terms))
 
