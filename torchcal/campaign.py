@@ -33,7 +33,7 @@ from . import _kernels as kernels
 from .plan import Plan, one_thread, plan_many, plan_poses
 from .robots import puma560_params
 from .scenario import PRUNING_SPECS, RANDOM, CampaignConfig, Scenario, derive_seed, parse_model
-from .simulate import measure, move, noise_covariance, predicted_covariance, predicted_errors
+from .simulate import instrument_sigma, measure, move, noise_covariance, predicted_covariance, predicted_errors
 
 __all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans", "RobotCampaignResult", "run_robot_campaign",
            "NONGEOMETRIC_MODELS", "run_nongeometric_campaign"]
@@ -268,7 +268,7 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     seeds = [derive_seed(key, t) for t in range(T)]
     n = plan.n
     dq_meas, noise, dq_eval, truth = _draw_trials(scenario, config, chain, plan, eval_plans, seeds, joint_std,
-                                                  R / math.sqrt(3.0))
+                                                  instrument_sigma(R))
     measured = measure(chain, plan.q, truth, dq_meas, noise)  # (T, n, 3)
     bar = _progress(progress, max_iter, f"campaign {config.meas_region}{config.meas_volume or ''} x{T * K}")
     cb = (lambda it, x, cost, active: bar.update(1)) if bar is not None else None
@@ -424,7 +424,7 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
                            **(truth if truth is not None else DEFAULT_NONGEOMETRIC)})
     params = puma560_params("position")
     js = torch.tensor(scenario.joint_noise_std, dtype=torch.float64)
-    sigma = scenario.repeatability / math.sqrt(3.0)
+    sigma = instrument_sigma(scenario.repeatability)
     K, rows = len(NONGEOMETRIC_MODELS), []
     use_terms = torch.tensor([m in ("geometry+physical", "all") for m in NONGEOMETRIC_MODELS]).repeat(trials)
     use_res = torch.tensor([m in ("geometry+learned", "all") for m in NONGEOMETRIC_MODELS]).repeat(trials)

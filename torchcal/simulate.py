@@ -15,13 +15,22 @@ their effect its columns absorb, ``(J^T J)^-1 J^T J_out e_out``.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .kinematics import Chain
 from . import _kernels as kernels
 from .jacobian import joint_jacobian
 
-__all__ = ["measure", "move", "noise_covariance", "predicted_covariance", "predicted_errors"]
+__all__ = ["measure", "move", "noise_covariance", "predicted_covariance", "predicted_errors", "instrument_sigma"]
+
+
+def instrument_sigma(repeatability: float) -> float:
+    """Per-axis standard deviation of the instrument's noise, m, from its repeatability ``R`` (m):
+    ``sigma = R / sqrt(3)`` (eqs. 37-40: R is the RMS radius of the 3-D noise, ``E|n|^2 = 3 sigma^2``).
+    The one place this conversion is made."""
+    return repeatability / math.sqrt(3.0)
 
 
 def measure(chain: Chain, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor, instrument: torch.Tensor):
@@ -50,7 +59,7 @@ def noise_covariance(chain: Chain, q: torch.Tensor, joint_std: torch.Tensor, rep
     """Per-point covariance of an averaged measurement at the nominal model, m^2, ``(n, 3, 3)``."""
     Jq = joint_jacobian(chain, q)
     C = Jq @ torch.diag_embed(joint_std**2).expand(q.shape[0], -1, -1) @ Jq.transpose(-1, -2)
-    C = C + (repeatability**2 / 3.0) * torch.eye(3, dtype=q.dtype)
+    C = C + instrument_sigma(repeatability) ** 2 * torch.eye(3, dtype=q.dtype)
     return C / repeats
 
 
@@ -99,15 +108,13 @@ def simulate(model, q: torch.Tensor, truth: torch.Tensor, *, joint_std, repeatab
         ``(T, N, 3)`` points (chains and point setups), ``(T, N, K, 3)`` marker bodies; pose setups
         are simulated with position noise only on the probe origin, ``(T, N, 4, 4)``.
     """
-    import math
-
     from .model import as_model
 
     m = as_model(model)
     truth = truth if truth.ndim == 2 else truth[None].expand(trials or 1, -1)
     T, N, n = truth.shape[0], q.shape[0], q.shape[-1]
     js = torch.as_tensor(joint_std, dtype=q.dtype).expand(n)
-    sigma = repeatability / math.sqrt(3.0)
+    sigma = instrument_sigma(repeatability)
     K = m.setup.n_markers
     out = []
     for t, g in enumerate(trial_generators(seed, T, "simulate")):
