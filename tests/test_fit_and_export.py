@@ -419,3 +419,24 @@ def test_inputs_on_another_device_are_named_and_models_convert():
     data = Measurements(q=q, joint_names=tuple(f"q{j + 1}" for j in range(6)), kind="point",
                         points=torch.zeros(8, 1, 3, dtype=DT)).to(torch.float32)
     assert data.q.dtype == torch.float32 and data.points.dtype == torch.float32
+
+
+def test_the_iteration_limit_reached_at_the_noise_level_is_convergence():
+    """One Levenberg-Marquardt step from 10 SDs away leaves (numpy's numbers) a chi^2 change far below 1e-4:
+    at max_iter=1 that is NOISE, not MAX_ITER; without noise_tol it stays MAX_ITER."""
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(40, 5))
+    b = rng.normal(size=40)
+    x_star = np.linalg.lstsq(A, b, rcond=None)[0]
+    d = rng.normal(size=5)
+    r_star = A @ x_star - b
+    d *= math.sqrt(100 * (r_star @ r_star / 35) / (d @ A.T @ A @ d))  # chi^2 change 100: 10 SDs
+    At, bt = torch.tensor(A, dtype=DT), torch.tensor(b, dtype=DT)
+    x0 = torch.tensor(x_star + d, dtype=DT)[None]
+    kw = dict(ftol=0, xtol=0, gtol=0, max_iter=1)
+    res = least_squares(lambda x: x @ At.T - bt, x0, noise_tol=1e-4, **kw)
+    d_left = res.x[0].numpy() - x_star
+    r_left = A @ res.x[0].numpy() - b
+    assert (d_left @ A.T @ A @ d_left) / (r_left @ r_left / 35) < 1e-4
+    assert int(res.status[0]) == int(Status.NOISE) and int(res.n_iter[0]) == 1
+    assert int(least_squares(lambda x: x @ At.T - bt, x0, **kw).status[0]) == int(Status.MAX_ITER)

@@ -377,23 +377,18 @@ def least_squares(
         cnorm = torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(0).sqrt()
         cos = (g.abs() / (cnorm * rnorm[:, None]).clamp_min(torch.finfo(dtype).tiny)).amax(-1)
         gdone = (rnorm == 0) | (cos <= gtol)
-        if bool(gdone.any()):
+        stop = gdone
+        if noise_tol is not None:  # at the noise level (gtol decides first where both hold)
+            ndone = _at_noise_level(JtJ, g, fa, rnorm, M - n_free[a], noise_tol) & ~gdone
+            status[a[ndone]] = int(Status.NOISE)
+            stop = gdone | ndone
+        if bool(stop.any()):
             status[a[gdone]] = int(Status.GTOL)
-            active[a[gdone]] = False
-            keep = ~gdone
+            active[a[stop]] = False
+            keep = ~stop
             a, sa, fa, sf, ra, g, JtJ = a[keep], sa[keep], fa[keep], sf[keep], ra[keep], g[keep], JtJ[keep]
-            rnorm = rnorm[keep]
         if a.numel() == 0:
             break
-        if noise_tol is not None:
-            ndone = _at_noise_level(JtJ, g, fa, rnorm, M - n_free[a], noise_tol)
-            if bool(ndone.any()):
-                status[a[ndone]] = int(Status.NOISE)
-                active[a[ndone]] = False
-                keep = ~ndone
-                a, sa, fa, sf, ra, g, JtJ = a[keep], sa[keep], fa[keep], sf[keep], ra[keep], g[keep], JtJ[keep]
-            if a.numel() == 0:
-                break
         n = a.numel()
         if method == "lm":
             # (J^T J + mu D) on the free block, 1 on the diagonal of fixed parameters (D is diagonal)
@@ -501,16 +496,10 @@ def least_squares(
 
     if noise_tol is not None:  # the limit reached where the cost no longer falls is convergence at the noise level
         a = (status == int(Status.MAX_ITER)).nonzero()[:, 0]
-        if a.numel():
+        if a.numel():  # the cache holds J^T J, J^T r and r at x: a step that ends no problem relinearises there
             sf_a = (s * freef)[a]
-            g_a = JtJr[1][a] * sf_a
-            JtJ_a = JtJr[0][a] * sf_a[:, :, None] * sf_a[:, None, :]
-            # J^T r was cached at the last linearisation point; a problem whose last step was accepted
-            # has moved on, so its gradient is recomputed where it is now
-            r_a, J_a = j_at(x[a], a)
-            J_a = J_a * sf_a[:, None, :]
-            g_a, JtJ_a = (J_a.transpose(1, 2) @ r_a[..., None])[..., 0], J_a.transpose(1, 2) @ J_a
-            ok = _at_noise_level(JtJ_a, g_a, freef[a], r_a.norm(dim=1), M - n_free[a], noise_tol)
+            ok = _at_noise_level(JtJr[0][a] * sf_a[:, :, None] * sf_a[:, None, :], JtJr[1][a] * sf_a, freef[a],
+                                 r[a].norm(dim=1), M - n_free[a], noise_tol)
             status[a[ok]] = int(Status.NOISE)
     converged = status > 0
     # singular values of the scaled free columns, from the cached J^T J of the last linearisation
