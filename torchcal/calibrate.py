@@ -327,10 +327,7 @@ def reading_warnings(chain: Chain, q: torch.Tensor, data: Measurements) -> list[
     names = chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)]
     src = data.source or "data"
     rows = data.rows or tuple(range(1, len(data) + 1))
-    revolute = torch.ones(chain.n_joints, dtype=torch.bool)
-    for el in chain.elementaries:
-        if el.joint is not None:
-            revolute[el.joint] = el.kind.startswith("r")
+    revolute = torch.tensor(chain.joint_is_rotation, dtype=torch.bool)
     big = (q.abs() > 2 * math.pi * 1.01) & revolute
     if bool(big.any()):
         i, j = (int(v) for v in big.nonzero()[0])

@@ -20,7 +20,6 @@ Results are long-format pandas DataFrames (mm in the columns that say so).
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import dataclass
 
@@ -31,6 +30,7 @@ from .identify import identify
 from .kinematics import random_configurations
 from . import _kernels as kernels
 from .plan import Plan, one_thread, plan_many, plan_poses
+from .progress import progress_bar
 from .robots import puma560_params
 from .scenario import PRUNING_SPECS, RANDOM, CampaignConfig, Scenario, derive_seed, parse_model
 from .simulate import instrument_sigma, measure, move, noise_covariance, predicted_covariance, predicted_errors
@@ -154,16 +154,6 @@ def campaign_parameters(scenario: Scenario, config: CampaignConfig, chain=None) 
     return scenario._cache[key].kept
 
 
-def _progress(enabled, total, desc):
-    if enabled is None:
-        enabled = sys.stderr.isatty()
-    if not enabled:
-        return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, desc=desc, leave=False)
-
-
 def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, eval_plans: dict, seeds: list,
                  joint_std: torch.Tensor, sigma: float):
     """The random numbers of every trial, each from its own generator seeded with ``seeds[t]`` (its
@@ -270,7 +260,7 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     dq_meas, noise, dq_eval, truth = _draw_trials(scenario, config, chain, plan, eval_plans, seeds, joint_std,
                                                   instrument_sigma(R))
     measured = measure(chain, plan.q, truth, dq_meas, noise)  # (T, n, 3)
-    bar = _progress(progress, max_iter, f"campaign {config.meas_region}{config.meas_volume or ''} x{T * K}")
+    bar = progress_bar(max_iter, f"campaign {config.meas_region}{config.meas_volume or ''} x{T * K}", progress)
     cb = (lambda it, x, cost, active: bar.update(1)) if bar is not None else None
     meas_b = measured[:, None].expand(T, K, n, 3).reshape(T * K, n, 3)
     mask_b = masks[None].expand(T, K, P).reshape(T * K, P)

@@ -136,10 +136,7 @@ def _joint_table(path: str, chain, warnings: list) -> torch.Tensor:
     from .readers.csv import load_table, numeric_columns, require_columns
 
     names = chain.meta.get("joints") or [None] * chain.n_joints
-    prismatic = [False] * chain.n_joints
-    for el in chain.elementaries:
-        if el.joint is not None:
-            prismatic[el.joint] = not el.kind.startswith("r")
+    prismatic = [not r for r in chain.joint_is_rotation]
     _check_nonempty(path, "a header with one column per joint and one row per pose")
     df = load_table(path)
     cols = []

@@ -231,6 +231,12 @@ class Chain:
         """Per error parameter (in :attr:`error_names` order): True for an angle (rad), False for a length (m)."""
         return tuple(e.is_rotation for e in self.elementaries if e.error is not None)
 
+    @cached_property
+    def joint_is_rotation(self) -> tuple[bool, ...]:
+        """Per joint (in joint order): True for a revolute joint (rad), False for a prismatic one (m)."""
+        kinds = {e.joint: e.is_rotation for e in self.elementaries if e.joint is not None}
+        return tuple(kinds[j] for j in range(self.n_joints))
+
     def param_index(self, names: Sequence[str]) -> list[int]:
         """Indices of ``names`` in :attr:`error_names`; unknown names raise with the valid list."""
         from .errors import check_names

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import logging
 import math
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -46,20 +45,12 @@ from .kinematics import Chain
 from . import _kernels as kernels
 from .model import CalibrationModel
 from .nongeometric import GravityCompliance, JointHarmonics
+from .progress import progress_bar
 
 __all__ = ["gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "select", "fit_hybrid", "HybridFit",
            "physical_candidates", "NET_GRID", "linearize"]
 
 log = logging.getLogger("torchcal")
-
-
-def _progress(total: int, desc: str):
-    """A tqdm bar on a terminal (None elsewhere: logs and CI get the log lines only)."""
-    if not sys.stderr.isatty():
-        return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, desc=desc, leave=False)
 
 
 # (kind, hidden) x weight decays tried by the selection
@@ -76,8 +67,7 @@ def periodic_joints(chain: Chain, q: torch.Tensor, multiple: int = 1) -> tuple[i
     UR10's Series C covers 2.2 rad of joint 1; Series B lies outside it, where harmonics fitted on C
     add 9.8 mm). Such joints get no periodic terms."""
     span = (q.amax(0) - q.amin(0)).tolist() if q.shape[0] else [0.0] * chain.n_joints
-    rev = {e.joint for e in chain.elementaries if e.joint is not None and e.is_rotation}
-    return tuple(j for j in range(chain.n_joints) if j in rev and span[j] >= 2 * math.pi / multiple - 1e-9)
+    return tuple(j for j, rev in enumerate(chain.joint_is_rotation) if rev and span[j] >= 2 * math.pi / multiple - 1e-9)
 
 
 def gravity_features(chain: Chain, q: torch.Tensor, gravity=(0.0, 0.0, -1.0),
@@ -282,7 +272,7 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
     mK = meas.expand((folds,) + meas.shape).contiguous()
     sets = physical_candidates(chain, physical, q)
     fits, errs = {}, {}
-    bar = _progress(len(sets) + len(nets["kinds"]) * len(nets["hidden"]), "hybrid: cross-validated selection")
+    bar = progress_bar(len(sets) + len(nets["kinds"]) * len(nets["hidden"]), "hybrid: cross-validated selection")
     for name, terms in sets.items():
         log.info("hybrid selection: physical terms %r, %d-fold CV", name, folds)
         m = CalibrationModel(chain, setup, terms)
