@@ -298,33 +298,29 @@ def _add_fixed(root: ET.Element, taken_links: set, taken_joints: set, parent: st
     j = ET.SubElement(root, "joint", {"name": _unique(f"{link}_joint", taken_joints), "type": "fixed"})
     ET.SubElement(j, "parent", {"link": parent})
     ET.SubElement(j, "child", {"link": link})
-    xyz, rpy = matrix_to_xyz_rpy(T[:3, :3], T[:3, 3])
-    ET.SubElement(j, "origin", {"xyz": " ".join(f"{v:.17g}" for v in xyz), "rpy": " ".join(f"{v:.17g}" for v in rpy)})
+    _set_origin(j, T)
     return link
 
 
-def _correct_origins(root: ET.Element, chain: Chain, wrapped: Chain, e: torch.Tensor):
+def _set_origin(joint: ET.Element, T: torch.Tensor) -> None:
+    """The joint's ``<origin>`` (created if missing) at the frame ``T (4, 4)``, 17 significant digits."""
+    xyz, rpy = matrix_to_xyz_rpy(T[:3, :3], T[:3, 3])
+    o = joint.find("origin")
+    if o is None:
+        o = ET.SubElement(joint, "origin")
+    o.set("xyz", " ".join(f"{v:.17g}" for v in xyz))
+    o.set("rpy", " ".join(f"{v:.17g}" for v in rpy))
+
+
+def _correct_origins(root: ET.Element, chain: Chain, wrapped: Chain, e: torch.Tensor) -> set:
     """Write the corrected origin of every joint of ``chain`` (a :func:`urdf_chain`) into ``root``; returns
-    the taken link and joint names and the setup's (or bare chain's) ``instrument`` / ``tool`` frames."""
+    the names of the links (URDF joints) written."""
     joints = {j.get("name"): j for j in root.findall("joint")}
-    taken_links = {l.get("name") for l in root.findall("link")}
-    taken_joints = set(joints)
-    robot = {link.name for link in chain.links if link.name in joints}  # the chain's URDF joints
-    extra = {}
+    robot = {link.name for link in chain.links if link.name in joints}
     for link in wrapped.links:
-        T = None
-        if link.name in robot or link.name in ("instrument", "tool"):
-            T = _as4(*_origin_of(wrapped, link, e))
         if link.name in robot:
-            xyz, rpy = matrix_to_xyz_rpy(T[:3, :3], T[:3, 3])
-            o = joints[link.name].find("origin")
-            if o is None:
-                o = ET.SubElement(joints[link.name], "origin")
-            o.set("xyz", " ".join(f"{v:.17g}" for v in xyz))
-            o.set("rpy", " ".join(f"{v:.17g}" for v in rpy))
-        elif T is not None:
-            extra[link.name] = T
-    return taken_links, taken_joints, extra
+            _set_origin(joints[link.name], _as4(*_origin_of(wrapped, link, e)))
+    return robot
 
 
 def export_urdf(model, errors: torch.Tensor) -> CalibratedURDF:
@@ -362,14 +358,16 @@ def export_urdf(model, errors: torch.Tensor) -> CalibratedURDF:
             if j.get("type") != "fixed" and k < len(names):
                 j.set("name", names[k])
         tip, base = "flange", "base"
-        taken_links = {l.get("name") for l in root.findall("link")}
-        taken_joints = {j.get("name") for j in root.findall("joint")}
-        extra = {link.name: _as4(*_origin_of(wrapped, link, e)) for link in wrapped.links
-                 if link.name in ("instrument", "tool") and link not in chain.links}
+        held = {link.name for link in chain.links}  # the whole chain, its own tool link included
     else:
         root = ET.fromstring(chain.meta["urdf"].encode(), parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True)))
         tip, base = chain.meta["tip"], chain.meta["base"]
-        taken_links, taken_joints, extra = _correct_origins(root, chain, wrapped, e)
+        held = _correct_origins(root, chain, wrapped, e)
+    taken_links = {l.get("name") for l in root.findall("link")}
+    taken_joints = {j.get("name") for j in root.findall("joint")}
+    # the instrument and tool frames the written robot does not hold yet: the setup's (or a URDF chain's tool)
+    extra = {link.name: _as4(*_origin_of(wrapped, link, e)) for link in wrapped.links
+             if link.name in ("instrument", "tool") and link.name not in held}
     if markers is not None:
         tool_links = []
         for k, p in enumerate(markers):
