@@ -1,7 +1,11 @@
+from pathlib import Path
+
 import pytest
 import torch
 
 import torchcal as tc
+
+REAL = Path(__file__).resolve().parents[1] / "data" / "real"
 
 EPS = torch.finfo(torch.float64).eps
 FTOL = 1e-10  # torchcal.solve.least_squares' default ftol (and xtol), what identify stops on unless told
@@ -15,6 +19,19 @@ def chain():
 @pytest.fixture(scope="session")
 def true_errors(chain):
     return chain.errors_from_dict(tc.true_errors_si())
+
+
+@pytest.fixture(scope="session")
+def ur10():
+    """The UR10 of the real laser-tracker data (its DH table), without a tool link."""
+    return tc.load_robot(f"dh:{REAL / 'ipa_ur10' / 'ur10_cb3_dh.json'}", with_tool=False)
+
+
+@pytest.fixture(scope="session")
+def tiago():
+    """The TIAGo of the real motion-capture data, to the link that carries the marker body."""
+    return tc.load_robot(f"urdf:{REAL / 'tiago_mocap' / 'tiago_48_hey5.urdf'}", tip="wrist_ft_tool_link",
+                         with_tool=False)
 
 
 def random_q(chain, n, seed=0):

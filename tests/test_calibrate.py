@@ -12,7 +12,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchcal.builders import load_robot
 from torchcal.calibrate import calibrate
 from torchcal.evaluate import evaluate
 from torchcal.kinematics import forward_kinematics
@@ -28,7 +27,6 @@ SERIES_B = DATA / "ipa_ur10" / "Series_B" / "measurements_joint_configurations.c
 SERIES_C = DATA / "ipa_ur10" / "Series_C" / "measurements_random_poses.csv"
 TIAGO = DATA / "tiago_mocap"
 TIAGO_URDF = TIAGO / "tiago_48_hey5.urdf"
-TIAGO_TIP = "wrist_ft_tool_link"
 TIAGO_TRAIN = TIAGO / "qualisys_2021-11-30_static_postures.csv"
 TIAGO_VALID = TIAGO / "qualisys_2021-11-26_static_postures.csv"
 DT = torch.float64
@@ -87,16 +85,6 @@ def _one_thread():
     """Small problems: one intra-op thread is as fast and does not collapse when the cores are shared."""
     with one_thread():
         yield
-
-
-@pytest.fixture(scope="module")
-def ur10():
-    return load_robot(f"dh:{UR10_DH}", with_tool=False)
-
-
-@pytest.fixture(scope="module")
-def tiago():
-    return load_robot(f"urdf:{TIAGO_URDF}", tip=TIAGO_TIP, with_tool=False)
 
 
 @pytest.fixture(scope="module")

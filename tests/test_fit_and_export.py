@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from tests.zoo_support import PlainFK
-from torchcal.builders import export_urdf, load_robot
+from torchcal.builders import export_urdf
 from torchcal.calibrate import calibrate, joint_readings
 from torchcal.identifiability import identifiable_parameters
 from torchcal.measurement_setup import MeasurementSetup
@@ -40,19 +40,9 @@ def _one_thread():
 
 
 @pytest.fixture(scope="module")
-def ur10():
-    return load_robot(f"dh:{UR10_DH}", with_tool=False)
-
-
-@pytest.fixture(scope="module")
 def c1000():
     c = read_ipa(SERIES_C)
     return c.subset(torch.randperm(len(c), generator=torch.Generator().manual_seed(3))[:1000])
-
-
-@pytest.fixture(scope="module")
-def tiago():
-    return load_robot(f"urdf:{TIAGO_URDF}", tip="wrist_ft_tool_link", with_tool=False)
 
 
 @pytest.fixture(scope="module")

@@ -1,12 +1,10 @@
 """Physical terms for any chain, learned residuals, their CV selection and the hybrid model (issue 13)."""
 
 import math
-from pathlib import Path
 
 import pytest
 import torch
 
-from torchcal.builders import load_robot
 from torchcal.identifiability import identifiability, identifiable_parameters, random_joint_configurations
 from torchcal.identify import identify
 from torchcal.learned import LearnedCartesianTerm, LearnedJointTerm, gravity_features, select
@@ -15,8 +13,6 @@ from torchcal.model import CalibrationModel
 from torchcal.nongeometric import GravityCompliance, JointHarmonics
 from torchcal.plan import one_thread
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(autouse=True)
 def _one_thread():
@@ -24,11 +20,6 @@ def _one_thread():
     torch.set_num_threads(1) in a fixture ran every later module on one thread)."""
     with one_thread():
         yield
-
-
-@pytest.fixture(scope="module")
-def ur10():
-    return load_robot(f"dh:{ROOT / 'data/real/ipa_ur10/ur10_cb3_dh.json'}", with_tool=False)
 
 
 def _q(chain, n, seed):
