@@ -423,9 +423,9 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
         raise ValueError(f"regularization must be a weight >= 0 or 'cv', got {regularization!r}")
     if setup is not None and tool is not None:
         raise ValueError("give either setup= (the whole measurement setup) or tool= (the nominal tool), not both")
-    if validation is not None and validation.kind != data.kind:
-        raise ValueError(f"validation data {validation.source or ''} hold {validation.kind} measurements but the "
-                         f"training data {data.source or ''} hold {data.kind}; give validation data of the same kind")
+    if validation is not None:
+        validation.check_same_kind(data, f"validation data {validation.source or ''}",
+                                   f"validate a calibration on the {data.kind} data of {data.source or 'the training data'}")
     q = joint_readings(chain, data)
     if validation is not None:
         joint_readings(chain, validation)  # the validation joints must match the robot's too

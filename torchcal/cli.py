@@ -713,9 +713,7 @@ def _check_evaluation(chain, data, ev, rereg: bool, spec: str, warnings: list) -
     the robot's joints, and -- with @register -- enough samples for the instrument frame's 6 parameters."""
     from .calibrate import joint_readings
 
-    if ev.kind != data.kind or ev.n_markers != data.n_markers:
-        raise ValueError(f"--evaluate {spec}: {ev.kind} data ({ev.n_markers} point(s) a sample) cannot evaluate a "
-                         f"model calibrated on the {data.kind} data of --data ({data.n_markers} point(s) a sample)")
+    ev.check_same_kind(data, f"--evaluate {spec}", f"evaluate a model calibrated on the {data.kind} data of --data")
     joint_readings(chain, ev)
     if rereg:
         rows = len(ev) * (6 if ev.kind == "pose" else 3 * ev.n_markers)
@@ -763,10 +761,8 @@ def _calibrate_inputs(args) -> _CalibrateInputs:
     validation = None
     if args.validate:
         validation = _read_data("--validate", args.validate, warnings)
-        if validation.kind != data.kind or validation.n_markers != data.n_markers:
-            raise ValueError(f"--validate {args.validate}: {validation.kind} data ({validation.n_markers} point(s) a "
-                             f"sample) cannot validate a calibration on the {data.kind} data of --data "
-                             f"({data.n_markers} point(s) a sample)")
+        validation.check_same_kind(data, f"--validate {args.validate}",
+                                   f"validate a calibration on the {data.kind} data of --data")
         joint_readings(chain, validation)
     evals = []
     for item in args.evaluate or []:

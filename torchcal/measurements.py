@@ -116,6 +116,13 @@ class Measurements:
                        temperature=conv(self.temperature), tool_nominal=conv(self.tool_nominal),
                        meta={k: conv(v) for k, v in self.meta.items()})
 
+    def check_same_kind(self, reference: Measurements, what: str, use: str) -> None:
+        """ValueError unless these data hold the kind of measurement ``reference`` holds (the kind and the
+        points a sample): ``what`` names these data, ``use`` says what they were to do with ``reference``."""
+        if self.kind != reference.kind or self.n_markers != reference.n_markers:
+            raise ValueError(f"{what}: {self.kind} data ({self.n_markers} point(s) a sample) cannot {use} "
+                             f"({reference.n_markers} point(s) a sample)")
+
     def subset(self, index: Sequence[int] | torch.Tensor) -> Measurements:
         """The samples ``index`` (positions 0..N-1, in the given order), rows and source kept; tensors of
         ``meta`` with one row per sample (the IPA file's commanded poses, ``meta["goal"]``) are subset too."""
