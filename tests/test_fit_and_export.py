@@ -430,3 +430,13 @@ def test_the_iteration_limit_reached_at_the_noise_level_is_convergence():
     assert (d_left @ A.T @ A @ d_left) / (r_left @ r_left / 35) < 1e-4
     assert int(res.status[0]) == int(Status.NOISE) and int(res.n_iter[0]) == 1
     assert int(least_squares(lambda x: x @ At.T - bt, x0, **kw).status[0]) == int(Status.MAX_ITER)
+
+
+def test_a_given_probe_frame_calibrates_to_the_same_robot_as_the_registered_one(ur10, c1000):
+    """tool= for pose data: the file's nominal probe frame as the model's tool, registration's estimate as the
+    start of its six errors (intrinsic XYZ angles): the same calibrated predictions as the registered tool."""
+    a = calibrate(ur10, c1000, "geometric")
+    b = calibrate(ur10, c1000, "geometric", tool=c1000.tool_nominal)
+    assert b.success and torch.equal(b.model.setup.tool, c1000.tool_nominal.to(DT))
+    pa, pb = a.model.predict(c1000.q, a.x)[..., :3, 3], b.model.predict(c1000.q, b.x)[..., :3, 3]
+    assert float((pa - pb).norm(dim=-1).max()) < 1e-9  # m: two parametrisations of one minimum

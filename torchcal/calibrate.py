@@ -33,7 +33,7 @@ from .errors import check_choice
 from .identifiability import Reduction, reduction_of
 from .identify import IdentificationResult, identify, residuals
 from .kinematics import Chain, forward_kinematics
-from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup
+from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup, euler_xyz_of
 from .measurements import Measurements
 from .learned import fit_hybrid, physical_candidates, select
 from .model import CalibrationModel
@@ -81,12 +81,6 @@ def register(chain: Chain, data: Measurements, q: torch.Tensor | None = None,
     return MeasurementSetup(data.kind, T_ib, markers)
 
 
-def _small_rotation_xyz(R: torch.Tensor) -> list[float]:
-    """``(a, b, c)`` rad with ``R = Rx(a) Ry(b) Rz(c)`` (the order of a frame link's small rotations)."""
-    b = math.asin(max(-1.0, min(1.0, float(R[0, 2]))))
-    return [math.atan2(-float(R[1, 2]), float(R[2, 2])), b, math.atan2(-float(R[0, 1]), float(R[0, 0]))]
-
-
 def registered_setup(chain: Chain, data: Measurements, q: torch.Tensor | None = None,
                      tool: torch.Tensor | None = None) -> tuple[MeasurementSetup, dict[str, float]]:
     """The measurement setup to calibrate on, and where its tool errors start.
@@ -120,7 +114,7 @@ def registered_setup(chain: Chain, data: Measurements, q: torch.Tensor | None = 
     setup = MeasurementSetup(reg.kind, reg.instrument, tool, rotation_weight=reg.rotation_weight)
     if data.kind == "pose":
         d = reg.tool[:3, 3] - tool[:3, 3]  # translations along the tip frame's axes
-        angles = _small_rotation_xyz(tool[:3, :3].T @ reg.tool[:3, :3])  # then about the tool frame's own axes
+        angles = euler_xyz_of(tool[:3, :3].T @ reg.tool[:3, :3]).tolist()  # then about the tool frame's own axes
         start = dict(zip(("tool.x", "tool.y", "tool.z", "tool.rx", "tool.ry", "tool.rz"), d.tolist() + angles))
     elif data.kind == "point":
         start = dict(zip(("tool.x", "tool.y", "tool.z"), (reg.tool[0] - tool[0]).tolist()))

@@ -37,7 +37,7 @@ import torch
 from .errors import ShapeError, check_choice
 from .kinematics import Chain, Elementary, Link
 
-__all__ = ["KINDS", "MeasurementSetup", "MARKER_PLACEHOLDER", "rpy_of"]
+__all__ = ["KINDS", "MeasurementSetup", "MARKER_PLACEHOLDER", "rpy_of", "euler_xyz_of"]
 
 KINDS = ("point", "markers", "pose")
 MARKER_PLACEHOLDER = ("marker.x", "marker.y", "marker.z")
@@ -51,6 +51,15 @@ def rpy_of(R: torch.Tensor) -> tuple[float, float, float]:
     if cp > 1e-12:
         return math.atan2(R[2][1], R[2][2]), pitch, math.atan2(R[1][0], R[0][0])
     return 0.0, pitch, math.atan2(-R[0][1], R[1][1])
+
+
+def euler_xyz_of(R: torch.Tensor) -> torch.Tensor:
+    """Intrinsic XYZ angles ``(..., 3)`` rad of rotations ``(..., 3, 3)``, ``R = Rx(a) Ry(b) Rz(c)`` (the order
+    of a frame link's small rotations, and of the IPA files' angles); a, c in (-pi, pi], b in [-pi/2, pi/2]."""
+    b = torch.atan2(R[..., 0, 2], torch.hypot(R[..., 0, 0], R[..., 0, 1]))
+    a = torch.atan2(-R[..., 1, 2], R[..., 2, 2])
+    c = torch.atan2(-R[..., 0, 1], R[..., 0, 0])
+    return torch.stack([a, b, c], -1)
 
 
 def _check_rigid(name: str, T: torch.Tensor, tol: float = 1e-6) -> None:

@@ -34,6 +34,7 @@ import pandas as pd
 import torch
 
 from ..errors import ShapeError
+from ..measurement_setup import euler_xyz_of as matrix_to_euler_xyz  # the IPA files' intrinsic XYZ angles
 from ..measurements import Measurements
 
 __all__ = ["read_csv", "write_csv"]
@@ -235,14 +236,6 @@ def euler_xyz_to_matrix(angles: torch.Tensor) -> torch.Tensor:
         [sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb],
     ]
     return torch.stack([torch.stack(r, -1) for r in rows], -2)
-
-
-def matrix_to_euler_xyz(R: torch.Tensor) -> torch.Tensor:
-    """Intrinsic XYZ angles ``(..., 3)`` rad of rotations ``(..., 3, 3)``; rx, rz in (-pi, pi], ry in [-pi/2, pi/2]."""
-    b = torch.atan2(R[..., 0, 2], torch.hypot(R[..., 0, 0], R[..., 0, 1]))
-    a = torch.atan2(-R[..., 1, 2], R[..., 2, 2])
-    c = torch.atan2(-R[..., 0, 1], R[..., 0, 0])
-    return torch.stack([a, b, c], -1)
 
 
 def poses_from_xyz_euler(xyz: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
