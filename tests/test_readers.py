@@ -86,7 +86,7 @@ def test_counts_and_dispatch(spec, n, kind):
 
 
 def test_formats_and_bad_spec():
-    assert set(FORMATS) == {"csv", "ipa", "mocap"}
+    assert set(FORMATS) == {"csv", "ipa", "mocap", "mukca"}
     with pytest.raises(ValueError, match=r"'xls'.*csv.*ipa.*mocap"):
         read_measurements(f"xls:{SERIES_C}")
     with pytest.raises(ValueError, match="FORMAT:PATH"):

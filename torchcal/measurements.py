@@ -5,7 +5,11 @@ revolute, m for prismatic joints) and what the instrument saw, in the instrument
 
 * ``kind="point"``: one point on the tool, ``points (N, 1, 3)`` m;
 * ``kind="markers"``: ``K`` points of one rigid marker body, ``points (N, K, 3)`` m;
-* ``kind="pose"``: the 6D pose of a probe, ``poses (N, 4, 4)`` (rotation and m).
+* ``kind="pose"``: the 6D pose of a probe, ``poses (N, 4, 4)`` (rotation and m);
+* ``kind="fixed_point"``: no instrument -- the tool point sat at one of ``K`` fixed but unknown points
+  (a ball in a socket, a touch probe on a reference sphere): ``point_id (N,)`` says which, ``point_labels``
+  names the points, and ``distances`` lists the known distances between pairs of them
+  (:mod:`torchcal.fixed_points`).
 
 Per-sample noise is kept where the file has it (``point_std (N, K, 3)`` m, ``rotation_std (N, 3)``
 rad); ``rows`` are the samples' row numbers in the source file (for messages that name a row), and
@@ -24,7 +28,7 @@ from .errors import ShapeError, check_choice
 
 __all__ = ["KINDS", "Measurements", "DataWarning"]
 
-KINDS = ("point", "markers", "pose")
+KINDS = ("point", "markers", "pose", "fixed_point")
 
 
 class DataWarning(UserWarning):
@@ -40,7 +44,7 @@ class Measurements:
     Attributes:
         joint_names: names of the joint columns of ``q``.
         q: joint readings, rad (m for prismatic joints), ``(N, n_joints)``.
-        kind: ``"point" | "markers" | "pose"``.
+        kind: ``"point" | "markers" | "pose" | "fixed_point"``.
         points: measured points in the instrument frame, m, ``(N, K, 3)`` (None for pose data).
         poses: measured probe frames in the instrument frame, ``(N, 4, 4)``, m (None otherwise).
         point_std: per-sample, per-axis standard deviation of ``points`` (or of the pose's
@@ -51,6 +55,10 @@ class Measurements:
         source: where the data came from (a path, or ``"simulated"``).
         tool_nominal: a nominal tip-to-tool (probe) transform the data set provides, ``(4, 4)``
             m, or None.
+        point_id: for ``fixed_point`` data, the fixed point each sample's tool point sat at, ``(N,)``
+            long, indices into ``point_labels``.
+        point_labels: names of the fixed points (e.g. ``"front/hole_0"``: socket 0 of placement front).
+        distances: known distances between fixed points, ``((i, j, d_m), ...)``: point indices and m.
         meta: anything else the reader wants to keep (column names, units found, ...).
     """
 
@@ -65,6 +73,9 @@ class Measurements:
     rows: tuple[int, ...] = ()
     source: str = ""
     tool_nominal: torch.Tensor | None = None
+    point_id: torch.Tensor | None = None
+    point_labels: tuple[str, ...] = ()
+    distances: tuple[tuple[int, int, float], ...] = ()
     meta: dict = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self):
@@ -73,7 +84,9 @@ class Measurements:
             raise ShapeError(f"Measurements.q must have shape (N, {len(self.joint_names)}) for joints "
                              f"{list(self.joint_names)}, got {tuple(self.q.shape)}")
         N = self.q.shape[0]
-        if self.kind == "pose":
+        if self.kind == "fixed_point":
+            self._check_fixed_points(N)
+        elif self.kind == "pose":
             if self.poses is None or self.poses.shape != (N, 4, 4):
                 raise ShapeError(f"pose Measurements need poses of shape ({N}, 4, 4), got "
                                  f"{None if self.poses is None else tuple(self.poses.shape)}")
@@ -89,12 +102,32 @@ class Measurements:
         if len(self.rows) != N:
             raise ShapeError(f"Measurements.rows has {len(self.rows)} entries for {N} samples")
 
+    def _check_fixed_points(self, N: int) -> None:
+        pid = self.point_id
+        if pid is None or pid.ndim != 1 or pid.shape[0] != N or pid.dtype != torch.long:
+            raise ShapeError(f"fixed_point Measurements need point_id, a long tensor of shape ({N},), got "
+                             f"{None if pid is None else (tuple(pid.shape), pid.dtype)}")
+        K = len(self.point_labels)
+        if N and (int(pid.min()) < 0 or int(pid.max()) >= K):
+            raise ValueError(f"fixed_point Measurements: point_id must lie in 0..{K - 1} (one per label of "
+                             f"point_labels), got {int(pid.min())}..{int(pid.max())}")
+        for t in self.distances:
+            if len(t) != 3 or not (0 <= t[0] < K and 0 <= t[1] < K) or t[0] == t[1] or not float(t[2]) > 0:
+                raise ValueError(f"fixed_point Measurements: a distance is (i, j, d) with two different point "
+                                 f"indices in 0..{K - 1} and d > 0 m, got {t}")
+
+    @property
+    def n_points(self) -> int:
+        """Fixed points of ``fixed_point`` data (0 for the other kinds)."""
+        return len(self.point_labels)
+
     def __len__(self) -> int:
         return self.q.shape[0]
 
     @property
     def n_markers(self) -> int:
-        """Points per sample (1 for a point, K for a marker body, 1 -- the probe origin -- for poses)."""
+        """Points per sample (1 for a point, K for a marker body, 1 -- the probe origin -- for poses and
+        the tool point of fixed-point data)."""
         return 1 if self.points is None else self.points.shape[1]
 
     @property
@@ -136,16 +169,25 @@ class Measurements:
         N = len(self)
         meta = {k: v[idx] if isinstance(v, torch.Tensor) and v.ndim >= 1 and v.shape[0] == N else v
                 for k, v in self.meta.items()}
+        fixed = {}
+        if self.kind == "fixed_point":  # keep the points some kept sample sat at, and the distances between them
+            pid = self.point_id[idx]
+            used = sorted(set(pid.tolist()))
+            new = {k: i for i, k in enumerate(used)}
+            fixed = dict(point_id=torch.tensor([new[k] for k in pid.tolist()], dtype=torch.long),
+                         point_labels=tuple(self.point_labels[k] for k in used),
+                         distances=tuple((new[i], new[j], d) for i, j, d in self.distances if i in new and j in new))
         return replace(self, q=self.q[idx], points=pick(self.points), poses=pick(self.poses),
                        point_std=pick(self.point_std), rotation_std=pick(self.rotation_std),
                        temperature=pick(self.temperature), rows=tuple(self.rows[i] for i in idx.tolist()),
-                       meta=meta)
+                       meta=meta, **fixed)
 
     def duplicates(self) -> list[tuple[int, int]]:
         """``(i, j)`` for every sample ``i`` whose joint readings and measurement equal those of an earlier
         sample ``j`` exactly (positions 0..N-1; ``j`` the first occurrence). Independent measurements are
         never bit-identical: such samples are copies."""
-        meas = self.poses if self.kind == "pose" else self.points
+        meas = {"pose": self.poses, "fixed_point": self.point_id}.get(self.kind, self.points)
+        meas = meas.to(self.q.dtype)
         key = torch.cat([self.q.reshape(len(self), -1), meas.reshape(len(self), -1)], 1).to(torch.float64)
         key = torch.where(key == 0, torch.zeros_like(key), key)  # -0.0 == 0.0
         first: dict[bytes, int] = {}

@@ -8,6 +8,15 @@ One row per sample, ``,``-separated, decimal points, units in the column names:
 * a marker body of ``K`` points: ``x1_mm, y1_mm, z1_mm, x2_mm, ... zK_mm``;
 * a 6D pose: ``x_mm, y_mm, z_mm, rx_deg, ry_deg, rz_deg`` (intrinsic XYZ Euler angles,
   ``R = Rx(rx) Ry(ry) Rz(rz)``, as the IPA laser-tracker files);
+* fixed points (no instrument: the tool point sat at one of some fixed, unknown points -- a ball in a
+  socket, a touch probe on a reference sphere): a ``point_id`` column, a text label a row naming the point
+  (``socket_A``, ``front/hole_0``), and no ``x_mm``/marker/angle/std columns (a file with both is refused: it
+  holds one kind of measurement). Points are numbered in the order their labels first appear. Known
+  distances between the points go in a sidecar ``<stem>.distances.csv`` next to the file (``probe.csv`` ->
+  ``probe.distances.csv``, :func:`distances_file`) with the columns ``point_a, point_b, distance_mm``: two
+  labels of the ``point_id`` column and a distance > 0 mm, one pair a row, each pair once (anything else is
+  refused naming the sidecar's row and column). A header-only sidecar, or none, means no known distance:
+  the data then fix neither the points nor the robot's scale (every length can shrink together);
 * optional: ``row`` (the sample's row in its source file), the noise ``x_std_mm, y_std_mm, z_std_mm``
   (``x1_std_mm ...`` for markers), ``rx_std_deg, ry_std_deg, rz_std_deg``, and ``temperature_degC``.
 
@@ -16,7 +25,8 @@ SI (m, rad). Noise figures must be > 0 (0 or below is refused naming row and col
 of std columns the present ones are kept, each missing one takes the mean of the present ones of its
 sample, and a :class:`~torchcal.measurements.DataWarning` names the missing ones; samples repeated
 exactly (same joints and measurement) are warned about (messages also in ``meta["warnings"]``).
-:func:`write_csv` writes every field a :class:`Measurements` carries, so write -> read round-trips.
+:func:`write_csv` writes every field a :class:`Measurements` carries (and the distances sidecar of fixed-point
+data), so write -> read round-trips.
 
 The helpers (:func:`load_table`, :func:`require_columns`, :func:`numeric_columns`, the Euler-angle
 conversions) are shared with the instrument readers in this package.
@@ -37,7 +47,7 @@ from ..errors import ShapeError
 from ..measurement_setup import euler_xyz_of as matrix_to_euler_xyz  # the IPA files' intrinsic XYZ angles
 from ..measurements import Measurements
 
-__all__ = ["read_csv", "write_csv"]
+__all__ = ["read_csv", "write_csv", "distances_file"]
 
 _MM = 1e-3
 _DEG = math.pi / 180.0
@@ -49,17 +59,20 @@ _POINT_STD_COLS = [f"{a}_std_mm" for a in _AXES]
 _ANGLE_STD_COLS = [f"r{a}_std_deg" for a in _AXES]
 _TEMPERATURE_COL = "temperature_degC"
 _ROW_COL = "row"
+_POINT_ID_COL = "point_id"
+_DISTANCE_COLS = ("point_a", "point_b", "distance_mm")
+_DISTANCES_SUFFIX = ".distances.csv"
 
 
 # ---------------------------------------------------------------------------------------------------
 # table helpers shared by the readers
 # ---------------------------------------------------------------------------------------------------
 
-def load_table(path: str | Path, sep: str = ",") -> pd.DataFrame:
+def load_table(path: str | Path, sep: str = ",", allow_empty: bool = False) -> pd.DataFrame:
     """The file's cells as stripped strings (no type guessing), header names stripped.
 
     Raises FileNotFoundError for a missing file and ValueError (naming the file) for an unreadable
-    or empty table.
+    or empty table (a header without data rows is read as a table of no rows with ``allow_empty``).
     """
     path = Path(path)
     if not path.is_file():
@@ -77,7 +90,7 @@ def load_table(path: str | Path, sep: str = ",") -> pd.DataFrame:
         if other:
             raise ValueError(f"{path}: the header is one column ({df.columns[0][:60]!r}...) separated by "
                              f"{other[0]!r}; this format is separated by {sep!r}")
-    if len(df) == 0:
+    if len(df) == 0 and not allow_empty:
         raise ValueError(f"{path}: the file holds a header but no data rows")
     return df.fillna("")
 
@@ -162,27 +175,34 @@ def std_columns(df: pd.DataFrame, group: Sequence[str], path: str | Path, decima
     return out
 
 
-def duplicate_message(meas: Measurements, path: str | Path) -> str | None:
+def _data_row(i: int) -> str:
+    """Sample ``i`` (0-based) of a table with a header line: its data row and line."""
+    return f"row {i + 1} (line {i + 2})"
+
+
+def duplicate_message(meas: Measurements, path: str | Path, name=_data_row) -> str | None:
     """A warning naming the samples that repeat an earlier one exactly (same joint readings and
-    measurement), or None. Rows are the file's data rows (1 = first, with its line number)."""
+    measurement), or None. ``name(i)`` says where sample ``i`` (0-based) stands; by default the file's
+    data row (1 = first, with its line number)."""
     pairs = meas.duplicates()
     if not pairs:
         return None
-    shown = ", ".join(f"row {i + 1} (line {i + 2}) = row {j + 1} (line {j + 2})" for i, j in pairs[:10])
+    shown = ", ".join(f"{name(i)} = {name(j)}" for i, j in pairs[:10])
     more = f" and {len(pairs) - 10} more" if len(pairs) > 10 else ""
     return (f"{path}: {len(pairs)} sample(s) repeat an earlier one exactly (same joint readings and measurement): "
             f"{shown}{more}; a copy counts as an independent measurement and makes the standard deviations too "
             "small (by sqrt(2) when every sample is there twice); remove the copies unless they are real repeats")
 
 
-def finish(meas: Measurements, path: str | Path, messages: list) -> Measurements:
-    """``meas`` with the readers' checks done: the duplicate samples warned about, every message in
-    ``messages`` issued as a :class:`~torchcal.measurements.DataWarning` and kept in ``meta["warnings"]``."""
+def finish(meas: Measurements, path: str | Path, messages: list, name=_data_row) -> Measurements:
+    """``meas`` with the readers' checks done: the duplicate samples warned about (``name(i)``: where
+    sample ``i`` stands, :func:`duplicate_message`), every message in ``messages`` issued as a
+    :class:`~torchcal.measurements.DataWarning` and kept in ``meta["warnings"]``."""
     import warnings
 
     from ..measurements import DataWarning
 
-    dup = duplicate_message(meas, path)
+    dup = duplicate_message(meas, path, name)
     messages = list(messages) + ([dup] if dup else [])
     for m in messages:
         warnings.warn(m, DataWarning, stacklevel=3)
@@ -208,16 +228,26 @@ def format_number(x: float, decimal: str = ".") -> str:
 
 
 def write_table(path: str | Path, columns: Sequence[str], values: torch.Tensor, sep: str = ",",
-                decimal: str = ".", line_end: str = "\n", integer: Sequence[str] = ()) -> Path:
-    """Write ``values (N, len(columns))`` under the header ``columns``; returns the path.
+                decimal: str = ".", line_end: str = "\n", integer: Sequence[str] = (),
+                text: dict[str, Sequence[str]] | None = None) -> Path:
+    """Write ``values`` under the header ``columns``; returns the path.
 
-    Columns named in ``integer`` are written as integers, the others with :func:`format_number`.
+    Columns named in ``text`` (name -> one string a row, written as it is) take no column of ``values``,
+    which holds the others in order, ``(N, len(columns) - len(text))``. Columns named in ``integer`` are
+    written as integers, the other numbers with :func:`format_number`.
     """
     path = Path(path)
+    text = dict(text or {})
     arr = values.detach().to(torch.float64).cpu().numpy()
-    fmt = [(lambda v: str(int(v))) if c in integer else (lambda v: format_number(v, decimal)) for c in columns]
+    numeric = [c for c in columns if c not in text]
+    if arr.ndim != 2 or arr.shape[1] != len(numeric) or any(len(t) != arr.shape[0] for t in text.values()):
+        raise ShapeError(f"write_table: {len(numeric)} numeric column(s) {numeric} and text columns of one string "
+                         f"a row; got values of shape {tuple(arr.shape)} and text of lengths "
+                         f"{[len(t) for t in text.values()]}")
+    fmt = {c: (lambda v: str(int(v))) if c in integer else (lambda v: format_number(v, decimal)) for c in numeric}
+    at = {c: j for j, c in enumerate(numeric)}
     lines = [sep.join(columns)]
-    lines += [sep.join(f(v) for f, v in zip(fmt, row)) for row in arr]
+    lines += [sep.join(text[c][r] if c in text else fmt[c](row[at[c]]) for c in columns) for r, row in enumerate(arr)]
     path.write_text(line_end.join(lines) + line_end, newline="")
     return path
 
@@ -272,6 +302,14 @@ def _marker_columns(columns: Sequence[str], path) -> int:
 
 def _measurement_layout(columns: Sequence[str], path) -> tuple[str, int, list[str]]:
     """``(kind, K, measurement and noise column names)`` the header holds."""
+    if _POINT_ID_COL in columns:
+        measured = [c for c in columns if c in _POINT_COLS + _ANGLE_COLS + _POINT_STD_COLS + _ANGLE_STD_COLS
+                    or _MARKER_RE.match(c)]
+        if measured:
+            raise ValueError(f"{path}: a point_id column (fixed-point data: the tool point sat at fixed, unknown "
+                             f"points) and measurement column(s) {measured}; a file holds one kind of measurement: "
+                             "leave point_id out for measured points, or the measurement columns out for fixed points")
+        return "fixed_point", 0, [_POINT_ID_COL]
     K = _marker_columns(columns, path)
     has_point = any(c in columns for c in _POINT_COLS)
     if K and has_point:
@@ -282,7 +320,8 @@ def _measurement_layout(columns: Sequence[str], path) -> tuple[str, int, list[st
         return "markers", K, cols
     if not has_point:
         raise ValueError(f"{path}: no measurement columns: expected x_mm,y_mm,z_mm (point), "
-                         f"x_mm..rz_deg (pose) or x1_mm,y1_mm,z1_mm,x2_mm.. (markers); the file has columns "
+                         f"x_mm..rz_deg (pose), x1_mm,y1_mm,z1_mm,x2_mm.. (markers) or point_id (fixed points); "
+                         f"the file has columns "
                          f"{list(columns)}")
     kind = "pose" if any(c in columns for c in _ANGLE_COLS) else "point"
     return kind, 1, _POINT_COLS + _ANGLE_COLS + _POINT_STD_COLS + _ANGLE_STD_COLS
@@ -320,6 +359,78 @@ def _joint_columns(columns: Sequence[str], taken: set[str], joint_names, path) -
     return out
 
 
+def distances_file(path: str | Path) -> Path:
+    """The known-distances sidecar of the fixed-point CSV ``path``: ``<stem>.distances.csv`` next to it."""
+    path = Path(path)
+    return path.with_name(path.stem + _DISTANCES_SUFFIX)
+
+
+def _point_ids(df: pd.DataFrame, path) -> tuple[torch.Tensor, tuple[str, ...]]:
+    """``(point_id (N,) long, labels)`` of the ``point_id`` column, labels in order of first appearance."""
+    text = [str(v).strip() for v in df[_POINT_ID_COL]]
+    for i, t in enumerate(text):
+        if not t:
+            raise ValueError(f"{path}, {_data_row(i)}, column {_POINT_ID_COL!r}: empty; every sample names the fixed "
+                             "point its tool point sat at")
+    labels = tuple(dict.fromkeys(text))
+    index = {t: k for k, t in enumerate(labels)}
+    return torch.tensor([index[t] for t in text], dtype=torch.long), labels
+
+
+def _read_distances(path, labels: Sequence[str]) -> tuple[tuple[tuple[int, int, float], ...], Path | None]:
+    """The known distances ``((i, j, d_m), ...)`` of the sidecar of ``path`` and the sidecar (None: none)."""
+    side = distances_file(path)
+    if not side.is_file():
+        return (), None
+    df = load_table(side, allow_empty=True)
+    require_columns(df, _DISTANCE_COLS, side)
+    if len(df) == 0:
+        return (), side
+    d = numeric_columns(df, [_DISTANCE_COLS[2]], side)[:, 0]
+    index = {t: k for k, t in enumerate(labels)}
+    shown = list(labels[:10]) + (["..."] if len(labels) > 10 else [])
+    out, seen = [], {}
+    for i in range(len(df)):
+        where = f"{side}, {_data_row(i)}"
+        pair = [str(df[c].iloc[i]).strip() for c in _DISTANCE_COLS[:2]]
+        for col, label in zip(_DISTANCE_COLS, pair):
+            if label not in index:
+                raise ValueError(f"{where}, column {col!r}: {label!r} is no fixed point of {path}: its point_id column "
+                                 f"names {shown}")
+        if pair[0] == pair[1]:
+            raise ValueError(f"{where}: point_a and point_b are both {pair[0]!r}; a distance is between two points")
+        if not float(d[i]) > 0:
+            raise ValueError(f"{where}, column {_DISTANCE_COLS[2]!r}: {df[_DISTANCE_COLS[2]].iloc[i]!r} is not a "
+                             "distance > 0 mm")
+        key = frozenset(pair)
+        if key in seen:
+            raise ValueError(f"{where}: the distance between {pair[0]!r} and {pair[1]!r} is given already in row "
+                             f"{seen[key] + 1}; give each pair once")
+        seen[key] = i
+        out.append((index[pair[0]], index[pair[1]], float(d[i]) * _MM))
+    return tuple(out), side
+
+
+def _check_label(label: str) -> str:
+    """``label`` when it can be written as a CSV cell that reads back as itself; ValueError otherwise."""
+    if not label or label != label.strip() or any(c in label for c in ',"\r\n'):
+        raise ValueError(f"write_csv: the fixed point {label!r} cannot be written as a CSV cell that reads back as "
+                         "itself (empty, blanks around it, or a ',', '\"' or line break in it); rename the point")
+    return label
+
+
+def _write_fixed_points(meas: Measurements, path: Path) -> list[str]:
+    """The ``point_id`` cells of ``meas`` (one label a sample), and its distances written to the sidecar of
+    ``path`` (header only when there are none; distances to points no sample sat at are left out)."""
+    labels = [_check_label(t) for t in meas.point_labels]
+    used = set(meas.point_id.tolist())
+    pairs = [(labels[i], labels[j], d) for i, j, d in meas.distances if i in used and j in used]
+    write_table(distances_file(path), _DISTANCE_COLS,
+                torch.tensor([[d / _MM] for _, _, d in pairs], dtype=torch.float64).reshape(-1, 1),
+                text={_DISTANCE_COLS[0]: [a for a, _, _ in pairs], _DISTANCE_COLS[1]: [b for _, b, _ in pairs]})
+    return [labels[k] for k in meas.point_id.tolist()]
+
+
 def read_csv(path: str | Path, joint_names: Sequence[str] | None = None) -> Measurements:
     """Read torchcal's own CSV (module docstring) into SI :class:`Measurements`.
 
@@ -330,8 +441,10 @@ def read_csv(path: str | Path, joint_names: Sequence[str] | None = None) -> Meas
             file order.
 
     Returns:
-        Measurements of kind ``"point"`` (``points (N, 1, 3)``), ``"markers"`` (``(N, K, 3)``) or
-        ``"pose"`` (``poses (N, 4, 4)``), m and rad; ``meta["prismatic"]`` names the ``_mm`` joints.
+        Measurements of kind ``"point"`` (``points (N, 1, 3)``), ``"markers"`` (``(N, K, 3)``),
+        ``"pose"`` (``poses (N, 4, 4)``), m and rad, or ``"fixed_point"`` (``point_id``, ``point_labels``
+        and the ``distances`` of the sidecar in m; ``meta["distances_file"]``: the sidecar read, or None);
+        ``meta["prismatic"]`` names the ``_mm`` joints.
     """
     df = load_table(path)
     cols = list(df.columns)
@@ -348,7 +461,12 @@ def read_csv(path: str | Path, joint_names: Sequence[str] | None = None) -> Meas
         return std_columns(df, names, path, messages=messages)
 
     points = poses = point_std = rotation_std = None
-    if kind == "markers":
+    fixed = {}
+    if kind == "fixed_point":
+        point_id, labels = _point_ids(df, path)
+        distances, side = _read_distances(path, labels)
+        fixed = dict(point_id=point_id, point_labels=labels, distances=distances)
+    elif kind == "markers":
         points = numeric_columns(df, [f"{a}{k}_mm" for k in range(1, K + 1) for a in _AXES], path)
         points = points.reshape(-1, K, 3) * _MM
         std = block([f"{a}{k}_std_mm" for k in range(1, K + 1) for a in _AXES])
@@ -368,9 +486,11 @@ def read_csv(path: str | Path, joint_names: Sequence[str] | None = None) -> Meas
     used = taken | {c for _, c, _ in joints}
     meta = {"prismatic": tuple(n for n, _, p in joints if p), "columns": cols,
             "ignored_columns": [c for c in cols if c not in used]}
+    if kind == "fixed_point":
+        meta["distances_file"] = None if side is None else str(side)
     return finish(Measurements(joint_names=tuple(n for n, _, _ in joints), q=q, kind=kind, points=points,
                                poses=poses, point_std=point_std, rotation_std=rotation_std, temperature=temperature,
-                               rows=rows, source=str(path), meta=meta), path, messages)
+                               rows=rows, source=str(path), meta=meta, **fixed), path, messages)
 
 
 def write_csv(meas: Measurements, path: str | Path, prismatic: Sequence[str] | None = None) -> Path:
@@ -383,7 +503,14 @@ def write_csv(meas: Measurements, path: str | Path, prismatic: Sequence[str] | N
             ``meas.meta["prismatic"]`` (set by every reader of this package), else none.
 
     Every field is written (rows, noise, temperature when present), so :func:`read_csv` gives the data
-    back; ``tool_nominal`` and ``meta`` are not part of the format.
+    back; ``tool_nominal`` and ``meta`` are not part of the format. Fixed-point data get a ``point_id``
+    column (each sample's point label) and their distances go to the sidecar :func:`distances_file`
+    (overwritten; header only when there are none). The reader numbers the points in the order their
+    labels first appear, so labels, ids and distances come back as they are when that is the order of
+    ``point_labels`` (as of the MUKCa reader and of this one), otherwise renumbered (each sample's label and
+    the distances between labels the same); points no sample sat at, and distances to them, are not
+    written (they carry no information). A label must read back as itself: no ``,``, ``"``
+    or line break, no blanks around it.
     """
     prismatic = tuple(meas.meta.get("prismatic", ())) if prismatic is None else tuple(prismatic)
     unknown = [p for p in prismatic if p not in meas.joint_names]
@@ -402,7 +529,7 @@ def write_csv(meas: Measurements, path: str | Path, prismatic: Sequence[str] | N
         if meas.point_std is not None:
             cols += [f"{a}{k}_std_mm" for k in range(1, K + 1) for a in _AXES]
             blocks.append(meas.point_std.reshape(N, 3 * K) / _MM)
-    else:
+    elif meas.kind != "fixed_point":  # whose point_id column and distances sidecar are written below
         cols += _POINT_COLS
         blocks.append(meas.positions[:, 0, :] / _MM)
         if meas.kind == "pose":
@@ -420,4 +547,8 @@ def write_csv(meas: Measurements, path: str | Path, prismatic: Sequence[str] | N
         cols.append(_TEMPERATURE_COL)
         blocks.append(meas.temperature.reshape(N, 1))
     values = torch.cat([b.detach().to(torch.float64).reshape(N, -1) for b in blocks], dim=1)
-    return write_table(path, cols, values, integer=(_ROW_COL,))
+    text = {}
+    if meas.kind == "fixed_point":
+        text[_POINT_ID_COL] = _write_fixed_points(meas, Path(path))
+        cols.append(_POINT_ID_COL)
+    return write_table(path, cols, values, integer=(_ROW_COL,), text=text)
