@@ -17,6 +17,11 @@
 5. optional robust loss (``robust="huber" | "cauchy"``: iteratively reweighted least squares with a
    MAD scale), and a per-sample residual report that flags outliers by row.
 
+Data without an instrument (kind ``"fixed_point"``: the tool point sat at fixed unknown points, some
+pairs a known distance apart; :mod:`torchcal.fixed_points`) take the same call: no registration (there is
+no instrument frame), the identifiable set from the data's own gauge-free Jacobian (the base frame named
+and removed), ``regularization="cv"`` by leaving one group of points (a placement) out at a time.
+
 Everything is SI; reports convert to mm and degrees.
 """
 
@@ -35,6 +40,8 @@ from .identify import IdentificationResult, identify, residuals
 from .kinematics import Chain, forward_kinematics
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup, euler_xyz_of
 from .measurements import Measurements
+from .fixed_point_fit import choose_prior_weight, fixed_point_reduction
+from .fixed_points import FixedPoints
 from .learned import fit_hybrid, physical_candidates, select
 from .model import CalibrationModel
 from .nongeometric import GravityCompliance, ScalarDrift
@@ -218,8 +225,9 @@ class Calibration:
 
     @property
     def dof(self) -> int:
-        """Residual degrees of freedom: equations minus identified parameters."""
-        return len(self.data) * self.model.setup.rows_per_sample - len(self.params)
+        """Residual degrees of freedom: equations minus identified parameters (and, for fixed-point data, minus
+        the 3 coordinates of every fixed point, eliminated)."""
+        return _dof(self.data, self.model.setup, len(self.params))
 
     def tool_points(self) -> torch.Tensor:
         """The calibrated measured point(s) in the tip frame, m, ``(K, 3)``: the tool point (``K = 1``) or
@@ -252,10 +260,19 @@ class Calibration:
         return out
 
 
+def _dof(data: Measurements, setup: MeasurementSetup, n_params: int) -> int:
+    if data.kind == "fixed_point":
+        return 3 * len(data) + len(data.distances) - 3 * data.n_points - n_params
+    return len(data) * setup.rows_per_sample - n_params
+
+
 def residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor,
                     context: dict | None = None):
     """Per-sample position residual norm, m, ``(N,)`` (the probe origin for pose data, the RMS
-    over markers for a marker body)."""
+    over markers for a marker body, the distance to the fixed point's mean for fixed-point data, whose
+    ``measured`` is a :class:`~torchcal.fixed_points.FixedPoints`)."""
+    if model.kind == "fixed_point":
+        return model.residual(q[None], x[None], measured)[0, :3 * q.shape[0]].reshape(-1, 3).norm(dim=-1)
     ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).reshape(1, -1) for k, v in context.items()}
     return _batched_residual_report(model, q[None], x[None], measured[None], ctx)[0]
 
@@ -275,7 +292,10 @@ def _batched_residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.
 
 
 def measured_tensor(data: Measurements) -> torch.Tensor:
-    """What :func:`~torchcal.identify.identify` takes: ``(N, 4, 4)`` poses or ``(N, K, 3)`` points."""
+    """What :func:`~torchcal.identify.identify` takes: ``(N, 4, 4)`` poses, ``(N, K, 3)`` points, or the
+    :class:`~torchcal.fixed_points.FixedPoints` of fixed-point data (default distance weights)."""
+    if data.kind == "fixed_point":
+        return FixedPoints.of(data, dtype=data.q.dtype, device=data.q.device)
     if data.kind == "pose":
         return data.poses
     return data.points[:, 0] if data.kind == "point" else data.points
@@ -383,7 +403,8 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
               validation: Measurements | None = None, robust: str | None = None, robust_rounds: int = 5,
               setup: MeasurementSetup | None = None, tool: torch.Tensor | None = None, max_iter: int = 100,
               noise_tol: float | None = NOISE_TOL, folds: int = 5, seed: int = 0,
-              scalars: Sequence[str] = (), check_readings: bool = True) -> Calibration:
+              scalars: Sequence[str] = (), check_readings: bool = True,
+              distance_weight: float | None = None) -> Calibration:
     """Calibrate ``chain`` from measured ``data`` (module docstring).
 
     Args:
@@ -403,6 +424,8 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
             (``("temperature",)``: :class:`~torchcal.nongeometric.ScalarDrift`).
         check_readings: warn about readings past the joint limits or beyond +-2 pi
             (:func:`reading_warnings`; off where a reader has already checked them in the file's units).
+        distance_weight: fixed-point data only: the weight of a known distance's row
+            (:meth:`torchcal.fixed_points.FixedPoints.of`; default ``sqrt(N_i + N_j)``).
 
     Returns:
         :class:`Calibration`; its ``warnings`` say what the caller should know (readings past the
@@ -426,6 +449,9 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     notes = reading_warnings(chain, q, data) if check_readings else []
     for n in notes:
         _warnings.warn(n, UserWarning, stacklevel=2)
+    if data.kind == "fixed_point":
+        return _calibrate_fixed_points(chain, data, q, model, tool, regularization, validation, robust, max_iter,
+                                       noise_tol, distance_weight, scalars, notes)
     start = {}
     if setup is None:
         setup, start = registered_setup(chain, data, q, tool)
@@ -459,8 +485,7 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
         weights = _robust_weights(res, robust)
     x = fit.errors[0]
     res = residual_report(m, q, x, meas, ctx)
-    dof = len(data) * setup.rows_per_sample - len(params)
-    sd = _parameter_sd(fit, dof)
+    sd = _parameter_sd(fit, _dof(data, setup, len(params)))
     flagged = _flag_outliers(res)
     outliers = tuple(data.rows[i] for i in flagged.nonzero()[:, 0].tolist())
     notes += fit_warnings(fit, m, params)
@@ -469,6 +494,41 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     return Calibration(model=m, name=model, params=params, x=x, sd=sd, reduction=reduction, fit=fit,
                        regularization=float(regularization), cv=cv_table, residuals=res, outliers=outliers,
                        weights=weights, data=data, warnings=tuple(notes))
+
+
+def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validation, robust, max_iter, noise_tol,
+                            distance_weight, scalars, notes) -> Calibration:
+    """:func:`calibrate` of fixed-point data (module docstring): no instrument, the identifiable set on the
+    data's Jacobian, the prior weight by leaving one group of points out (or on ``validation``)."""
+    for what, bad in (("robust", robust is not None), ("scalars", bool(scalars)), ("model='hybrid'", model == "hybrid")):
+        if bad:
+            raise ValueError(f"{what} is not supported for fixed-point data ({data.source or 'data'}) yet; use "
+                             "model='offsets', 'geometric' or 'physical' without it")
+    if tool is not None:
+        tool = torch.as_tensor(tool, dtype=q.dtype).reshape(-1, 3)
+        if tool.shape != (1, 3):
+            raise ValueError(f"tool for fixed-point data is the tool point, (1, 3) m in the tip frame, got "
+                             f"shape {tuple(tool.shape)}")
+    setup = MeasurementSetup("fixed_point", None, tool)
+    m = build_model(chain, setup, model)
+    fixed = FixedPoints.of(data, distance_weight=distance_weight, dtype=q.dtype, device=q.device)
+    reduction = fixed_point_reduction(m, model, q, fixed)
+    params = reduction.kept
+    cv_table = ()
+    if regularization == "cv":
+        regularization, cv_table = choose_prior_weight(m, params, lambda d: joint_readings(chain, d), data,
+                                                       validation=validation, distance_weight=distance_weight,
+                                                       max_iter=max_iter, noise_tol=noise_tol)
+    fit = identify(m, q, fixed, params, scaling="jac", prior_weight=regularization, max_iter=max_iter,
+                   return_jac=True, noise_tol=noise_tol)
+    x = fit.errors[0]
+    res = residual_report(m, q, x, fixed)
+    outliers = tuple(data.rows[i] for i in _flag_outliers(res).nonzero()[:, 0].tolist())
+    notes = notes + fit_warnings(fit, m, params)
+    return Calibration(model=m, name=model, params=params, x=x, sd=_parameter_sd(fit, _dof(data, setup, len(params))),
+                       reduction=reduction, fit=fit, regularization=float(regularization), cv=cv_table, residuals=res,
+                       outliers=outliers, weights=torch.ones(len(data), dtype=q.dtype), data=data,
+                       warnings=tuple(notes))
 
 
 def _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter, x0=None, noise_tol=None):

@@ -6,6 +6,11 @@ each marker for a marker body), and for pose data the rotation angle between pre
 measured frames. By default nothing is refitted (same instrument placement). With
 ``reregister=True`` only the instrument-to-base transform is identified again on ``data`` (an
 instrument that was moved); the robot and the tool stay as calibrated.
+
+Fixed-point data (no instrument, :mod:`torchcal.fixed_points`) are judged by what they can tell: how well
+the predicted tool points of one fixed point agree (per point the RMS distance to their mean; a sample's
+``position_error`` is its distance to that mean) and the error of every known distance between the
+points' means. On placements not used for the fit, both are held-out tests of the calibrated robot.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .fixed_points import FixedPoints, consistency, distance_errors
 from .identify import identify
 from .measurements import Measurements
 
@@ -29,6 +35,10 @@ class Evaluation:
         source: the data's source. n: samples. reregistered: whether the instrument frame was refitted.
         position_error: per sample and point, m, ``(N, K)``.
         rotation_error: per sample, rad, ``(N,)`` (pose data), else None.
+        consistency: fixed-point data: per fixed point the RMS distance of its predicted tool points to their
+            mean, m, ``(K,)``; else None.
+        distance_error: fixed-point data: predicted minus known distance of every distance, m, ``(D,)``.
+        point_labels: fixed-point data: the points' names.
     """
 
     source: str
@@ -36,10 +46,16 @@ class Evaluation:
     reregistered: bool
     position_error: torch.Tensor = field(repr=False)
     rotation_error: torch.Tensor | None = field(default=None, repr=False)
+    consistency: torch.Tensor | None = field(default=None, repr=False)
+    distance_error: torch.Tensor | None = field(default=None, repr=False)
+    point_labels: tuple[str, ...] = field(default=(), repr=False)
 
     def summary(self, point: int | None = None) -> dict:
         """``position_mean_mm, position_rms_mm, position_max_mm`` (over samples and points, or for
-        one ``point`` of a marker body) and, for pose data, ``rotation_mean_deg, rotation_max_deg``."""
+        one ``point`` of a marker body) and, for pose data, ``rotation_mean_deg, rotation_max_deg``; for
+        fixed-point data ``consistency_rms_mm`` (the mean over the points of their RMS about their mean),
+        ``consistency_max_mm`` (the worst point), ``consistency_pooled_rms_mm`` (over all samples),
+        ``distance_error_mm`` (mean absolute error of the known distances) and ``distance_max_mm``."""
         e = self.position_error if point is None else self.position_error[:, point:point + 1]
         out = {"path": self.source, "n": self.n, "reregistered": self.reregistered,
                "position_mean_mm": float(e.mean()) * 1e3, "position_rms_mm": float(e.pow(2).mean().sqrt()) * 1e3,
@@ -47,6 +63,13 @@ class Evaluation:
         if self.rotation_error is not None:
             out["rotation_mean_deg"] = math.degrees(float(self.rotation_error.mean()))
             out["rotation_max_deg"] = math.degrees(float(self.rotation_error.max()))
+        if self.consistency is not None:
+            c, d = self.consistency, self.distance_error.abs()
+            out["consistency_rms_mm"] = float(c.nanmean()) * 1e3
+            out["consistency_max_mm"] = float(c.nan_to_num(0.0).max()) * 1e3
+            out["consistency_pooled_rms_mm"] = out["position_rms_mm"]
+            out["distance_error_mm"] = float(d.mean()) * 1e3 if d.numel() else None
+            out["distance_max_mm"] = float(d.max()) * 1e3 if d.numel() else None
         return out
 
 
@@ -74,6 +97,8 @@ def evaluate(calibration, data: Measurements, *, reregister: bool = False) -> Ev
         raise ValueError(f"{data.source}: {data.kind} data ({data.n_markers} point(s) a sample) cannot evaluate a "
                          f"model calibrated on {m.kind} data ({m.setup.n_markers})")
     x = calibration.x
+    if reregister and m.kind == "fixed_point":
+        raise ValueError("reregister: fixed-point data have no instrument frame to register")
     if reregister:
         inst = [n for n in m.names if n.startswith("instrument.")]
         if not inst:
@@ -103,5 +128,13 @@ def evaluate(calibration, data: Measurements, *, reregister: bool = False) -> Ev
         fit = identify(m2, q, measured_tensor(data), inst, errors0=x0, scaling="jac", max_iter=100,
                        context=data_context(m2, data))
         m, x = m2, fit.errors[0]
+    if data.kind == "fixed_point":
+        fixed = FixedPoints.of(data, dtype=q.dtype, device=q.device)
+        p = m.predict(q[None], x[None])[..., 0, :]
+        per_point, _ = consistency(p, fixed)
+        pos = m.residual(q[None], x[None], fixed)[0, :3 * len(data)].reshape(-1, 1, 3).norm(dim=-1)
+        return Evaluation(source=data.source, n=len(data), reregistered=False, position_error=pos,
+                          consistency=per_point[0], distance_error=distance_errors(p, fixed)[0, :len(data.distances)],
+                          point_labels=data.point_labels)
     pos, rot = position_errors(m, q, x, data)
     return Evaluation(source=data.source, n=len(data), reregistered=reregister, position_error=pos, rotation_error=rot)

@@ -417,7 +417,9 @@ class Reduction:
 
     ``kept`` identifiable parameters (model order); ``removed`` with, for each, the kept
     parameters it duplicates (``groups``); ``rank`` of the kept columns (always ``len(kept)``),
-    ``cond`` their condition number (column-normalised Jacobian) and ``rtol`` the tolerance used.
+    ``cond`` their condition number (column-normalised Jacobian) and ``rtol`` the tolerance used;
+    ``unobserved`` the parameters whose columns are zero (below ``rtol`` of the strongest): they move
+    nothing the data see (for fixed-point data, the base frame's gauge).
     """
 
     kept: tuple[str, ...]
@@ -427,11 +429,12 @@ class Reduction:
     cond: float
     data: str
     rtol: float = DEFAULT_REDUCTION_RTOL
+    unobserved: tuple[str, ...] = ()
 
     def to_dict(self):
         return {"data": self.data, "n_identifiable": len(self.kept), "kept": list(self.kept),
                 "removed": list(self.removed), "groups": [list(g) for g in self.groups], "rank": self.rank,
-                "cond_scaled": self.cond, "rtol": self.rtol}
+                "cond_scaled": self.cond, "rtol": self.rtol, "unobserved": list(self.unobserved)}
 
 
 def identifiable_parameters(model, data: str = "position", *, params: Sequence[str] | None = None,
@@ -463,6 +466,34 @@ def identifiable_parameters(model, data: str = "position", *, params: Sequence[s
     names = list(params) if params is not None else list(m.names)
     q = random_joint_configurations(m, n_poses, torch.Generator().manual_seed(seed), dtype=dtype)
     J = sample_jacobian(m, q, names, x=m.zeros(dtype), data=data).reshape(-1, len(names))
+    return reduce_columns(J, names, rtol=rtol, data=data)
+
+
+def data_reduction(model: CalibrationModel, q: torch.Tensor, measured, *, params: Sequence[str] | None = None,
+                   x: torch.Tensor | None = None, rtol: float | None = None) -> Reduction:
+    """:func:`identifiable_parameters` on the data's own Jacobian: the rows of ``model`` at the data's joint
+    readings ``q (N, n)`` and measurements (``measured`` as :func:`torchcal.identify.identify` takes it, one
+    problem), linearised at ``x`` (default nominal). For fixed-point data (``measured`` a
+    :class:`~torchcal.fixed_points.FixedPoints`) the Jacobian is taken gauge-free
+    (:meth:`~torchcal.fixed_points.FixedPoints.gauge_free`), so the base frame's directions come out as
+    columns that move nothing the data see: ``Reduction.unobserved`` names them."""
+    names = list(params) if params is not None else list(model.names)
+    x = model.zeros(q.dtype) if x is None else x.to(q.dtype)
+    cols = model.param_index(names)
+    if model.kind == "fixed_point":
+        _, J = model.residual_and_jacobian(q[None], x[None], measured, cols)
+        J = measured.gauge_free(model.predict(q[None], x[None])[..., 0, :], J)[0]
+    else:
+        _, J = model.residual_and_jacobian(q[None], x[None], measured[None], cols)
+        J = J[0]
+    return reduce_columns(J, names, rtol=rtol, data="data")
+
+
+def reduce_columns(J: torch.Tensor, names: Sequence[str], *, rtol: float | None = None,
+                   data: str = "position") -> Reduction:
+    """The rule of :func:`identifiable_parameters` on a given Jacobian ``J (M, P)`` with columns ``names``."""
+    names = list(names)
+    dtype = J.dtype
     norms = J.norm(dim=0)
     rt = rtol if rtol is not None else max(DEFAULT_REDUCTION_RTOL, 1000 * torch.finfo(dtype).eps)
     Jn = J / norms.clamp_min(torch.finfo(dtype).tiny)
@@ -507,7 +538,8 @@ def identifiable_parameters(model, data: str = "position", *, params: Sequence[s
             coef = torch.linalg.lstsq(Jn[:, prev].double(), Jn[:, i:i + 1].double()).solution
             groups[g] = tuple([names[i]] + [names[j] for j, c in zip(prev, coef[:, 0].tolist()) if abs(c) > 1e-3])
     return Reduction(kept=tuple(names[k] for k in kept), removed=tuple(removed), groups=tuple(groups),
-                     rank=len(kept), cond=float(s[0] / s[-1]), data=data, rtol=rt)
+                     rank=len(kept), cond=float(s[0] / s[-1]), data=data, rtol=rt,
+                     unobserved=tuple(n for n, d in zip(names, dead.tolist()) if d))
 
 
 # ----------------------------------------------------------------------------------------------

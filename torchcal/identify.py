@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
+from .fixed_points import FixedPoints
 from .errors import NonFiniteError, ShapeError, check_choice, check_floating, check_names
 from .identifiability import column_scale
 from .jacobian import METHODS, orientation_error
@@ -78,7 +79,7 @@ def _full_errors(errors0: torch.Tensor, idx: torch.Tensor, x: torch.Tensor) -> t
 def measurement_shape(model: CalibrationModel) -> tuple[int, ...]:
     """Trailing shape of one sample's measurement: ``(3,)`` for a point, ``(K, 3)`` for a marker body,
     ``(4, 4)`` for a pose."""
-    return {"point": (3,), "markers": (model.setup.n_markers, 3), "pose": (4, 4)}[model.kind]
+    return {"point": (3,), "markers": (model.setup.n_markers, 3), "pose": (4, 4), "fixed_point": (3,)}[model.kind]
 
 
 def residuals(model, q: torch.Tensor, measured: torch.Tensor, errors: torch.Tensor, *,
@@ -93,6 +94,38 @@ def residuals(model, q: torch.Tensor, measured: torch.Tensor, errors: torch.Tens
 def _as_samples(m: CalibrationModel, measured: torch.Tensor) -> torch.Tensor:
     """``measured`` with a per-sample point axis: ``(B, N, K, 3)`` for points, ``(B, N, 4, 4)`` poses."""
     return measured.unsqueeze(-2) if m.kind == "point" else measured
+
+
+def _fixed_points(m: CalibrationModel, measured, q: torch.Tensor) -> FixedPoints | None:
+    """``measured`` of fixed-point data as a batch of :class:`FixedPoints` on ``q``'s device; None for an
+    instrument's measurements."""
+    if m.kind != "fixed_point":
+        if isinstance(measured, FixedPoints):
+            raise TypeError(f"measured is a FixedPoints, but the model measures {m.kind} data")
+        return None
+    if not isinstance(measured, FixedPoints):
+        raise TypeError("the model measures fixed-point data: measured must be a FixedPoints "
+                        f"(torchcal.fixed_points.FixedPoints.of(data)), got {type(measured).__name__}")
+    B = q.shape[0] if q.ndim == 3 else measured.batch
+    return measured.expand(B)
+
+
+def _check_measured(m: CalibrationModel, q: torch.Tensor, measured: torch.Tensor):
+    """``measured (B, N, ...)`` of an instrument, checked against the model's kind and ``q``'s dtype; with B, N."""
+    check_floating("measured", measured)
+    if q.dtype != measured.dtype:
+        raise TypeError(f"q ({q.dtype}) and measured ({measured.dtype}) must have one dtype; convert both "
+                        "with .to(torch.float64)")
+    tail = measurement_shape(m)
+    if m.kind == "point" and measured.ndim >= 3 and measured.shape[-2:] == (1, 3) and measured.ndim in (3, 4) \
+            and (measured.ndim == 4 or q.ndim == 2 and measured.shape[0] == q.shape[0]):
+        measured = measured[..., 0, :]  # what CalibrationModel.predict returns for a point: (.., N, 1, 3)
+    if measured.shape[-len(tail):] != tail or measured.ndim < len(tail) + 1:
+        raise ShapeError(f"measured must have shape (B, N, {', '.join(map(str, tail))}) for {m.kind} data, "
+                         f"got {tuple(measured.shape)}")
+    if measured.ndim == len(tail) + 1:
+        measured = measured.unsqueeze(0)
+    return measured, measured.shape[0], measured.shape[1]
 
 
 def identify(
@@ -140,7 +173,8 @@ def identify(
             (robust reweighting, cross-validation folds); default 1.
         prior_weight: Tikhonov / MAP regularisation toward ``errors0``: adds
             ``prior_weight * |(x - x0) / scale|^2`` (mm^2: one scaled unit moves the measurement by
-            at most 1 mm) to the cost; a float or one value per problem ``(B,)``.
+            at most 1 mm) to the cost; a float, one value per problem ``(B,)`` or one per problem and
+            parameter ``(B, P)`` (a prior of another spread per parameter, e.g. a fleet's).
         context: per-sample measured scalars ``{name: (N,) or (B, N)}`` for terms that need them
             (e.g. ``{"temperature": deg C}`` for :class:`~torchcal.nongeometric.ScalarDrift`).
         **solver_options: passed to :func:`torchcal.solve.least_squares` (ftol, xtol, gtol,
@@ -155,35 +189,29 @@ def identify(
     bare = not isinstance(model, CalibrationModel)
     m = as_model(model, data)
     check_floating("q", q)
-    check_floating("measured", measured)
-    if q.dtype != measured.dtype:
-        raise TypeError(f"q ({q.dtype}) and measured ({measured.dtype}) must have one dtype; convert both "
-                        "with .to(torch.float64)")
+    fixed = _fixed_points(m, measured, q)
+    if fixed is None:
+        measured, B, N = _check_measured(m, q, measured)
+    else:
+        B, N = fixed.batch, fixed.n_samples
+        if sample_weights is not None:
+            raise ValueError("sample_weights are not supported for fixed-point data (each fixed point's mean is "
+                             "over all of its samples); subset the Measurements instead")
     others = {"errors0": errors0, "mask": mask, "sample_weights": sample_weights, "scale": scale}
-    for name, t in (("measured", measured),) + tuple(others.items()):
+    for name, t in (("measured", fixed.point_id if fixed is not None else measured),) + tuple(others.items()):
         if isinstance(t, torch.Tensor) and t.device != q.device:
             raise TypeError(f"{name} is on {t.device} but q is on {q.device}: put every input on one device "
                             f"(e.g. {name}.to(q.device), or Measurements.to / CalibrationModel.to)")
     params = tuple(check_names("params", params, m.names)) if params is not None else m.names
     P = len(params)
-    tail = measurement_shape(m)
-    if m.kind == "point" and measured.ndim >= 3 and measured.shape[-2:] == (1, 3) and measured.ndim in (3, 4) \
-            and (measured.ndim == 4 or q.ndim == 2 and measured.shape[0] == q.shape[0]):
-        measured = measured[..., 0, :]  # what CalibrationModel.predict returns for a point: (.., N, 1, 3)
-    if measured.shape[-len(tail):] != tail or measured.ndim < len(tail) + 1:
-        raise ShapeError(f"measured must have shape (B, N, {', '.join(map(str, tail))}) for {m.kind} data, "
-                         f"got {tuple(measured.shape)}")
-    if measured.ndim == len(tail) + 1:
-        measured = measured.unsqueeze(0)
-    B, N = measured.shape[:2]
     shared_q = q.ndim == 2  # one pose set for every problem
     if q.ndim == 2:
         q = q.expand(B, *q.shape)
     if q.ndim != 3 or q.shape[:2] != (B, N) or q.shape[-1] != m.n_joints:
         raise ShapeError(f"q must have shape (B={B}, N={N}, {m.n_joints}) to match measured "
-                         f"{tuple(measured.shape)}, got {tuple(q.shape)}")
+                         f"{tuple(measured.shape) if fixed is None else (B, N)}, got {tuple(q.shape)}")
     f = m.setup.rows_per_sample
-    n_eq = f * N
+    n_eq = f * N + (0 if fixed is None else fixed.n_distances)
     free = torch.ones(B, P, dtype=torch.bool) if mask is None else mask
     if free.shape != (B, P):
         raise ShapeError(f"mask must have shape (B={B}, P={P}) for params {list(params)}, got {tuple(free.shape)}")
@@ -191,10 +219,10 @@ def identify(
     if n_free > n_eq:
         raise ValueError(f"{n_free} parameters to identify but only {n_eq} equations ({N} poses x {f}); "
                          f"at least {-(-n_free // f)} poses are needed")
-    bad = ~(torch.isfinite(q).flatten(1).all(-1) & torch.isfinite(measured).flatten(1).all(-1))
+    meas_ok = torch.isfinite(measured).flatten(2).all(-1) if fixed is None else torch.ones_like(q[..., 0], dtype=torch.bool)
+    bad = ~(torch.isfinite(q).flatten(1).all(-1) & meas_ok.all(-1))
     if bool(bad.any()) and on_nonfinite == "raise":
-        rows = sorted({int(r) for r in (~torch.isfinite(measured).flatten(2).all(-1) |
-                                        ~torch.isfinite(q).all(-1)).nonzero()[:, 1].tolist()})
+        rows = sorted({int(r) for r in (~meas_ok | ~torch.isfinite(q).all(-1)).nonzero()[:, 1].tolist()})
         raise NonFiniteError(f"q or measured hold NaN/Inf in problem(s) {bad.nonzero()[:, 0].tolist()[:10]}, "
                              f"sample(s) {rows[:10]} (0-based); remove those samples or pass on_nonfinite='mark' "
                              "to solve the other problems")
@@ -211,8 +239,11 @@ def identify(
         raise ValueError(f"jacobian={jacobian!r} is a reference method for a bare chain; models use 'auto', "
                          "'twist' or 'autograd'")
 
-    q_, meas_ = q.contiguous(), _as_samples(m, measured)  # an expanded (shared) q is slow to index in the model
-    if bool(bad.any()):  # marked problems: finite readings (no NaN in the batched model), NaN data
+    q_ = q.contiguous()  # an expanded (shared) q is slow to index in the model
+    meas_ = _as_samples(m, measured) if fixed is None else fixed
+    if bool(bad.any()) and fixed is not None:
+        q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
+    elif bool(bad.any()):  # marked problems: finite readings (no NaN in the batched model), NaN data
         q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
         meas_ = torch.where(bad.reshape((B,) + (1,) * (meas_.ndim - 1)), torch.full_like(meas_, float("nan")), meas_)
 
@@ -221,14 +252,17 @@ def identify(
     def ctx_at(sel):
         return None if ctx is None else {k: v[sel] for k, v in ctx.items()}
 
+    def meas_at(sel):
+        return meas_[sel] if fixed is None else fixed.select(sel)
+
     def data_rows(x, sel):
-        return MM * m.residual(q_[sel], _full_errors(e0[sel], cols, x), meas_[sel], ctx_at(sel))
+        return MM * m.residual(q_[sel], _full_errors(e0[sel], cols, x), meas_at(sel), ctx_at(sel))
 
     # a bare chain (no setup frames, no terms) takes the chain's own kernels directly
     chain_only = not m.terms and m.wrapped is m.chain and m.kind in ("point", "pose")
 
     def data_jac(x, sel):
-        q_s, m_s, e_s = q_[sel], meas_[sel], _full_errors(e0[sel], cols, x)
+        q_s, m_s, e_s = q_[sel], meas_at(sel), _full_errors(e0[sel], cols, x)
         if jacobian in ("auto", "twist", "autograd") and not chain_only:
             return m.residual_and_jacobian(q_s, e_s, m_s, col_list, out_scale=MM, context=ctx_at(sel), method=jacobian)
         out, J = kernels.tcp_and_jacobian_unchecked(m.chain, q_s, e_s.unsqueeze(-2), col_list, jacobian, m.kind == "pose",
@@ -244,7 +278,7 @@ def identify(
 
     x0 = e0[:, cols].clone()
     # every problem starts at the same model on the same poses: one Jacobian at x0 serves them all
-    shared_start = (shared_q and B > 1 and (errors0 is None or errors0.ndim == 1) and not bool(bad.any())
+    shared_start = (shared_q and B > 1 and fixed is None and (errors0 is None or errors0.ndim == 1) and not bool(bad.any())
                     and all(torch.as_tensor(v).ndim <= 1 for v in (context or {}).values()))
 
     def start():
@@ -268,7 +302,13 @@ def identify(
         if not bool((w >= 0).all() & torch.isfinite(w).all()):
             raise ValueError("sample_weights must be finite and >= 0")
         row_w = w.sqrt().repeat_interleave(f, -1)  # (B, rows)
-    pw = torch.as_tensor(prior_weight, dtype=dtype).expand(B)
+    pw = torch.as_tensor(prior_weight, dtype=dtype)
+    if pw.ndim == 2:  # one weight per problem and parameter
+        if pw.shape not in ((B, P), (1, P)):
+            raise ShapeError(f"prior_weight per parameter must have shape (B={B}, P={P}), got {tuple(pw.shape)}")
+        pw = pw.expand(B, P)
+    else:
+        pw = pw.expand(B)[:, None]
     if not bool((pw >= 0).all() & torch.isfinite(pw).all()):
         raise ValueError(f"prior_weight must be finite and >= 0, got {prior_weight}")
     prior = bool((pw > 0).any())
@@ -280,15 +320,15 @@ def identify(
         if row_w is not None:
             r = r * row_w[sel]
         if prior:
-            r = torch.cat([r, sq[sel, None] * (x - x0[sel]) / scale[sel]], -1)
+            r = torch.cat([r, sq[sel] * (x - x0[sel]) / scale[sel]], -1)
         return r
 
     def weighted(x, sel, r, J):  # the data rows and their Jacobian, sample weights and prior rows added
         if row_w is not None:
             r, J = r * row_w[sel], J * row_w[sel][..., None]
         if prior:
-            r = torch.cat([r, sq[sel, None] * (x - x0[sel]) / scale[sel]], -1)
-            J = torch.cat([J, torch.diag_embed(sq[sel, None] / scale[sel])], -2)
+            r = torch.cat([r, sq[sel] * (x - x0[sel]) / scale[sel]], -1)
+            J = torch.cat([J, torch.diag_embed(sq[sel] / scale[sel])], -2)
         return r, J
 
     def jac(x, idx=None):
@@ -299,9 +339,12 @@ def identify(
     res = least_squares(fun, x0, jac, initial=initial, method=method, scale=scale, mask=free, **solver_options)
     errors = _full_errors(e0, cols, res.x)
     r = data_rows(res.x, slice(None)) / MM
-    rows = r.reshape(B, N, f)
+    rows = r[:, :f * N].reshape(B, N, f)
     pos = rows[..., :3] if m.kind == "pose" else rows.reshape(B, N, -1, 3)
-    rms = pos.pow(2).sum(-1).reshape(B, -1).mean(-1).sqrt()
+    if fixed is None:
+        rms = pos.pow(2).sum(-1).reshape(B, -1).mean(-1).sqrt()
+    else:  # about the fixed points' means, over the samples that are not padding
+        rms = (pos.pow(2).sum((-1, -2)).sum(-1) / fixed.valid.sum(-1).clamp_min(1).to(dtype)).sqrt()
     sv = res.singular_values  # of the scaled free columns
     cond = torch.where(res.rank < res.n_free, torch.full_like(sv[:, 0], float("inf")),
                        condition_number(sv, res.rank))

@@ -3,7 +3,8 @@
 A :class:`MeasurementSetup` says
 
 * the **kind** of measurement: one point on the tool (``"point"``), ``K`` points of one rigid marker
-  body (``"markers"``), or the 6D pose of a probe (``"pose"``);
+  body (``"markers"``), the 6D pose of a probe (``"pose"``), or no instrument at all: the tool point
+  sat at fixed unknown points (``"fixed_point"``, :mod:`torchcal.fixed_points`; no instrument frame);
 * the **instrument frame**: ``instrument`` is the nominal pose of the robot's base frame in the
   instrument frame, ``T_ib (4, 4)`` m, so that a point ``x`` of the base frame is measured at
   ``T_ib x``. None means the instrument reports in the base frame (the simulated case);
@@ -36,10 +37,10 @@ import torch
 
 from .errors import ShapeError, check_choice
 from .kinematics import Chain, Elementary, Link
+from .measurements import KINDS
 
 __all__ = ["KINDS", "MeasurementSetup", "MARKER_PLACEHOLDER", "rpy_of", "euler_xyz_of"]
 
-KINDS = ("point", "markers", "pose")
 MARKER_PLACEHOLDER = ("marker.x", "marker.y", "marker.z")
 
 
@@ -97,7 +98,7 @@ class MeasurementSetup:
     """The measurement setup (module docstring).
 
     Attributes:
-        kind: ``"point" | "markers" | "pose"``.
+        kind: ``"point" | "markers" | "pose" | "fixed_point"``.
         instrument: nominal base-in-instrument frame ``T_ib (4, 4)``, m; None: base frame.
         tool: nominal measured point(s) in the tip frame ``(K, 3)`` m (point, markers) or probe
             frame ``(4, 4)`` (pose); None: the chain's end point (point and pose kinds).
@@ -118,6 +119,9 @@ class MeasurementSetup:
             raise ShapeError(f"MeasurementSetup.instrument must be a (4, 4) frame, got {tuple(self.instrument.shape)}")
         if self.instrument is not None:
             _check_rigid("MeasurementSetup.instrument", self.instrument)
+        if self.kind == "fixed_point" and self.instrument is not None:
+            raise ValueError("MeasurementSetup: fixed-point data have no instrument (instrument must be None); the "
+                             "points are unknown and carry the base frame's gauge")
         if self.kind == "pose" and self.tool is not None and tuple(self.tool.shape) == (4, 4):
             _check_rigid("MeasurementSetup.tool", self.tool)
         if self.tool is not None and not bool(torch.isfinite(self.tool).all()):
@@ -127,7 +131,7 @@ class MeasurementSetup:
             shape = tuple(self.tool.shape)
             if want is not None and shape != want:
                 raise ShapeError(f"MeasurementSetup.tool for pose data must be a (4, 4) frame, got {shape}")
-            if want is None and (len(shape) != 2 or shape[1] != 3 or (self.kind == "point" and shape[0] != 1)):
+            if want is None and (len(shape) != 2 or shape[1] != 3 or (self.kind in ("point", "fixed_point") and shape[0] != 1)):
                 raise ShapeError(f"MeasurementSetup.tool for {self.kind} data must be (K, 3) points in the tip "
                                  f"frame (K = 1 for a point), got {shape}")
         if self.kind == "markers" and self.tool is None:

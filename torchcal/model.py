@@ -13,7 +13,10 @@
    pose in the instrument frame.
 
 The residual of a sample is ``prediction - measurement``: ``3 K`` rows of m for points, or
-``(p - p_meas, w * rot(R R_meas^T))`` for poses (``w = setup.rotation_weight`` m/rad). Jacobians
+``(p - p_meas, w * rot(R R_meas^T))`` for poses (``w = setup.rotation_weight`` m/rad). Fixed-point data
+(no instrument) measure nothing but which fixed point a sample's tool point sat at: ``measured`` is a
+:class:`~torchcal.fixed_points.FixedPoints`, the rows are the predicted tool points about their fixed
+points' means and the known distances' errors (``3 N + D`` rows). Jacobians
 come from the batched kernels of :mod:`torchcal.jacobian` (``"auto"``: twists for poses, the carried
 point's reverse passes for points; ``"twist"`` or ``"autograd"`` to force one); joint-space terms add their columns through the joint Jacobian, ``J_theta = J_q B(q)``.
 
@@ -32,6 +35,7 @@ from .errors import check_last_dim, check_names
 from .jacobian import joint_jacobian, orientation_error
 from . import _kernels as kernels
 from .kinematics import Chain
+from .fixed_points import FixedPoints
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup
 
 __all__ = ["CalibrationModel", "as_model"]
@@ -208,8 +212,8 @@ class CalibrationModel:
             context: per-sample measured scalars ``{name: (B, N) or (N,)}`` for terms that need them.
 
         Returns:
-            points ``(B, N, K, 3)`` m (point: K = 1), or frames ``(B, N, 4, 4)`` for pose data
-            (leading B dropped when neither input has it).
+            points ``(B, N, K, 3)`` m (point and fixed-point data: K = 1, in the base frame for the
+            latter), or frames ``(B, N, 4, 4)`` for pose data (leading B dropped when neither input has it).
         """
         squeeze = q.ndim == 2 and (x is None or x.ndim == 1)
         x = self.zeros(q.dtype) if x is None else x
@@ -237,9 +241,12 @@ class CalibrationModel:
                 out = out + d[:, :, None, :]
         return out[0] if squeeze else out
 
-    def residual(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor,
+    def residual(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor | FixedPoints,
                  context: dict | None = None) -> torch.Tensor:
-        """Prediction minus measurement, ``(B, N * rows_per_sample)`` m (module docstring)."""
+        """Prediction minus measurement, ``(B, N * rows_per_sample)`` m (module docstring); for fixed-point data
+        the ``(B, 3 N + D)`` rows of ``measured``, a :class:`~torchcal.fixed_points.FixedPoints`."""
+        if self.kind == "fixed_point":
+            return _fixed(measured).rows(self.predict(q, x, context)[..., 0, :])
         if self.kind == "pose":
             T = self.predict(q, x, context)
             return _pose_residual(T[..., :3, :3], T[..., :3, 3], measured, self.setup.rotation_weight)
@@ -257,6 +264,16 @@ class CalibrationModel:
             raise ValueError(f"method must be 'auto', 'twist' or 'autograd', got {method!r}")
         method = kernels.jacobian_method(method, self.kind == "pose")
         cols = list(range(self.n_params)) if cols is None else list(cols)
+        B, N = q.shape[:2]
+        if self.kind == "fixed_point":  # the predicted points and their Jacobian, then the fixed points' rows
+            fixed = _fixed(measured)
+            zeros = q.new_zeros(B, N, 1, 3)
+            p, J = self._point_rows_and_jacobian(q, x, zeros, cols, out_scale, context, method)
+            r, Jr = fixed.rows_and_jacobian(p.reshape(B, N, 3) / out_scale, J.reshape(B, N, 3, -1))
+            return out_scale * r, Jr
+        return self._point_rows_and_jacobian(q, x, measured, cols, out_scale, context, method)
+
+    def _point_rows_and_jacobian(self, q, x, measured, cols, out_scale, context, method):
         B, N = q.shape[:2]
         frame_idx, frame_pos, marker_pos, marker_idx, term_idx = self._layout
         qa = self.actual_joints(q, x, context).detach()
@@ -322,6 +339,13 @@ class CalibrationModel:
                     blocks[i] = Jt[..., term_idx.index(c)]
         J = torch.stack(blocks, -1).reshape(B, -1, len(cols))
         return r, J
+
+
+def _fixed(measured) -> FixedPoints:
+    if not isinstance(measured, FixedPoints):
+        raise TypeError(f"fixed-point data are measured by a FixedPoints (which sample sat at which fixed point, the "
+                        f"known distances), got {type(measured).__name__}")
+    return measured
 
 
 def _pose_residual(R, p, measured, w):

@@ -1,0 +1,223 @@
+"""Samples at fixed unknown points and known distances between them: calibration without an instrument.
+
+A ball on the flange seated in a socket, a touch probe on a reference sphere: nothing is measured but
+the joint readings, and what is known is only that the tool points of some samples coincide (sample
+``n`` sat at fixed point ``k(n)``) and that some pairs of fixed points lie a known distance apart (two
+sockets 50 mm apart). The fixed points are a nuisance parameter block, eliminated in closed form: for
+given robot parameters the least-squares position of point ``k`` is the mean ``m_k`` of its samples'
+predicted tool points (variable projection), so the residual rows of a problem are
+
+* ``p_n - m_k(n)`` (3 a sample, m): the predicted tool point about the mean of its fixed point;
+* ``w_ij (|m_i - m_j| - d_ij)`` (1 a known distance, m), ``w_ij`` the distance's weight.
+
+Both are exact functions of the predicted points ``p``, so their Jacobian is the same linear map of the
+points' Jacobian (``J_n - mean_k J``) plus the distance rows' ``w u^T (J_mi - J_mj)``, ``u`` the unit
+vector from ``m_j`` to ``m_i``.
+
+The default distance weight, ``sqrt(N_i + N_j)`` for ``N_i`` samples at point ``i``, makes a distance
+count as much as the mean squared spread of the samples of its two points -- the MUKCa objective
+``sum_placements [pooled variance + (|m0 - m1| - d)^2]`` (Franzese et al. 2025) up to one factor per
+placement.
+
+**Gauge.** The data say nothing about where the points are: every residual is unchanged by a rigid
+motion of all predicted points, so the robot's base frame (and, for a first joint turning about a base
+axis, its offset) is not observable. Translations cancel in ``p - m`` exactly; a rotation ``w`` moves
+the rows by ``w x (p_n - m_k)``, which vanishes only on consistent data. :meth:`FixedPoints.gauge_free`
+removes those three directions from the rows' Jacobian so that the identifiability analysis sees the
+columns of the base frame as exactly zero and names them (:func:`torchcal.identifiability.data_reduction`).
+Without a known distance the scale of the length errors is not observable either (shrinking the robot
+shrinks every spread).
+
+Batches: a :class:`FixedPoints` holds ``B`` problems (units of a fleet, cross-validation folds) padded to
+one sample count ``N``, point count ``K`` and distance count ``D``: ``point_id = -1`` marks a padding
+sample, ``pair_weight = 0`` a padding distance; padding contributes zero rows.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from .measurements import Measurements
+
+__all__ = ["FixedPoints", "consistency", "distance_errors"]
+
+
+@dataclass(frozen=True)
+class FixedPoints:
+    """Which fixed point each sample sat at, and the known distances, for ``B`` problems.
+
+    Attributes:
+        point_id: ``(B, N)`` long, the fixed point of each sample in ``0..K-1``; ``-1`` for padding.
+        pairs: ``(B, D, 2)`` long, the two points of each known distance.
+        distance: ``(B, D)`` the known distances, m.
+        pair_weight: ``(B, D)`` the weight of each distance row (0 for padding).
+        pair_valid: ``(B, D)`` bool, False for padding.
+        n_points: ``K``.
+    """
+
+    point_id: torch.Tensor
+    pairs: torch.Tensor
+    distance: torch.Tensor
+    pair_weight: torch.Tensor
+    pair_valid: torch.Tensor
+    n_points: int
+
+    @classmethod
+    def of(cls, data: Measurements | Sequence[Measurements], *, distance_weight: float | None = None,
+           dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> FixedPoints:
+        """The fixed points of one ``fixed_point`` data set (``B = 1``) or of several, padded into one batch.
+
+        Args:
+            data: :class:`~torchcal.measurements.Measurements` of kind ``"fixed_point"``, or a list of them.
+            distance_weight: weight of every distance row (a distance residual of 1 m counts as much as
+                ``distance_weight`` m of a sample's coordinate); default ``sqrt(N_i + N_j)`` (module
+                docstring).
+        """
+        sets = [data] if isinstance(data, Measurements) else list(data)
+        if not sets:
+            raise ValueError("FixedPoints.of: no data")
+        for d in sets:
+            if d.kind != "fixed_point":
+                raise ValueError(f"{d.source or 'data'}: {d.kind} data have no fixed points (kind 'fixed_point' "
+                                 "needed: samples at fixed unknown points)")
+        if distance_weight is not None and not float(distance_weight) >= 0:
+            raise ValueError(f"distance_weight must be >= 0, got {distance_weight}")
+        B = len(sets)
+        N = max(len(d) for d in sets)
+        K = max(max(d.n_points for d in sets), 1)
+        D = max(max(len(d.distances) for d in sets), 1)
+        pid = torch.full((B, N), -1, dtype=torch.long, device=device)
+        pairs = torch.zeros(B, D, 2, dtype=torch.long, device=device)
+        dist = torch.ones(B, D, dtype=dtype, device=device)
+        w = torch.zeros(B, D, dtype=dtype, device=device)
+        ok = torch.zeros(B, D, dtype=torch.bool, device=device)
+        for b, d in enumerate(sets):
+            pid[b, :len(d)] = d.point_id.to(device)
+            counts = torch.bincount(d.point_id.cpu(), minlength=K)
+            for i, (a, c, v) in enumerate(d.distances):
+                pairs[b, i] = torch.tensor([a, c])
+                dist[b, i] = float(v)
+                ok[b, i] = True
+                w[b, i] = (float(counts[a] + counts[c]) ** 0.5 if distance_weight is None else float(distance_weight))
+        return cls(pid, pairs, dist, w, ok, K)
+
+    @property
+    def batch(self) -> int:
+        return self.point_id.shape[0]
+
+    @property
+    def n_samples(self) -> int:
+        return self.point_id.shape[1]
+
+    @property
+    def n_distances(self) -> int:
+        return self.pairs.shape[1]
+
+    @property
+    def valid(self) -> torch.Tensor:
+        """``(B, N)`` bool: the samples that are not padding."""
+        return self.point_id >= 0
+
+    def select(self, sel) -> FixedPoints:
+        """The problems ``sel`` (a slice or an index tensor) of the batch."""
+        return FixedPoints(self.point_id[sel], self.pairs[sel], self.distance[sel], self.pair_weight[sel],
+                           self.pair_valid[sel], self.n_points)
+
+    def expand(self, B: int) -> FixedPoints:
+        """One problem's fixed points repeated for ``B`` problems (``B = 1`` batches only)."""
+        if self.batch == B:
+            return self
+        if self.batch != 1:
+            raise ValueError(f"FixedPoints of {self.batch} problems cannot serve {B}")
+        return FixedPoints(self.point_id.expand(B, -1), self.pairs.expand(B, -1, -1), self.distance.expand(B, -1),
+                           self.pair_weight.expand(B, -1), self.pair_valid.expand(B, -1), self.n_points)
+
+    # ---- the linear maps --------------------------------------------------------------------------
+    def _membership(self, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """``A (B, N, K)``: 1 where sample n sat at point k; ``M = A / counts``: the averaging map."""
+        k = torch.arange(self.n_points, device=self.point_id.device)
+        A = (self.point_id[..., None] == k).to(dtype)
+        return A, A / A.sum(1, keepdim=True).clamp_min(1.0)
+
+    def means(self, p: torch.Tensor) -> torch.Tensor:
+        """Mean predicted tool point of each fixed point, ``(B, K, 3)`` m, from ``p (B, N, 3)``."""
+        _, M = self._membership(p.dtype)
+        return torch.einsum("bnk,bnc->bkc", M, p)
+
+    def rows(self, p: torch.Tensor) -> torch.Tensor:
+        """The residual rows ``(B, 3 N + D)`` m of predicted tool points ``p (B, N, 3)`` m (module docstring):
+        the samples' ``p_n - m_k(n)`` (zero for padding), then the weighted distance errors."""
+        A, M = self._membership(p.dtype)
+        m = torch.einsum("bnk,bnc->bkc", M, p)
+        centred = (p - torch.einsum("bnk,bkc->bnc", A, m)) * self.valid[..., None].to(p.dtype)
+        return torch.cat([centred.flatten(1), self._distance_rows(m)], -1)
+
+    def _pair_delta(self, m: torch.Tensor) -> torch.Tensor:
+        idx = self.pairs.reshape(self.batch, -1)[..., None].expand(-1, -1, m.shape[-1])
+        g = torch.gather(m, 1, idx).reshape(self.batch, -1, 2, m.shape[-1])
+        return g[:, :, 0] - g[:, :, 1]
+
+    def _distance_rows(self, m: torch.Tensor) -> torch.Tensor:
+        delta = self._pair_delta(m)
+        return self.pair_weight.to(m.dtype) * (delta.norm(dim=-1) - self.distance.to(m.dtype))
+
+    def rows_and_jacobian(self, p: torch.Tensor, J: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows ``(B, 3 N + D)`` and their Jacobian ``(B, 3 N + D, P)`` from the predicted points ``p (B, N, 3)``
+        and their Jacobian ``J (B, N, 3, P)`` (both in the caller's units: rows scale with ``p``)."""
+        B, N, _, P = J.shape
+        A, M = self._membership(p.dtype)
+        m = torch.einsum("bnk,bnc->bkc", M, p)
+        valid = self.valid.to(p.dtype)
+        centred = (p - torch.einsum("bnk,bkc->bnc", A, m)) * valid[..., None]
+        Jm = torch.einsum("bnk,bncp->bkcp", M, J)
+        Jc = (J - torch.einsum("bnk,bkcp->bncp", A, Jm)) * valid[..., None, None]
+        delta = self._pair_delta(m)
+        dist = delta.norm(dim=-1, keepdim=True)
+        u = delta / dist.clamp_min(torch.finfo(p.dtype).tiny)
+        Jdelta = self._pair_delta(Jm.reshape(B, self.n_points, 3 * P)).reshape(B, -1, 3, P)
+        w = self.pair_weight.to(p.dtype)
+        Jd = w[..., None] * torch.einsum("bdc,bdcp->bdp", u, Jdelta)
+        r = torch.cat([centred.flatten(1), w * (dist[..., 0] - self.distance.to(p.dtype))], -1)
+        return r, torch.cat([Jc.reshape(B, 3 * N, P), Jd], 1)
+
+    def gauge_free(self, p: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
+        """The rows' Jacobian ``(B, 3 N + D, P)`` (of :meth:`rows_and_jacobian`) with the rotations of all
+        points removed from its sample rows (module docstring: the directions ``w x (p_n - m_k)``, which
+        vanish on consistent data); the distance rows do not see a rigid motion at all."""
+        B, N = p.shape[:2]
+        A, M = self._membership(p.dtype)
+        c = (p - torch.einsum("bnk,bkc->bnc", A, torch.einsum("bnk,bnc->bkc", M, p))) * self.valid[..., None].to(p.dtype)
+        e = torch.eye(3, dtype=p.dtype, device=p.device)
+        G = torch.linalg.cross(e[None, None].expand(B, N, 3, 3), c[:, :, None, :].expand(B, N, 3, 3))  # (B,N,axis,3)
+        G = G.permute(0, 1, 3, 2).reshape(B, 3 * N, 3)
+        Q, R = torch.linalg.qr(G)
+        keep = (R.diagonal(dim1=-2, dim2=-1).abs() > 1e-12 * R.diagonal(dim1=-2, dim2=-1).abs().amax(-1, keepdim=True))
+        Q = Q * keep[:, None, :].to(Q.dtype)
+        Js = J[:, :3 * N]
+        Js = Js - Q @ (Q.transpose(-1, -2) @ Js)
+        return torch.cat([Js, J[:, 3 * N:]], 1)
+
+
+def consistency(p: torch.Tensor, fixed: FixedPoints) -> tuple[torch.Tensor, torch.Tensor]:
+    """How well predicted tool points ``p (B, N, 3)`` m agree at each fixed point: per point the RMS
+    distance of its samples to their mean ``(B, K)`` m (NaN for a point without samples), and the pooled
+    RMS over all samples ``(B,)`` m (the MUKCa ``sigma``: ``sqrt(sum_k N_k var_k / sum_k N_k)``)."""
+    A, M = fixed._membership(p.dtype)
+    m = torch.einsum("bnk,bnc->bkc", M, p)
+    d2 = ((p - torch.einsum("bnk,bkc->bnc", A, m)) ** 2).sum(-1) * fixed.valid.to(p.dtype)  # (B, N)
+    counts = A.sum(1)
+    per_point = (torch.einsum("bnk,bn->bk", A, d2) / counts.clamp_min(1.0)).sqrt()
+    per_point = torch.where(counts > 0, per_point, torch.full_like(per_point, float("nan")))
+    pooled = (d2.sum(-1) / fixed.valid.sum(-1).clamp_min(1).to(p.dtype)).sqrt()
+    return per_point, pooled
+
+
+def distance_errors(p: torch.Tensor, fixed: FixedPoints) -> torch.Tensor:
+    """``|m_i - m_j| - d_ij`` of every known distance, m, ``(B, D)`` (signed; NaN for padding), from predicted
+    tool points ``p (B, N, 3)`` m."""
+    m = fixed.means(p)
+    err = fixed._pair_delta(m).norm(dim=-1) - fixed.distance.to(p.dtype)
+    return torch.where(fixed.pair_valid, err, torch.full_like(err, float("nan")))
