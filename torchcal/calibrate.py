@@ -509,6 +509,8 @@ def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validat
         if tool.shape != (1, 3):
             raise ValueError(f"tool for fixed-point data is the tool point, (1, 3) m in the tip frame, got "
                              f"shape {tuple(tool.shape)}")
+    elif not any(link.name == "tool" for link in chain.links):  # the tip's origin, with its errors
+        tool = torch.zeros(1, 3, dtype=q.dtype)
     setup = MeasurementSetup("fixed_point", None, tool)
     m = build_model(chain, setup, model)
     fixed = FixedPoints.of(data, distance_weight=distance_weight, dtype=q.dtype, device=q.device)

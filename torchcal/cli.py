@@ -10,6 +10,7 @@ import sys
 import warnings as warnings_module
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 __all__ = ["main"]
 
@@ -610,6 +611,9 @@ def _data_spec(spec: str, option: str | None = None) -> str:
     return f"csv:{spec}"
 
 
+FOLDER_FORMATS = ("mukca",)  # formats whose data set is a folder, not a file
+
+
 def _read_data(option: str, spec: str, warnings: list | None = None):
     """Measurements of ``spec`` (``FORMAT:PATH``), refused right after reading when they hold NaN/Inf
     (naming the file and rows) and when the file is missing or empty. What the reader warns about
@@ -621,11 +625,15 @@ def _read_data(option: str, spec: str, warnings: list | None = None):
     from .measurements import DataWarning
 
     spec = _data_spec(spec, option)
-    path = spec.partition(":")[2]
-    try:
-        _check_nonempty(path, "a header and one row per sample")
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{option} {path}: no such file") from None
+    fmt, _, path = spec.partition(":")
+    if fmt in FOLDER_FORMATS:
+        if not Path(path).is_dir():
+            raise FileNotFoundError(f"{option} {path}: no such folder (a {fmt} data set is a folder)")
+    else:
+        try:
+            _check_nonempty(path, "a header and one row per sample")
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{option} {path}: no such file") from None
     with warnings_module.catch_warnings(record=True) as caught:
         warnings_module.simplefilter("always", DataWarning)
         data = readers.read_measurements(spec)
@@ -779,7 +787,7 @@ def _calibration_result(args, inp: _CalibrateInputs, cal, rep) -> dict:
     """RESULT.json of a finished fit (the evaluations are added as they are computed)."""
     m, data = cal.model, inp.data
     warnings = inp.warnings + list(cal.warnings)
-    M = len(data) * m.setup.rows_per_sample
+    M = cal.dof + len(cal.params)
     if cal.dof <= 0:
         warnings.append(f"{M} equations for {len(cal.params)} parameters: no degrees of freedom left, the "
                         "standard deviations are meaningless; measure more poses")
@@ -809,8 +817,38 @@ def _calibration_result(args, inp: _CalibrateInputs, cal, rep) -> dict:
         "outliers": {"rows": list(cal.outliers), "rule": "residual > median + 5 x 1.4826 MAD"},
         "warnings": warnings,
         "identifiability": rep.to_dict(),
+        "fixed_points": _fixed_point_summary(cal) if data.kind == "fixed_point" else None,
         "evaluations": [],
     }
+
+
+def _fixed_point_summary(cal) -> dict:
+    """RESULT.json's ``fixed_points``: what fixed-point data held and what they could not tell."""
+    d = cal.data
+    return {"n_points": d.n_points, "n_distances": len(d.distances),
+            "distances_mm": [{"a": d.point_labels[i], "b": d.point_labels[j], "distance_mm": v * 1e3}
+                             for i, j, v in d.distances],
+            "unobserved": list(cal.reduction.unobserved) if cal.reduction is not None else [],
+            "note": "the fixed points are eliminated (never robot parameters); 'unobserved' parameters move "
+                    "nothing the data see (the base frame's gauge) and keep their nominal values"}
+
+
+@dataclass(frozen=True)
+class _FitReport:
+    """The identifiability of a fit where no second analysis on the data exists (fixed-point data): the
+    fit's own scaled condition number and rank, and the reduction."""
+
+    cond_scaled: float
+    fields: dict
+
+    def to_dict(self) -> dict:
+        return {"cond_scaled": self.cond_scaled, **self.fields}
+
+
+def _fit_report(cal) -> _FitReport:
+    cond = float(cal.fit.cond_scaled[0])
+    red = cal.reduction.to_dict() if cal.reduction is not None else {}
+    return _FitReport(cond, {"rank": int(cal.fit.rank[0]), "scaling": "jac", "reduction": red})
 
 
 def _predicted_csv(m, q, x) -> str:
@@ -831,6 +869,10 @@ def _predicted_csv(m, q, x) -> str:
 
 
 def _cmd_calibrate(args) -> int:
+    from dataclasses import replace
+
+    import torch
+
     from .calibrate import calibrate, joint_readings
     from .evaluate import evaluate
     from .identifiability import identifiability
@@ -843,7 +885,8 @@ def _cmd_calibrate(args) -> int:
                         check_readings=inp.check_readings)
     inp.warnings += [str(w.message) for w in caught if str(w.message) not in cal.warnings]
     m = cal.model
-    rep = identifiability(m, joint_readings(inp.chain, inp.data), cal.params, errors=cal.x, scaling="jac")
+    rep = _fit_report(cal) if inp.data.kind == "fixed_point" else \
+        identifiability(m, joint_readings(inp.chain, inp.data), cal.params, errors=cal.x, scaling="jac")
     result = _calibration_result(args, inp, cal, rep)
     failed = _write_outputs([("--out", args.out, json.dumps(result, indent=1))])  # the fit is safe from here on
     if failed:
@@ -858,6 +901,10 @@ def _cmd_calibrate(args) -> int:
             failed_evals.append(f"--evaluate {ev_data.source}: {exc}")
             continue
         entry = ev.summary()
+        if ev_data.kind == "fixed_point":  # before calibration: the nominal robot on the same data
+            before = evaluate(replace(cal, x=torch.zeros_like(cal.x)), ev_data).summary()
+            entry["nominal"] = {k: before[k] for k in ("consistency_rms_mm", "consistency_max_mm", "distance_error_mm",
+                                                       "distance_max_mm")}
         if ev_data.kind == "markers":  # each point of the body, in the file's order (e.g. BL, BR, TR, TL)
             entry["per_point_rms_mm"] = [float(c) * 1e3 for c in ev.position_error.pow(2).mean(0).sqrt()]
         result["evaluations"].append(entry)
@@ -886,6 +933,13 @@ def _cmd_calibrate(args) -> int:
         print(f"  regularisation: prior weight {cal.regularization:g} chosen by {on}")
     for e in result["evaluations"]:
         if "error" in e:
+            continue
+        if "consistency_rms_mm" in e:
+            d = e["distance_error_mm"]
+            n = e["nominal"]
+            print(f"  {e['path']}: per-point consistency rms {n['consistency_rms_mm']:.3f} -> "
+                  f"{e['consistency_rms_mm']:.3f} mm (worst point {e['consistency_max_mm']:.3f}), distance error " +
+                  ("-" if d is None else f"{n['distance_error_mm']:.3f} -> {d:.3f} mm"))
             continue
         print(f"  {e['path']}{' (re-registered)' if e['reregistered'] else ''}: mean {e['position_mean_mm']:.3f} mm, "
               f"rms {e['position_rms_mm']:.3f}, max {e['position_max_mm']:.3f}" +
