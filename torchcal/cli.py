@@ -868,7 +868,108 @@ def _predicted_csv(m, q, x) -> str:
     return buf.getvalue()
 
 
+def _fleet_specs(specs: Sequence[str]) -> list[str]:
+    """The units of ``--data`` given once per unit, or once as a ``mukca:`` folder of units."""
+    from .readers.mukca import unit_folders
+
+    if len(specs) == 1:
+        fmt, _, path = _data_spec(specs[0], "--data").partition(":")
+        if fmt == "mukca" and Path(path).is_dir() and not any(Path(path).glob("hole_*.csv")) and \
+                not any(p.is_dir() and any(p.glob("hole_*.csv")) for p in Path(path).iterdir()):
+            return [f"mukca:{u}" for u in unit_folders(path)]
+    return list(specs)
+
+
 def _cmd_calibrate(args) -> int:
+    specs = _fleet_specs(args.data)
+    if len(specs) > 1:
+        return _cmd_calibrate_fleet(args, specs)
+    args.data = specs[0]
+    return _cmd_calibrate_unit(args)
+
+
+def _cmd_calibrate_fleet(args, specs: list[str]) -> int:
+    """``calibrate`` of several units of one robot from fixed-point data, in one batch (:mod:`torchcal.fleet`)."""
+    from .calibrate import joint_readings
+    from .evaluate import evaluate
+    from .fleet import calibrate_fleet
+
+    given = {"--validate": args.validate, "--evaluate": args.evaluate, "--predict": args.predict,
+             "--robust": args.robust, "--drift": args.drift, "--marker-mm": args.marker_mm,
+             "--regularization": args.regularization}
+    bad = [k for k, v in given.items() if v]
+    if bad:
+        raise ValueError(f"{', '.join(bad)}: not supported for a fleet ({len(specs)} units); calibrate one unit "
+                         "with them, or the fleet without")
+    if args.model not in ("offsets", "geometric", "physical"):
+        raise ValueError(f"--model {args.model}: a fleet takes offsets, geometric or physical")
+    check_output_path("--out", args.out)
+    if args.urdf_out and Path(args.urdf_out).exists() and not Path(args.urdf_out).is_dir():
+        raise ValueError(f"--urdf-out {args.urdf_out}: a fleet writes one URDF per unit into a folder; this is a file")
+    _check_robot_file(args)
+    chain = _chain_for_data(args)
+    warnings: list = []
+    units = [_read_data("--data", spec, warnings) for spec in specs]
+    for spec, d in zip(specs, units):
+        if d.kind != "fixed_point":
+            raise ValueError(f"--data {spec}: {d.kind} data; a fleet is calibrated from fixed-point data (mukca, or a "
+                             "CSV with a point_id column), whose units share no instrument frame")
+        joint_readings(chain, d)
+    names = _unit_names(specs)
+    fl = calibrate_fleet(chain, units, args.model, names=names, prior=args.fleet_prior, max_iter=args.max_iter)
+    table = fl.table()
+    result = {"robot": args.robot, "model": args.model, "data": specs, "fleet_prior": fl.prior,
+              "success": all(u.success for u in fl.units), "units": [], "parameters": table.to_dict("records"),
+              "varying": sorted(set(table.parameter[table.varies == True])),  # noqa: E712 (None: unknown)
+              "warnings": warnings}
+    for name, spec, cal, w in zip(names, specs, fl.units, fl.prior_weight.tolist()):
+        summ = evaluate(cal, cal.data).summary()
+        result["units"].append({
+            "name": name, "data": spec, "n_samples": len(cal.data), "n_params": len(cal.params),
+            "success": bool(cal.success), "status": str(cal.fit.solver.messages[0]),
+            "n_iter": int(cal.fit.solver.n_iter[0]), "rms_residual_mm": float(cal.fit.rms_residual[0]) * 1e3,
+            "prior_weight": w, "consistency_rms_mm": summ["consistency_rms_mm"],
+            "distance_error_mm": summ["distance_error_mm"], "warnings": list(cal.warnings),
+            "params": [{"name": n, "value": v, "sd": None if sd != sd else sd} for n, v, sd in
+                       zip(cal.params, cal.x[[cal.model.names.index(n) for n in cal.params]].tolist(), cal.sd.tolist())],
+            "unobserved": list(cal.reduction.unobserved)})
+    outputs = [("--out", args.out, json.dumps(result, indent=1))]
+    if args.urdf_out:
+        from .builders import export_urdf
+
+        Path(args.urdf_out).mkdir(parents=True, exist_ok=True)
+        for name, cal, entry in zip(names, fl.units, result["units"]):
+            path = str(Path(args.urdf_out) / f"{name}.urdf")
+            urdf = export_urdf(cal.model, cal.x)
+            entry["urdf"] = {"path": path, "tool_links": list(urdf.tool_links), "not_exported": list(urdf.not_exported)}
+            outputs.append(("--urdf-out", path, urdf.text))
+        outputs[0] = ("--out", args.out, json.dumps(result, indent=1))
+    failed = _write_outputs(outputs)
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"fleet of {len(units)} ({args.model}{', shared prior' if fl.prior else ''}): wrote {args.out}")
+    for e in result["units"]:
+        print(f"  {e['name']}: {e['n_params']} parameters from {e['n_samples']} samples, consistency rms "
+              f"{e['consistency_rms_mm']:.3f} mm, distance error {e['distance_error_mm']:.3f} mm; {e['status']}")
+    if result["varying"]:
+        print(f"  varying between the units (spread > 2 x their own sd): {', '.join(result['varying'])}")
+    for f in failed:
+        print(f"torchcal calibrate: error: could not write {f}", file=sys.stderr)
+    return 2 if failed else (0 if result["success"] else 1)
+
+
+def _unit_names(specs: Sequence[str]) -> list[str]:
+    """Unit names from the data paths (the last path part), made unique with a counter where two agree."""
+    names = [Path(s.partition(":")[2] if ":" in s else s).stem or f"unit{i + 1}" for i, s in enumerate(specs)]
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        seen[n] = seen.get(n, 0) + 1
+        out.append(n if names.count(n) == 1 else f"{n}_{seen[n]}")
+    return out
+
+
+def _cmd_calibrate_unit(args) -> int:
     from dataclasses import replace
 
     import torch
@@ -1278,8 +1379,15 @@ def _parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_campaign)
 
     p = sub.add_parser("calibrate", help="calibrate your robot from measured data (points, marker bodies, 6D poses)")
-    p.add_argument("--data", required=True, help="FORMAT:PATH with FORMAT csv, ipa (UR10 laser tracker) or mocap "
-                   "(TIAGo motion capture); a bare path is torchcal's CSV (q1_deg..qn_deg,x_mm,y_mm,z_mm)")
+    p.add_argument("--data", required=True, action="append",
+                   help="FORMAT:PATH with FORMAT csv, ipa (UR10 laser tracker), mocap (TIAGo motion capture) or "
+                   "mukca (a ball in sockets, no instrument: a placement folder, a unit's folder of placements, or "
+                   "a folder of units = a fleet); a bare path is torchcal's CSV (q1_deg..qn_deg,x_mm,y_mm,z_mm). "
+                   "Given once per unit (fixed-point data of one robot model), the units are calibrated as a fleet "
+                   "in one batch")
+    p.add_argument("--fleet-prior", dest="fleet_prior", action="store_true",
+                   help="a fleet: draw each unit toward the other units' mean, the weight chosen by cross-validation "
+                   "over its placements (empirical Bayes)")
     p.add_argument("--model", default="geometric", choices=("registration", "offsets", "geometric", "physical", "hybrid"),
                    help="registration | offsets | geometric (default) | physical | hybrid (+ learned terms where CV says they pay)")
     p.add_argument("--validate", help="FORMAT:PATH of held-out data to choose the regularisation on: turns on "

@@ -11,7 +11,7 @@ returns is SI: parameters in m and rad, costs ``0.5 |r|^2`` in m^2, residuals in
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, is_dataclass, replace
 
 import torch
 
@@ -69,6 +69,29 @@ class IdentificationResult:
     @property
     def success(self) -> torch.Tensor:
         return self.solver.success
+
+    def problem(self, b: int) -> IdentificationResult:
+        """Problem ``b`` of the batch as a result of one problem (every per-problem field with ``B = 1``)."""
+        B = self.x.shape[0]
+        if not -B <= b < B:
+            raise IndexError(f"problem {b} of a batch of {B}")
+        return _take(self, b % B, B)
+
+
+def _take(obj, b: int, B: int):
+    """``obj`` (a result dataclass) with every per-problem field -- tensors and tuples of length ``B`` -- cut to
+    problem ``b``; nested result dataclasses likewise."""
+    out = {}
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, torch.Tensor) and v.ndim and v.shape[0] == B:
+            v = v[b:b + 1]
+        elif isinstance(v, tuple) and len(v) == B and f.name not in ("params",):
+            v = (v[b],)
+        elif is_dataclass(v) and not isinstance(v, CalibrationModel):
+            v = _take(v, b, B)
+        out[f.name] = v
+    return replace(obj, **out)
 
 
 def _full_errors(errors0: torch.Tensor, idx: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

@@ -31,7 +31,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -230,7 +230,6 @@ class RealCalibrationCondition:
             "validation", "points")}}
 
     def _read(self, spec):
-        from dataclasses import replace
 
         fmt, _, path = spec.partition(":")
         data = _read_cached(f"{fmt}:{repository_root() / path}")
@@ -282,6 +281,93 @@ class RealCalibrationCondition:
                     summ["point1_rms_mm"] = float(ev.position_error[:, 0].pow(2).mean().sqrt()) * 1e3
                 for metric, value in summ.items():
                     rows.append({**base, "eval": name, "reregistered": rereg, "metric": metric, "value": value})
+        return pd.DataFrame(rows), None
+
+
+@dataclass(frozen=True)
+class FixedPointCondition:
+    """Calibrations from data with no instrument (``mukca:`` unit folders of the repository: a ball in two
+    sockets, :mod:`torchcal.fixed_points`), judged on placements not used for the fit.
+
+    ``protocol``: ``"leave_one_out"`` (each placement held out in turn, trained on the others) or
+    ``"train_on"`` (trained on the placements ``train_on``, judged on each of the others). ``exclude``
+    drops placements before anything. With ``fleet`` (more ``mukca:`` unit folders of the same robot) the
+    first unit is calibrated in one batch with them (:func:`torchcal.fleet.calibrate_fleet`), with the shared
+    prior when ``prior``. Rows: ``unit, model, protocol, train, eval, stage`` (``nominal`` / ``calibrated``),
+    ``metric`` (``consistency_rms_mm``, ``distance_error_mm``, ``mean_abs_error_mm``), ``value``, ``n_params``,
+    ``fit_s``.
+    """
+
+    labels: dict
+    robot: str
+    tip: str
+    unit: str
+    models: tuple = ("offsets", "geometric", "physical")
+    protocol: str = "leave_one_out"
+    train_on: tuple = ()
+    exclude: tuple = ()
+    fleet: tuple = ()
+    prior: bool = False
+
+    def to_dict(self):
+        return {"kind": "fixed_point", **{k: getattr(self, k) for k in (
+            "labels", "robot", "tip", "unit", "models", "protocol", "train_on", "exclude", "fleet", "prior")}}
+
+    def _read(self, spec):
+        from .readers.mukca import select_placements
+
+        fmt, _, path = spec.partition(":")
+        data = _read_cached(f"{fmt}:{repository_root() / path}")
+        return select_placements(data, self.exclude, exclude=True) if self.exclude else data
+
+    def _splits(self, data):
+        from .readers.mukca import placements, select_placements
+
+        names = placements(data)
+        if self.protocol == "leave_one_out":
+            return [(f"all but {p}", select_placements(data, p, exclude=True), [(p, select_placements(data, p))])
+                    for p in names]
+        held = [p for p in names if p not in self.train_on]
+        return [("+".join(self.train_on), select_placements(data, self.train_on),
+                 [(p, select_placements(data, p)) for p in held])]
+
+    def _fit(self, chain, train, model, others):
+        from .calibrate import calibrate
+        from .fleet import calibrate_fleet
+
+        if not self.fleet:
+            return calibrate(chain, train, model, check_readings=False)
+        return calibrate_fleet(chain, [train, *others], model, prior=self.prior).units[0]
+
+    def run(self):
+        import pandas as pd
+        import torch
+
+        from .evaluate import evaluate
+
+        kind, _, path = self.robot.partition(":")
+        chain = _robot_cached(f"{kind}:{repository_root() / path}", self.tip)
+        data = self._read(self.unit)
+        others = [_read_cached(f"{f.partition(':')[0]}:{repository_root() / f.partition(':')[2]}") for f in self.fleet]
+        rows = []
+        unit = Path(self.unit.partition(":")[2]).name
+        for model in self.models:
+            for train_name, train, held in self._splits(data):
+                t0 = time.perf_counter()
+                cal = self._fit(chain, train, model, others)
+                fit_s = time.perf_counter() - t0
+                base = {**self.labels, "unit": unit, "model": model, "protocol": self.protocol, "train": train_name,
+                        "fleet": "+".join(Path(f.partition(":")[2]).name for f in self.fleet), "prior": self.prior,
+                        "n_params": len(cal.params), "fit_s": fit_s, "success": bool(cal.success)}
+                nominal = replace(cal, x=torch.zeros_like(cal.x))
+                for eval_name, d in held:
+                    for stage, c in (("nominal", nominal), ("calibrated", cal)):
+                        summ = evaluate(c, d).summary()
+                        for metric, key in (("consistency_rms_mm", "consistency_rms_mm"),
+                                            ("distance_error_mm", "distance_error_mm"),
+                                            ("mean_abs_error_mm", "position_mean_mm")):
+                            rows.append({**base, "eval": eval_name, "stage": stage, "metric": metric,
+                                         "value": summ[key]})
         return pd.DataFrame(rows), None
 
 
