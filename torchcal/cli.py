@@ -829,8 +829,10 @@ def _fixed_point_summary(cal) -> dict:
             "distances_mm": [{"a": d.point_labels[i], "b": d.point_labels[j], "distance_mm": v * 1e3}
                              for i, j, v in d.distances],
             "unobserved": list(cal.reduction.unobserved) if cal.reduction is not None else [],
+            "negligible": list(cal.reduction.negligible) if cal.reduction is not None else [],
             "note": "the fixed points are eliminated (never robot parameters); 'unobserved' parameters move "
-                    "nothing the data see (the base frame's gauge) and keep their nominal values"}
+                    "nothing the data see (the base frame's gauge), 'negligible' ones by less than 1e-4 of the "
+                    "strongest; both keep their nominal values"}
 
 
 @dataclass(frozen=True)
@@ -932,7 +934,7 @@ def _cmd_calibrate_fleet(args, specs: list[str]) -> int:
             "distance_error_mm": summ["distance_error_mm"], "warnings": list(cal.warnings),
             "params": [{"name": n, "value": v, "sd": None if sd != sd else sd} for n, v, sd in
                        zip(cal.params, cal.x[[cal.model.names.index(n) for n in cal.params]].tolist(), cal.sd.tolist())],
-            "unobserved": list(cal.reduction.unobserved)})
+            "unobserved": list(cal.reduction.unobserved), "negligible": list(cal.reduction.negligible)})
     outputs = [("--out", args.out, json.dumps(result, indent=1))]
     if args.urdf_out:
         from .builders import export_urdf

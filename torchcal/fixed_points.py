@@ -98,6 +98,10 @@ class FixedPoints:
             pid[b, :len(d)] = d.point_id.to(device)
             counts = torch.bincount(d.point_id.cpu(), minlength=K)
             for i, (a, c, v) in enumerate(d.distances):
+                if not (counts[a] and counts[c]):
+                    empty = d.point_labels[a] if not counts[a] else d.point_labels[c]
+                    raise ValueError(f"{d.source or 'data'}: the distance between {d.point_labels[a]!r} and "
+                                     f"{d.point_labels[c]!r} names point {empty!r}, which no sample sat at")
                 pairs[b, i] = torch.tensor([a, c])
                 dist[b, i] = float(v)
                 ok[b, i] = True
@@ -136,24 +140,36 @@ class FixedPoints:
                            self.pair_weight.expand(B, -1), self.pair_valid.expand(B, -1), self.n_points)
 
     # ---- the linear maps --------------------------------------------------------------------------
-    def _membership(self, dtype) -> tuple[torch.Tensor, torch.Tensor]:
-        """``A (B, N, K)``: 1 where sample n sat at point k; ``M = A / counts``: the averaging map."""
-        k = torch.arange(self.n_points, device=self.point_id.device)
-        A = (self.point_id[..., None] == k).to(dtype)
-        return A, A / A.sum(1, keepdim=True).clamp_min(1.0)
+    def counts(self, dtype=torch.float64) -> torch.Tensor:
+        """Samples at each fixed point, ``(B, K)``."""
+        ones = self.valid.to(dtype)
+        return ones.new_zeros(self.batch, self.n_points).scatter_add_(1, self.point_id.clamp_min(0), ones)
+
+    def _group_mean(self, v: torch.Tensor) -> torch.Tensor:
+        """Mean over each fixed point's samples of ``v (B, N, F)``, ``(B, K, F)`` (0 for a point without samples)."""
+        F = v.shape[-1]
+        idx = self.point_id.clamp_min(0)[..., None].expand(-1, -1, F)
+        w = self.valid.to(v.dtype)[..., None]
+        total = v.new_zeros(self.batch, self.n_points, F).scatter_add_(1, idx, v * w)
+        return total / self.counts(v.dtype).clamp_min(1.0)[..., None]
+
+    def _at_samples(self, m: torch.Tensor) -> torch.Tensor:
+        """``m (B, K, F)`` at each sample's fixed point, ``(B, N, F)`` (0 for padding)."""
+        idx = self.point_id.clamp_min(0)[..., None].expand(-1, -1, m.shape[-1])
+        return torch.gather(m, 1, idx) * self.valid.to(m.dtype)[..., None]
 
     def means(self, p: torch.Tensor) -> torch.Tensor:
         """Mean predicted tool point of each fixed point, ``(B, K, 3)`` m, from ``p (B, N, 3)``."""
-        _, M = self._membership(p.dtype)
-        return torch.einsum("bnk,bnc->bkc", M, p)
+        return self._group_mean(p)
+
+    def centred(self, p: torch.Tensor) -> torch.Tensor:
+        """``p_n - m_k(n)`` ``(B, N, 3)`` m (0 for padding)."""
+        return (p - self._at_samples(self._group_mean(p))) * self.valid.to(p.dtype)[..., None]
 
     def rows(self, p: torch.Tensor) -> torch.Tensor:
         """The residual rows ``(B, 3 N + D)`` m of predicted tool points ``p (B, N, 3)`` m (module docstring):
         the samples' ``p_n - m_k(n)`` (zero for padding), then the weighted distance errors."""
-        A, M = self._membership(p.dtype)
-        m = torch.einsum("bnk,bnc->bkc", M, p)
-        centred = (p - torch.einsum("bnk,bkc->bnc", A, m)) * self.valid[..., None].to(p.dtype)
-        return torch.cat([centred.flatten(1), self._distance_rows(m)], -1)
+        return torch.cat([self.centred(p).flatten(1), self._distance_rows(self._group_mean(p))], -1)
 
     def _pair_delta(self, m: torch.Tensor) -> torch.Tensor:
         idx = self.pairs.reshape(self.batch, -1)[..., None].expand(-1, -1, m.shape[-1])
@@ -168,19 +184,17 @@ class FixedPoints:
         """Rows ``(B, 3 N + D)`` and their Jacobian ``(B, 3 N + D, P)`` from the predicted points ``p (B, N, 3)``
         and their Jacobian ``J (B, N, 3, P)`` (both in the caller's units: rows scale with ``p``)."""
         B, N, _, P = J.shape
-        A, M = self._membership(p.dtype)
-        m = torch.einsum("bnk,bnc->bkc", M, p)
-        valid = self.valid.to(p.dtype)
-        centred = (p - torch.einsum("bnk,bkc->bnc", A, m)) * valid[..., None]
-        Jm = torch.einsum("bnk,bncp->bkcp", M, J)
-        Jc = (J - torch.einsum("bnk,bkcp->bncp", A, Jm)) * valid[..., None, None]
+        m = self._group_mean(p)
+        Jf = J.reshape(B, N, 3 * P)
+        Jm = self._group_mean(Jf)  # (B, K, 3 P)
+        Jc = (Jf - self._at_samples(Jm)) * self.valid.to(p.dtype)[..., None]
         delta = self._pair_delta(m)
         dist = delta.norm(dim=-1, keepdim=True)
         u = delta / dist.clamp_min(torch.finfo(p.dtype).tiny)
-        Jdelta = self._pair_delta(Jm.reshape(B, self.n_points, 3 * P)).reshape(B, -1, 3, P)
+        Jdelta = self._pair_delta(Jm).reshape(B, -1, 3, P)
         w = self.pair_weight.to(p.dtype)
-        Jd = w[..., None] * torch.einsum("bdc,bdcp->bdp", u, Jdelta)
-        r = torch.cat([centred.flatten(1), w * (dist[..., 0] - self.distance.to(p.dtype))], -1)
+        Jd = w[..., None] * (u[..., None] * Jdelta).sum(-2)
+        r = torch.cat([self.centred(p).flatten(1), w * (dist[..., 0] - self.distance.to(p.dtype))], -1)
         return r, torch.cat([Jc.reshape(B, 3 * N, P), Jd], 1)
 
     def gauge_free(self, p: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
@@ -188,8 +202,7 @@ class FixedPoints:
         points removed from its sample rows (module docstring: the directions ``w x (p_n - m_k)``, which
         vanish on consistent data); the distance rows do not see a rigid motion at all."""
         B, N = p.shape[:2]
-        A, M = self._membership(p.dtype)
-        c = (p - torch.einsum("bnk,bkc->bnc", A, torch.einsum("bnk,bnc->bkc", M, p))) * self.valid[..., None].to(p.dtype)
+        c = self.centred(p)
         e = torch.eye(3, dtype=p.dtype, device=p.device)
         G = torch.linalg.cross(e[None, None].expand(B, N, 3, 3), c[:, :, None, :].expand(B, N, 3, 3))  # (B,N,axis,3)
         G = G.permute(0, 1, 3, 2).reshape(B, 3 * N, 3)
@@ -205,13 +218,11 @@ def consistency(p: torch.Tensor, fixed: FixedPoints) -> tuple[torch.Tensor, torc
     """How well predicted tool points ``p (B, N, 3)`` m agree at each fixed point: per point the RMS
     distance of its samples to their mean ``(B, K)`` m (NaN for a point without samples), and the pooled
     RMS over all samples ``(B,)`` m (the MUKCa ``sigma``: ``sqrt(sum_k N_k var_k / sum_k N_k)``)."""
-    A, M = fixed._membership(p.dtype)
-    m = torch.einsum("bnk,bnc->bkc", M, p)
-    d2 = ((p - torch.einsum("bnk,bkc->bnc", A, m)) ** 2).sum(-1) * fixed.valid.to(p.dtype)  # (B, N)
-    counts = A.sum(1)
-    per_point = (torch.einsum("bnk,bn->bk", A, d2) / counts.clamp_min(1.0)).sqrt()
+    d2 = fixed.centred(p).pow(2).sum(-1, keepdim=True)  # (B, N, 1)
+    counts = fixed.counts(p.dtype)
+    per_point = fixed._group_mean(d2)[..., 0].sqrt()
     per_point = torch.where(counts > 0, per_point, torch.full_like(per_point, float("nan")))
-    pooled = (d2.sum(-1) / fixed.valid.sum(-1).clamp_min(1).to(p.dtype)).sqrt()
+    pooled = (d2[..., 0].sum(-1) / fixed.valid.sum(-1).clamp_min(1).to(p.dtype)).sqrt()
     return per_point, pooled
 
 

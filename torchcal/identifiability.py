@@ -63,6 +63,7 @@ __all__ = [
 ]
 
 SCALINGS = ("extreme", "jac", "none")
+UNOBSERVED_RTOL = 1e-9  # a column below this fraction of the strongest is zero to rounding: not observed at all
 _TIE = 1e-3
 
 
@@ -85,7 +86,7 @@ def sample_jacobian(model, q: torch.Tensor, params: Sequence[str] | None = None,
         context: the samples' measured scalars ``{name: (N,)}`` for terms that need them (default:
             drawn uniform in +-1 unit about each term's reference).
     """
-    m = as_model(model, data)
+    m = as_model(model, data).points_model()
     names = m.names if params is None else tuple(check_names("params", params, m.names))
     x = m.zeros(q.dtype) if x is None else x.to(q.dtype)
     qb, xb = q[None], x.reshape(1, -1)
@@ -418,8 +419,10 @@ class Reduction:
     ``kept`` identifiable parameters (model order); ``removed`` with, for each, the kept
     parameters it duplicates (``groups``); ``rank`` of the kept columns (always ``len(kept)``),
     ``cond`` their condition number (column-normalised Jacobian) and ``rtol`` the tolerance used;
-    ``unobserved`` the parameters whose columns are zero (below ``rtol`` of the strongest): they move
-    nothing the data see (for fixed-point data, the base frame's gauge).
+    ``unobserved`` the parameters whose columns are zero to rounding (below :data:`UNOBSERVED_RTOL` of the
+    strongest): they move nothing the data see (for fixed-point data, the base frame's gauge);
+    ``negligible`` those whose columns are not zero but below ``rtol`` of the strongest (a tool point
+    0.1 mm off a joint axis makes that joint's offset one).
     """
 
     kept: tuple[str, ...]
@@ -430,11 +433,13 @@ class Reduction:
     data: str
     rtol: float = DEFAULT_REDUCTION_RTOL
     unobserved: tuple[str, ...] = ()
+    negligible: tuple[str, ...] = ()
 
     def to_dict(self):
         return {"data": self.data, "n_identifiable": len(self.kept), "kept": list(self.kept),
                 "removed": list(self.removed), "groups": [list(g) for g in self.groups], "rank": self.rank,
-                "cond_scaled": self.cond, "rtol": self.rtol, "unobserved": list(self.unobserved)}
+                "cond_scaled": self.cond, "rtol": self.rtol, "unobserved": list(self.unobserved),
+                "negligible": list(self.negligible)}
 
 
 def identifiable_parameters(model, data: str = "position", *, params: Sequence[str] | None = None,
@@ -500,6 +505,7 @@ def reduce_columns(J: torch.Tensor, names: Sequence[str], *, rtol: float | None 
     kept, removed, groups = [], [], []
     M = Jn.shape[0]
     Q = torch.zeros(M, len(names), dtype=torch.float64)  # orthonormal basis of the kept columns
+    zero = norms <= UNOBSERVED_RTOL * norms.max()
     dead = norms <= rt * norms.max()  # moves the measurement by less than rtol of the strongest column, per unit:
     for i, n in enumerate(names):       # zero (e.g. a rotation about an axis through the point, to rounding)
         if bool(dead[i]):
@@ -539,7 +545,8 @@ def reduce_columns(J: torch.Tensor, names: Sequence[str], *, rtol: float | None 
             groups[g] = tuple([names[i]] + [names[j] for j, c in zip(prev, coef[:, 0].tolist()) if abs(c) > 1e-3])
     return Reduction(kept=tuple(names[k] for k in kept), removed=tuple(removed), groups=tuple(groups),
                      rank=len(kept), cond=float(s[0] / s[-1]), data=data, rtol=rt,
-                     unobserved=tuple(n for n, d in zip(names, dead.tolist()) if d))
+                     unobserved=tuple(n for n, z in zip(names, zero.tolist()) if z),
+                     negligible=tuple(n for n, d, z in zip(names, dead.tolist(), zero.tolist()) if d and not z))
 
 
 # ----------------------------------------------------------------------------------------------

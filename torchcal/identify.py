@@ -239,6 +239,11 @@ def identify(
     if free.shape != (B, P):
         raise ShapeError(f"mask must have shape (B={B}, P={P}) for params {list(params)}, got {tuple(free.shape)}")
     n_free = int(free.sum(-1).max())
+    if fixed is not None:  # every fixed point's mean takes 3 of its samples' equations
+        n_eq_free = n_eq - 3 * int((fixed.counts() > 0).sum(-1).max())
+        if n_free > n_eq_free:
+            raise ValueError(f"{n_free} parameters to identify but only {n_eq_free} equations ({N} samples x 3 + "
+                             f"{fixed.n_distances} distance(s), less 3 per fixed point); measure more samples per point")
     if n_free > n_eq:
         raise ValueError(f"{n_free} parameters to identify but only {n_eq} equations ({N} poses x {f}); "
                          f"at least {-(-n_free // f)} poses are needed")

@@ -26,7 +26,7 @@ Shapes: ``q (B, N, n_joints)``; ``x (B, P)``; residuals ``(B, N * rows_per_sampl
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import torch
@@ -125,6 +125,14 @@ class CalibrationModel:
         the chain holds plain numbers and follows its inputs."""
         terms = tuple(t.to(device=device, dtype=dtype) if callable(getattr(t, "to", None)) else t for t in self.terms)
         return CalibrationModel(self.chain, self.setup.to(dtype, device), terms)
+
+    def points_model(self) -> CalibrationModel:
+        """For fixed-point data, the same model measuring its tool point directly (in the base frame): what
+        the rows of the fixed points are made of, and what a model-based analysis (random poses, no fixed
+        points) can linearise; any other model itself."""
+        if self.kind != "fixed_point":
+            return self
+        return CalibrationModel(self.chain, replace(self.setup, kind="point"), self.terms)
 
     def with_terms(self, *terms) -> CalibrationModel:
         return CalibrationModel(self.chain, self.setup, self.terms + tuple(terms))
