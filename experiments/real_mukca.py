@@ -5,7 +5,7 @@ Per unit: leave one placement out (trained on the others) and trained on the fro
 judged on the placements not used for the fit: the per-socket RMS of the predicted ball centres about their
 mean (mean over the held-out placements of the mean over their sockets) and the error of the predicted
 distance between the socket means, nominal -> calibrated; the models ``offsets``, ``geometric`` and
-``physical``; panda_2 with and without its ``high`` placement (the data sheet's quirk); the two Pandas as a
+``physical`` (and geometric with a robust loss); panda_2 with and without its ``high`` placement (the data sheet's quirk); the two Pandas as a
 fleet, with and without the shared prior, trained on one placement. Reference figures: the data sheet's
 independent calibration (plain least squares with unknown socket centres) and the authors' published ones."""
 
@@ -40,6 +40,8 @@ def conditions(mode):
         out.append(FixedPointCondition({"set": "all placements"}, robot, tip, spec, MODELS))
         out.append(FixedPointCondition({"set": "all placements"}, robot, tip, spec, MODELS, protocol="train_on",
                                        train_on=(front,)))
+        if not mode.quick:  # a robust loss does not pay on these data (full mode shows it)
+            out.append(FixedPointCondition({"set": "robust"}, robot, tip, spec, ("geometric",), robust="cauchy"))
     robot, tip, _ = UNITS["panda_2"]
     out.append(FixedPointCondition({"set": "without high"}, robot, tip, f"mukca:{DATA}/data/panda_2", MODELS,
                                    exclude=("high",)))
@@ -90,6 +92,14 @@ def claims(frame):
                          f"data sheet reference: {ref[1][0]:.2f} / {ref[1][1]:.2f} mm",
                          f"{r1:.3f} / {d1:.3f} mm", _close(r1, ref[1][0]) and _close(d1, ref[1][1]),
                          "agreement within 5 % or the reference's rounding (0.005 mm)"))
+    for unit in UNITS if "robust" in set(frame.set) else ():
+        sel = dict(unit=unit, protocol="leave_one_out", stage="calibrated", model="geometric")
+        plain = [_mean(frame, set="all placements", metric=k, **sel) for k in ("consistency_rms_mm", "distance_error_mm")]
+        rob = [_mean(frame, set="robust", metric=k, **sel) for k in ("consistency_rms_mm", "distance_error_mm")]
+        out.append(Claim(f"{unit}: does a robust loss (Cauchy, reweighted means) pay? geometric, leave one out",
+                         "data sheet: one dinova_1 socket moved mid-recording",
+                         f"least squares {plain[0]:.3f} / {plain[1]:.3f}, Cauchy {rob[0]:.3f} / {rob[1]:.3f} mm",
+                         rob[0] < plain[0] and rob[1] <= plain[1], "per-socket RMS / distance error, held out"))
     sel = dict(unit="panda_2", set="without high", protocol="train_on", model="geometric", metric="mean_abs_error_mm")
     before, after = _mean(frame, stage="nominal", **sel), _mean(frame, stage="calibrated", **sel)
     out.append(Claim("panda_2 without high, trained on front_center: mean absolute error of the other 7 placements",
@@ -121,7 +131,7 @@ def figure(frame):
     for ax in g.axes.flat:
         ax.set_yscale("log")
     g.set_axis_labels("unit", "held-out placement, mm (log)")
-    g.figure.suptitle("No instrument: a ball in two sockets (MUKCa), leave one placement out", y=1.03)
+    g.figure.suptitle("No instrument: a ball in two sockets (MUKCa), leave one placement out", y=1.06)
     return g.figure
 
 

@@ -464,7 +464,7 @@ def test_refusals(panda, model, panda_3):
                           points=torch.zeros(2, 1, 3, dtype=torch.float64))
     with pytest.raises(ValueError, match="fixed_point"):
         FixedPoints.of(points)
-    for kw, name in (({"robust": "huber"}, "robust"), ({"model": "hybrid"}, "hybrid")):
+    for kw, name in (({"model": "hybrid"}, "hybrid"), ({"scalars": ("temperature",)}, "scalars")):
         with pytest.raises(ValueError, match=name):
             calibrate(panda, data, **({"model": "geometric"} | kw))
     with pytest.raises(ValueError, match="reregister"):
@@ -497,3 +497,53 @@ def test_subset_compacts_points_and_distances():
     F_sub = FixedPoints.of(sub)
     want = _hand_rows(p[keep].numpy(), sub.point_id.tolist(), 3, sub.distances)[0]
     np.testing.assert_allclose(F_sub.rows(p[keep][None])[0].numpy(), want, rtol=0, atol=64 * EPS)
+
+
+def test_fleet_in_one_batch_equals_each_unit_alone(panda, panda_3):
+    """Two units of different sizes, each free in its own identifiable set, solved as one batch: every unit's fit
+    equals its calibration alone (scaled parameters and cost to the solver's convergence tolerance)."""
+    from torchcal.fleet import calibrate_fleet
+
+    units = [select_placements(read_mukca(MUKCA / "data" / "panda_2"), ("front_center", "back_left", "mid_right")),
+             select_placements(panda_3, ("frontcenter", "backright"))]
+    fleet = calibrate_fleet(panda, units, "geometric", noise_tol=None)
+    for b, unit in enumerate(units):
+        alone = calibrate(panda, unit, "geometric", noise_tol=None, check_readings=False)
+        assert fleet.units[b].params == alone.params
+        assert_same_fit(fleet.units[b].fit, alone.fit)
+    table = fleet.table()
+    assert set(table.unit) == set(fleet.names) and set(table.parameter) == set(fleet.params)
+    assert table.groupby("parameter").fleet_spread.first().notna().any()
+
+
+def test_calibrated_urdf_of_a_unit_predicts_the_calibrated_ball(panda, panda_3):
+    """The calibrated URDF (the fixed ball link it adds) read back by the float64 URDF reader puts the ball where the
+    calibrated model does, to 1e-9 m, at every recorded configuration."""
+    from torchcal.builders import export_urdf
+    from torchcal.kinematics import forward_kinematics
+
+    cal = calibrate(panda, panda_3, "geometric", check_readings=False)
+    urdf = export_urdf(cal.model, cal.x)
+    back = urdf_chain(urdf.text, urdf.tool_links[0], base="panda_link0", tool=None)
+    ball = forward_kinematics(back, panda_3.q)[:, :3, 3]
+    assert float((ball - cal.model.predict(panda_3.q, cal.x)[:, 0]).norm(dim=-1).max()) < 1e-9
+
+
+def test_robust_loss_downweights_a_socket_that_moved(panda, panda_3):
+    """A few samples of one socket moved by 5 mm (their joint readings shifted): the Cauchy-reweighted fit gives
+    them weights near zero and judges a held-out placement about as the fit on clean data does, while plain
+    least squares on the corrupted data is worse."""
+    train = select_placements(panda_3, ("frontcenter", "backleft", "backright", "frontleft"))
+    held = select_placements(panda_3, ("backcenter", "frontright"))
+    bad = torch.nonzero(train.point_id == 0)[:4, 0]
+    q = train.q.clone()
+    q[bad, 0] += 0.01  # about 5 mm at the ball
+    corrupted = train.__class__(**{**{f: getattr(train, f) for f in ("joint_names", "kind", "point_id", "point_labels",
+                                                                    "distances", "rows", "source", "meta")}, "q": q})
+    clean = evaluate(calibrate(panda, train, check_readings=False), held).summary()["consistency_rms_mm"]
+    plain = evaluate(calibrate(panda, corrupted, check_readings=False), held).summary()["consistency_rms_mm"]
+    rob_cal = calibrate(panda, corrupted, robust="cauchy", check_readings=False)
+    robust = evaluate(rob_cal, held).summary()["consistency_rms_mm"]
+    assert float(rob_cal.weights[bad].max()) < 0.1 < float(rob_cal.weights.median())
+    assert plain > 1.1 * clean
+    assert robust < 1.05 * clean

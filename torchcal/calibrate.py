@@ -40,7 +40,7 @@ from .identify import IdentificationResult, identify, residuals
 from .kinematics import Chain, forward_kinematics
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup, euler_xyz_of
 from .measurements import Measurements
-from .fixed_point_fit import choose_prior_weight, fixed_point_reduction
+from .fixed_point_fit import choose_prior_weight, fixed_point_reduction, point_groups
 from .fixed_points import FixedPoints
 from .learned import fit_hybrid, physical_candidates, select
 from .model import CalibrationModel
@@ -450,8 +450,8 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     for n in notes:
         _warnings.warn(n, UserWarning, stacklevel=2)
     if data.kind == "fixed_point":
-        return _calibrate_fixed_points(chain, data, q, model, tool, regularization, validation, robust, max_iter,
-                                       noise_tol, distance_weight, scalars, notes)
+        return _calibrate_fixed_points(chain, data, q, model, tool, regularization, validation, robust, robust_rounds,
+                                       max_iter, noise_tol, distance_weight, scalars, notes)
     start = {}
     if setup is None:
         setup, start = registered_setup(chain, data, q, tool)
@@ -496,11 +496,11 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
                        weights=weights, data=data, warnings=tuple(notes))
 
 
-def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validation, robust, max_iter, noise_tol,
-                            distance_weight, scalars, notes) -> Calibration:
+def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validation, robust, robust_rounds, max_iter,
+                            noise_tol, distance_weight, scalars, notes) -> Calibration:
     """:func:`calibrate` of fixed-point data (module docstring): no instrument, the identifiable set on the
     data's Jacobian, the prior weight by leaving one group of points out (or on ``validation``)."""
-    for what, bad in (("robust", robust is not None), ("scalars", bool(scalars)), ("model='hybrid'", model == "hybrid")):
+    for what, bad in (("scalars", bool(scalars)), ("model='hybrid'", model == "hybrid")):
         if bad:
             raise ValueError(f"{what} is not supported for fixed-point data ({data.source or 'data'}) yet; use "
                              "model='offsets', 'geometric' or 'physical' without it")
@@ -521,16 +521,24 @@ def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validat
         regularization, cv_table = choose_prior_weight(m, params, lambda d: joint_readings(chain, d), data,
                                                        validation=validation, distance_weight=distance_weight,
                                                        max_iter=max_iter, noise_tol=noise_tol)
-    fit = identify(m, q, fixed, params, scaling="jac", prior_weight=regularization, max_iter=max_iter,
-                   return_jac=True, noise_tol=noise_tol)
+    weights, fit = torch.ones(len(data), dtype=q.dtype), None
+    for _ in range(robust_rounds if robust else 1):  # iteratively reweighted: each point at its weighted mean
+        fit = identify(m, q, fixed.with_weights(weights), params, scaling="jac", prior_weight=regularization,
+                       max_iter=max_iter, return_jac=True, noise_tol=noise_tol,
+                       errors0=None if fit is None else fit.errors[0])
+        if robust is None:
+            break
+        weights = _robust_weights(residual_report(m, q, fit.errors[0], fixed), robust)
     x = fit.errors[0]
     res = residual_report(m, q, x, fixed)
     outliers = tuple(data.rows[i] for i in _flag_outliers(res).nonzero()[:, 0].tolist())
     notes = notes + fit_warnings(fit, m, params)
+    if len(point_groups(data)) < 2:
+        notes.append(f"{data.source or 'the data'}: one group of fixed points (one placement): nothing tells how "
+                     "the calibrated model does elsewhere; measure several placements and judge it on one left out")
     return Calibration(model=m, name=model, params=params, x=x, sd=_parameter_sd(fit, _dof(data, setup, len(params))),
                        reduction=reduction, fit=fit, regularization=float(regularization), cv=cv_table, residuals=res,
-                       outliers=outliers, weights=torch.ones(len(data), dtype=q.dtype), data=data,
-                       warnings=tuple(notes))
+                       outliers=outliers, weights=weights, data=data, warnings=tuple(notes))
 
 
 def _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter, x0=None, noise_tol=None):

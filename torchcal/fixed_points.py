@@ -36,7 +36,7 @@ sample, ``pair_weight = 0`` a padding distance; padding contributes zero rows.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -56,6 +56,9 @@ class FixedPoints:
         pair_weight: ``(B, D)`` the weight of each distance row (0 for padding).
         pair_valid: ``(B, D)`` bool, False for padding.
         n_points: ``K``.
+        sample_weight: ``(B, N)`` weights of the samples' rows (a robust loss's), or None: 1 for every
+            sample (0 for padding). A point's position is then its samples' weighted mean and a sample's rows
+            are ``sqrt(w_n) (p_n - m_k(n))``.
     """
 
     point_id: torch.Tensor
@@ -64,6 +67,7 @@ class FixedPoints:
     pair_weight: torch.Tensor
     pair_valid: torch.Tensor
     n_points: int
+    sample_weight: torch.Tensor | None = None
 
     @classmethod
     def of(cls, data: Measurements | Sequence[Measurements], *, distance_weight: float | None = None,
@@ -128,7 +132,8 @@ class FixedPoints:
     def select(self, sel) -> FixedPoints:
         """The problems ``sel`` (a slice or an index tensor) of the batch."""
         return FixedPoints(self.point_id[sel], self.pairs[sel], self.distance[sel], self.pair_weight[sel],
-                           self.pair_valid[sel], self.n_points)
+                           self.pair_valid[sel], self.n_points,
+                           None if self.sample_weight is None else self.sample_weight[sel])
 
     def expand(self, B: int) -> FixedPoints:
         """One problem's fixed points repeated for ``B`` problems (``B = 1`` batches only)."""
@@ -137,7 +142,18 @@ class FixedPoints:
         if self.batch != 1:
             raise ValueError(f"FixedPoints of {self.batch} problems cannot serve {B}")
         return FixedPoints(self.point_id.expand(B, -1), self.pairs.expand(B, -1, -1), self.distance.expand(B, -1),
-                           self.pair_weight.expand(B, -1), self.pair_valid.expand(B, -1), self.n_points)
+                           self.pair_weight.expand(B, -1), self.pair_valid.expand(B, -1), self.n_points,
+                           None if self.sample_weight is None else self.sample_weight.expand(B, -1))
+
+    def with_weights(self, weights: torch.Tensor) -> FixedPoints:
+        """The same fixed points with sample weights ``(B, N)`` or ``(N,)`` >= 0 (padding keeps 0)."""
+        w = torch.as_tensor(weights).expand(self.batch, self.n_samples)
+        if not bool((w >= 0).all() & torch.isfinite(w).all()):
+            raise ValueError("sample weights must be finite and >= 0")
+        return replace(self, sample_weight=w * self.valid.to(w.dtype))
+
+    def _weights(self, dtype) -> torch.Tensor:
+        return self.valid.to(dtype) if self.sample_weight is None else self.sample_weight.to(dtype)
 
     # ---- the linear maps --------------------------------------------------------------------------
     def counts(self, dtype=torch.float64) -> torch.Tensor:
@@ -145,13 +161,15 @@ class FixedPoints:
         ones = self.valid.to(dtype)
         return ones.new_zeros(self.batch, self.n_points).scatter_add_(1, self.point_id.clamp_min(0), ones)
 
-    def _group_mean(self, v: torch.Tensor) -> torch.Tensor:
-        """Mean over each fixed point's samples of ``v (B, N, F)``, ``(B, K, F)`` (0 for a point without samples)."""
+    def _group_mean(self, v: torch.Tensor, weighted: bool = True) -> torch.Tensor:
+        """(Weighted) mean over each fixed point's samples of ``v (B, N, F)``, ``(B, K, F)`` (0 for a point without
+        samples)."""
         F = v.shape[-1]
         idx = self.point_id.clamp_min(0)[..., None].expand(-1, -1, F)
-        w = self.valid.to(v.dtype)[..., None]
-        total = v.new_zeros(self.batch, self.n_points, F).scatter_add_(1, idx, v * w)
-        return total / self.counts(v.dtype).clamp_min(1.0)[..., None]
+        w = self._weights(v.dtype) if weighted else self.valid.to(v.dtype)
+        total = v.new_zeros(self.batch, self.n_points, F).scatter_add_(1, idx, v * w[..., None])
+        wsum = w.new_zeros(self.batch, self.n_points).scatter_add_(1, self.point_id.clamp_min(0), w)
+        return total / wsum.clamp_min(torch.finfo(v.dtype).tiny)[..., None]
 
     def _at_samples(self, m: torch.Tensor) -> torch.Tensor:
         """``m (B, K, F)`` at each sample's fixed point, ``(B, N, F)`` (0 for padding)."""
@@ -169,7 +187,8 @@ class FixedPoints:
     def rows(self, p: torch.Tensor) -> torch.Tensor:
         """The residual rows ``(B, 3 N + D)`` m of predicted tool points ``p (B, N, 3)`` m (module docstring):
         the samples' ``p_n - m_k(n)`` (zero for padding), then the weighted distance errors."""
-        return torch.cat([self.centred(p).flatten(1), self._distance_rows(self._group_mean(p))], -1)
+        root = self._weights(p.dtype).sqrt()[..., None]
+        return torch.cat([(self.centred(p) * root).flatten(1), self._distance_rows(self._group_mean(p))], -1)
 
     def _pair_delta(self, m: torch.Tensor) -> torch.Tensor:
         idx = self.pairs.reshape(self.batch, -1)[..., None].expand(-1, -1, m.shape[-1])
@@ -187,14 +206,15 @@ class FixedPoints:
         m = self._group_mean(p)
         Jf = J.reshape(B, N, 3 * P)
         Jm = self._group_mean(Jf)  # (B, K, 3 P)
-        Jc = (Jf - self._at_samples(Jm)) * self.valid.to(p.dtype)[..., None]
+        root = self._weights(p.dtype).sqrt()[..., None]
+        Jc = (Jf - self._at_samples(Jm)) * root
         delta = self._pair_delta(m)
         dist = delta.norm(dim=-1, keepdim=True)
         u = delta / dist.clamp_min(torch.finfo(p.dtype).tiny)
         Jdelta = self._pair_delta(Jm).reshape(B, -1, 3, P)
         w = self.pair_weight.to(p.dtype)
         Jd = w[..., None] * (u[..., None] * Jdelta).sum(-2)
-        r = torch.cat([self.centred(p).flatten(1), w * (dist[..., 0] - self.distance.to(p.dtype))], -1)
+        r = torch.cat([(self.centred(p) * root).flatten(1), w * (dist[..., 0] - self.distance.to(p.dtype))], -1)
         return r, torch.cat([Jc.reshape(B, 3 * N, P), Jd], 1)
 
     def gauge_free(self, p: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
@@ -220,7 +240,7 @@ def consistency(p: torch.Tensor, fixed: FixedPoints) -> tuple[torch.Tensor, torc
     RMS over all samples ``(B,)`` m (the MUKCa ``sigma``: ``sqrt(sum_k N_k var_k / sum_k N_k)``)."""
     d2 = fixed.centred(p).pow(2).sum(-1, keepdim=True)  # (B, N, 1)
     counts = fixed.counts(p.dtype)
-    per_point = fixed._group_mean(d2)[..., 0].sqrt()
+    per_point = fixed._group_mean(d2, weighted=False)[..., 0].sqrt()
     per_point = torch.where(counts > 0, per_point, torch.full_like(per_point, float("nan")))
     pooled = (d2[..., 0].sum(-1) / fixed.valid.sum(-1).clamp_min(1).to(p.dtype)).sqrt()
     return per_point, pooled

@@ -291,7 +291,7 @@ class FixedPointCondition:
 
     ``protocol``: ``"leave_one_out"`` (each placement held out in turn, trained on the others) or
     ``"train_on"`` (trained on the placements ``train_on``, judged on each of the others). ``exclude``
-    drops placements before anything. With ``fleet`` (more ``mukca:`` unit folders of the same robot) the
+    drops placements before anything; ``robust`` is :func:`~torchcal.calibrate.calibrate`'s. With ``fleet`` (more ``mukca:`` unit folders of the same robot) the
     first unit is calibrated in one batch with them (:func:`torchcal.fleet.calibrate_fleet`), with the shared
     prior when ``prior``. Rows: ``unit, model, protocol, train, eval, stage`` (``nominal`` / ``calibrated``),
     ``metric`` (``consistency_rms_mm``, ``distance_error_mm``, ``mean_abs_error_mm``), ``value``, ``n_params``,
@@ -308,10 +308,12 @@ class FixedPointCondition:
     exclude: tuple = ()
     fleet: tuple = ()
     prior: bool = False
+    robust: str | None = None
 
     def to_dict(self):
         return {"kind": "fixed_point", **{k: getattr(self, k) for k in (
-            "labels", "robot", "tip", "unit", "models", "protocol", "train_on", "exclude", "fleet", "prior")}}
+            "labels", "robot", "tip", "unit", "models", "protocol", "train_on", "exclude", "fleet", "prior",
+            "robust")}}
 
     def _read(self, spec):
         from .readers.mukca import select_placements
@@ -336,7 +338,7 @@ class FixedPointCondition:
         from .fleet import calibrate_fleet
 
         if not self.fleet:
-            return calibrate(chain, train, model, check_readings=False)
+            return calibrate(chain, train, model, check_readings=False, robust=self.robust)
         return calibrate_fleet(chain, [train, *others], model, prior=self.prior).units[0]
 
     def run(self):
@@ -344,6 +346,7 @@ class FixedPointCondition:
         import torch
 
         from .evaluate import evaluate
+        from .fleet import calibrate_fleet
 
         kind, _, path = self.robot.partition(":")
         chain = _robot_cached(f"{kind}:{repository_root() / path}", self.tip)
@@ -351,14 +354,19 @@ class FixedPointCondition:
         others = [_read_cached(f"{f.partition(':')[0]}:{repository_root() / f.partition(':')[2]}") for f in self.fleet]
         rows = []
         unit = Path(self.unit.partition(":")[2]).name
+        splits = self._splits(data)
         for model in self.models:
-            for train_name, train, held in self._splits(data):
-                t0 = time.perf_counter()
-                cal = self._fit(chain, train, model, others)
-                fit_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            if not self.fleet and self.robust is None:  # every split's fit in one batch (each its own reduction)
+                cals = calibrate_fleet(chain, [train for _, train, _ in splits], model).units
+            else:
+                cals = [self._fit(chain, train, model, others) for _, train, _ in splits]
+            fit_s = (time.perf_counter() - t0) / len(splits)
+            for (train_name, train, held), cal in zip(splits, cals):
                 base = {**self.labels, "unit": unit, "model": model, "protocol": self.protocol, "train": train_name,
                         "fleet": "+".join(Path(f.partition(":")[2]).name for f in self.fleet), "prior": self.prior,
-                        "n_params": len(cal.params), "fit_s": fit_s, "success": bool(cal.success)}
+                        "robust": self.robust or "none", "n_params": len(cal.params), "fit_s": fit_s,
+                        "success": bool(cal.success)}
                 nominal = replace(cal, x=torch.zeros_like(cal.x))
                 for eval_name, d in held:
                     for stage, c in (("nominal", nominal), ("calibrated", cal)):
