@@ -11,7 +11,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import main  # noqa: E402
 
-from torchcal.design import DesignCondition  # noqa: E402
+from torchcal.reproduce import DesignCondition  # noqa: E402
 from torchcal.reproduce import Claim, Experiment  # noqa: E402
 
 CRITERIA = ("d", "o4", "cond", "test")

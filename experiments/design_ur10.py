@@ -10,7 +10,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import main  # noqa: E402
 
-from torchcal.design import DesignCondition  # noqa: E402
+from torchcal.reproduce import DesignCondition  # noqa: E402
 from torchcal.reproduce import Claim, Experiment  # noqa: E402
 
 ROBOT = "dh:data/real/ipa_ur10/ur10_cb3_dh.json"

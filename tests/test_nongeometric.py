@@ -7,8 +7,9 @@ import torch
 
 import torchcal as tc
 from torchcal.identifiability import random_joint_configurations
-from torchcal.nongeometric import (DEFAULT_NONGEOMETRIC, GearHarmonics, JointCompliance, ResidualMLP,
-                                   gravity_torques, identify_with_terms, puma560_terms, PUMA560_MASSES)
+from torchcal.learned import ResidualMLP, identify_with_terms
+from torchcal.nongeometric import (DEFAULT_NONGEOMETRIC, GearHarmonics, JointCompliance, gravity_torques,
+                                   puma560_terms, PUMA560_MASSES)
 
 PARAMS = tc.puma560_params("position")
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import math
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
@@ -36,6 +37,7 @@ import torch
 from .errors import ShapeError, check_choice
 from .kinematics import Chain, Elementary, Link
 from .measurement_setup import MARKER_PLACEHOLDER as _MARKER_PLACEHOLDER
+from .robots import puma560
 from .urdf import chain_to_urdf, matrix_to_xyz_rpy
 from . import _kernels as kernels
 
@@ -395,11 +397,7 @@ def load_robot(spec: str, *, tip: str | None = None, tool: Sequence[float] | Non
     ``with_tool=False`` builds DH and URDF chains without a tool link (the measurement setup then
     holds the tool).
     """
-    import json
-
     if spec == "puma560":
-        from .robots import puma560
-
         return puma560(tool=tool)
     kind, _, path = spec.partition(":")
     if kind == "dh":

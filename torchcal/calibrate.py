@@ -39,7 +39,7 @@ from .identifiability import Reduction, reduction_of
 from .identify import IdentificationResult, identify, residuals
 from .kinematics import Chain, forward_kinematics
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup, euler_xyz_of
-from .measurements import Measurements
+from .measurements import Measurements, joint_readings
 from .fixed_point_fit import choose_prior_weight, fixed_point_reduction, point_groups
 from .fixed_points import FixedPoints
 from .learned import fit_hybrid, physical_candidates, select
@@ -53,21 +53,6 @@ __all__ = ["MODELS", "Calibration", "calibrate", "joint_readings", "model_parame
 MODELS = ("registration", "offsets", "geometric", "physical", "hybrid")
 REGULARIZATION_GRID = (0.0, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
 OUTLIER_MAD = 5.0  # a sample is flagged when its residual exceeds median + 5 MAD-sigmas
-
-
-def joint_readings(chain: Chain, data: Measurements) -> torch.Tensor:
-    """The data's joint readings in the chain's joint order, ``(N, n_joints)``.
-
-    Matched by name when the chain knows its joint names and the data hold all of them;
-    otherwise by position when the counts agree; otherwise a ValueError naming both lists.
-    """
-    names = chain.meta.get("joints")
-    if names and all(n in data.joint_names for n in names):
-        return data.joints_for(names)
-    if data.q.shape[1] == chain.n_joints:
-        return data.q
-    raise ValueError(f"{data.source or 'data'}: joints {list(data.joint_names)} do not match the robot's "
-                     f"{list(names) if names else chain.n_joints} joints")
 
 
 def register(chain: Chain, data: Measurements, q: torch.Tensor | None = None,

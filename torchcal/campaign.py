@@ -28,12 +28,17 @@ import torch
 from .identifiability import extreme_scaling, identifiable_parameters, prune, sample_jacobian
 from .identify import identify
 from .kinematics import random_configurations
+from .learned import fit_hybrid, identify_with_terms, select
+from .measurement_setup import MeasurementSetup
+from .nongeometric import DEFAULT_NONGEOMETRIC, puma560_terms
 from . import _kernels as kernels
-from .plan import Plan, one_thread, plan_many, plan_poses
+from .plan import Plan, plan_many, plan_poses
 from .progress import progress_bar
 from .robots import puma560_params
-from .scenario import PRUNING_SPECS, RANDOM, CampaignConfig, Scenario, derive_seed, parse_model
-from .simulate import instrument_sigma, measure, move, noise_covariance, predicted_covariance, predicted_errors
+from .scenario import PRUNING_SPECS, RANDOM, CampaignConfig, Scenario, parse_model
+from .util import derive_seed, one_thread
+from .simulate import (instrument_sigma, measure, move, noise_covariance, predicted_covariance, predicted_errors,
+                       trial_generators)
 
 __all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans", "RobotCampaignResult", "run_robot_campaign",
            "NONGEOMETRIC_MODELS", "run_nongeometric_campaign"]
@@ -402,11 +407,6 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
     Returns a long-format DataFrame ``trial, n_points, model, metric, value_mm, fit_s``.
     """
     import pandas as pd
-
-    from .learned import fit_hybrid, select
-    from .measurement_setup import MeasurementSetup
-    from .nongeometric import DEFAULT_NONGEOMETRIC, identify_with_terms, puma560_terms
-    from .simulate import trial_generators
 
     chain = scenario.chain()
     model = puma560_terms(chain)  # a CalibrationModel: the PUMA chain + compliance + gear harmonics

@@ -45,7 +45,8 @@ Algorithm (deterministic; ties go to the lowest candidate index):
 The command ``python -m torchcal design`` (in :mod:`torchcal.cli`) selects poses
 from a data file (the output is the selected rows in the file's own format, ready for
 ``python -m torchcal calibrate --data``) or from drawn configurations (:func:`draw_candidates`).
-:class:`DesignCondition` runs the designed-vs-random experiments of ``experiments/design_*.py``.
+:class:`torchcal.reproduce.DesignCondition` runs the designed-vs-random experiments of
+``experiments/design_*.py``.
 """
 
 from __future__ import annotations
@@ -54,16 +55,21 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
-from .errors import check_choice
+from .errors import UnreachableError, check_choice
+from .identifiability import column_scale, identifiable_parameters, sample_jacobian
+from .kinematics import random_configurations
+from .measurements import Measurements, joint_readings
+from .model import as_model
+from .plan import draw_wrist_angles, is_puma_like, plan_poses, plan_poses_generic, solve_pose_policy
 
 log = logging.getLogger("torchcal")
 
 __all__ = ["CRITERIA", "Design", "select_poses", "select_from_blocks", "design_blocks", "criterion_values",
-           "draw_candidates", "DesignCondition", "RIDGE"]
+           "draw_candidates", "position_rows", "RIDGE"]
 
 CRITERIA = ("d", "o1", "o4", "cond", "test")
 RIDGE = 1e-9  # relative ridge of the information matrix (module docstring)
@@ -115,9 +121,6 @@ def design_blocks(model, q: torch.Tensor, params: Sequence[str] | None = None, *
                   x: torch.Tensor | None = None):
     """Scaled per-sample Jacobian blocks ``(N, rows, P)`` of ``q (N, n)``, the parameter names and the
     column scale ``(P,)`` (``column_scale(..., "jac")`` over all ``N`` unless ``scale`` is given)."""
-    from .identifiability import column_scale, identifiable_parameters, sample_jacobian
-    from .model import as_model
-
     m = as_model(model)
     params = tuple(identifiable_parameters(m).kept) if params is None else tuple(params)
     J = sample_jacobian(m, q.to(torch.float64), params, x=x)
@@ -126,9 +129,8 @@ def design_blocks(model, q: torch.Tensor, params: Sequence[str] | None = None, *
     return J * scale, params, scale
 
 
-def _position_rows(model, Jt: torch.Tensor) -> torch.Tensor:
-    from .model import as_model
-
+def position_rows(model, Jt: torch.Tensor) -> torch.Tensor:
+    """The position rows of design blocks ``Jt (N, rows, P)``: the first 3 of a pose's 6, all of the others."""
     return Jt[:, :3] if as_model(model).kind == "pose" else Jt
 
 
@@ -385,14 +387,9 @@ def select_poses(model, candidates_q, k: int, *, criterion: str = "d", params: S
     Returns:
         :class:`Design` (``seconds`` includes the Jacobians).
     """
-    from .measurements import Measurements
-    from .model import as_model
-
     t0 = time.perf_counter()
     m = as_model(model)
     if isinstance(candidates_q, Measurements):
-        from .calibrate import joint_readings
-
         candidates_q = joint_readings(m.chain, candidates_q)
     q = torch.as_tensor(candidates_q, dtype=torch.float64)
     if q.ndim != 2 or q.shape[1] != m.n_joints:
@@ -402,11 +399,9 @@ def select_poses(model, candidates_q, k: int, *, criterion: str = "d", params: S
     if criterion == "test":
         Tb = Js if test_q is None else design_blocks(m, torch.as_tensor(test_q, dtype=torch.float64), params,
                                                    scale=scale)[0]
-        Tb = _position_rows(m, Tb)
+        Tb = position_rows(m, Tb)
     d = select_from_blocks(Js, k, criterion=criterion, test_blocks=Tb, params=params, seed=seed, exchange=exchange,
                            max_exchange_rounds=max_exchange_rounds, chunk=chunk, pool=pool, n_random=n_random)
-    from dataclasses import replace
-
     return replace(d, seconds=time.perf_counter() - t0)
 
 
@@ -429,9 +424,6 @@ def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = Fa
     policy (the paper's chain) or the generic IK; unreachable points are replaced by new draws
     (up to ``max_rounds`` times, then a ValueError).
     """
-    from .kinematics import random_configurations
-    from .plan import solve_pose_policy, draw_wrist_angles, is_puma_like, plan_poses, plan_poses_generic
-
     if n < 1:
         raise ValueError(f"draw_candidates: n must be >= 1, got {n}")
     g = torch.Generator().manual_seed(seed)
@@ -451,8 +443,6 @@ def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = Fa
             q, found = solve_pose_policy(chain, pts, draw_wrist_angles(m, g))
             q = q[found]
         else:
-            from .errors import UnreachableError
-
             try:
                 q = plan_poses_generic(chain, pts, seed=int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
             except UnreachableError:
@@ -468,179 +458,3 @@ def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = Fa
     if have < n:
         raise ValueError(f"draw_candidates: only {have} of {n} points inside box {box.name!r} could be reached")
     return torch.cat(out)[:n]
-
-
-# ----------------------------------------------------------------------------------------------
-# command line
-# ----------------------------------------------------------------------------------------------
-# ----------------------------------------------------------------------------------------------
-# experiments
-# ----------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class DesignCondition:
-    """Designed vs random pose selections, scored on held-out poses (plain data, picklable).
-
-    ``study="puma"``: the standard simulated PUMA: ``n_candidates`` poses uniform inside the
-    ``region`` box (reached by the pose policy), ``eval_points`` held-out poses on the ``eval_region``
-    box; every design (each criterion, and ``n_random`` random subsets) is measured ``trials``
-    times (:func:`~torchcal.simulate.simulate`, the scenario's joint noise, R = ``repeatability``;
-    the same noise seeds for every design) and identified in one batch (27-parameter identifiable
-    set, ``scaling="jac"``). ``"test"`` designs for the held-out poses.
-
-    ``study="real"``: candidates = the joint readings of a seeded random half of ``data`` (the
-    repository's file), designed on the nominal model only (instrument frame = identity, the file's
-    nominal probe frame: no measurement is used), calibrated (:func:`~torchcal.calibrate.calibrate`,
-    ``model``) on exactly the selected measured rows and evaluated on the other half. ``"test"`` uses
-    the candidate half as test poses; ``design_models`` lists the models designed for.
-
-    Rows: ``study, design (criterion or "random"), design_model, k, rep, trial, metric, value``
-    (+ ``criterion_value``, ``select_s``, ``fit_s``); metrics ``mean_mm`` / ``max_mm`` of the
-    held-out position error.
-    """
-
-    labels: dict
-    study: str = "puma"
-    ks: tuple = (15, 20, 30, 45, 60)
-    criteria: tuple = ("d", "o4", "cond", "test")
-    n_random: int = 5
-    trials: int = 10
-    n_candidates: int = 500
-    region: str = "S2"
-    eval_region: str = "E2"
-    eval_points: int = 64
-    repeatability: float = 5e-5
-    seed: int = 0
-    robot: str = "dh:data/real/ipa_ur10/ur10_cb3_dh.json"
-    data: str = "ipa:data/real/ipa_ur10/Series_C/measurements_random_poses.csv"
-    model: str = "geometric"
-    design_models: tuple = ("geometric",)
-
-    def to_dict(self):
-        return {"kind": "design", **{k: getattr(self, k) for k in (
-            "labels", "study", "ks", "criteria", "n_random", "trials", "n_candidates", "region", "eval_region",
-            "eval_points", "repeatability", "seed", "robot", "data", "model", "design_models")}}
-
-    def run(self):
-        check_choice("study", self.study, ("puma", "real"))
-        df = self._run_puma() if self.study == "puma" else self._run_real()
-        for k, v in self.labels.items():
-            df[k] = v
-        return df, None
-
-    # -- simulated PUMA ----------------------------------------------------------------------
-    def _run_puma(self):
-        import pandas as pd
-
-        from .identify import identify
-        from . import _kernels as kernels
-        from .plan import plan_poses
-        from .scenario import derive_seed, load_scenario
-        from .simulate import move, simulate
-
-        sc = load_scenario()
-        chain = sc.chain()
-        truth = sc.true_error_vector(chain)
-        js = torch.tensor(sc.joint_noise_std, dtype=torch.float64)
-        cand = draw_candidates(chain, self.n_candidates, derive_seed(self.seed, "design", "candidates"),
-                               sc.measurement_box(self.region), inside=True)
-        qe = plan_poses(chain, sc.evaluation_box(self.eval_region), self.eval_points,
-                        seed=derive_seed(self.seed, "design", "eval")).q
-        from .identifiability import identifiable_parameters
-
-        params = identifiable_parameters(chain).kept
-        Js, _, scale = design_blocks(chain, cand, params)
-        Tb = design_blocks(chain, qe, params, scale=scale)[0]
-        T = self.trials
-        dqe = torch.stack([torch.randn(qe.shape[0], 6, generator=torch.Generator().manual_seed(
-            derive_seed(self.seed, "design", "eval-noise", t)), dtype=torch.float64) * js for t in range(T)])
-        actual = move(chain, qe, truth.expand(T, -1), dqe)  # (T, ne, 3)
-        rows = []
-        for k in self.ks:
-            designs = []  # (name, rep, indices, value, seconds)
-            for c in self.criteria:
-                d = select_from_blocks(Js, k, criterion=c, test_blocks=Tb if c == "test" else None, params=params,
-                                       seed=self.seed, n_random=8)
-                designs.append((c, 0, list(d.indices), d.value, d.seconds))
-            g = torch.Generator().manual_seed(derive_seed(self.seed, "design", "random", k))
-            for r in range(self.n_random):
-                designs.append(("random", r, torch.randperm(cand.shape[0], generator=g)[:k].tolist(), float("nan"),
-                                0.0))
-            qb = torch.stack([cand[idx] for _, _, idx, _, _ in designs])  # (D, k, 6)
-            meas = torch.stack([simulate(chain, cand[idx], truth, joint_std=js, repeatability=self.repeatability,
-                                         seed=derive_seed(self.seed, "design", "meas", k), trials=T)
-                                for _, _, idx, _, _ in designs])  # (D, T, k, 3)
-            D = len(designs)
-            t0 = time.perf_counter()
-            res = identify(chain, qb.repeat_interleave(T, 0), meas.reshape(D * T, k, 3), params, scaling="jac",
-                           max_iter=50)
-            fit_s = time.perf_counter() - t0
-            est = res.errors.reshape(D, T, -1)
-            pred = kernels.tcp(chain, qe, est[:, :, None, :])  # (D, T, ne, 3)
-            err = (actual[None] - pred).norm(dim=-1) * 1e3
-            for j, (name, rep, _, val, sec) in enumerate(designs):
-                for t in range(T):
-                    base = {"study": "puma", "design": name, "design_model": "27" if len(params) == 27 else
-                            str(len(params)), "k": k, "rep": rep, "trial": t, "criterion_value": val,
-                            "select_s": sec, "fit_s": fit_s, "status": int(res.status[j * T + t])}
-                    rows.append({**base, "metric": "mean_mm", "value": float(err[j, t].mean())})
-                    rows.append({**base, "metric": "max_mm", "value": float(err[j, t].max())})
-        return pd.DataFrame(rows)
-
-    # -- real data ---------------------------------------------------------------------------
-    def _run_real(self):
-        import pandas as pd
-
-        from .builders import load_robot
-        from .calibrate import build_model, calibrate, joint_readings, register
-        from .evaluate import evaluate
-        from .identifiability import identifiable_parameters
-        from .measurement_setup import MeasurementSetup
-        from .readers import read_measurements
-        from .reproduce import repository_root
-
-        root = repository_root()
-        kind, _, path = self.robot.partition(":")
-        chain = load_robot(f"{kind}:{root / path}", with_tool=False)
-        fmt, _, dpath = self.data.partition(":")
-        data = read_measurements(f"{fmt}:{root / dpath}")
-        perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(self.seed))
-        half = len(data) // 2
-        cand, held = data.subset(perm[:half]), data.subset(perm[half:])
-        qc = joint_readings(chain, cand)
-        # nominal setup: no measurement used (rotation weight from the file's noise figures, as register does)
-        reg = register(chain, cand, qc)
-        if cand.kind == "pose":
-            tool = cand.tool_nominal if cand.tool_nominal is not None else torch.eye(4, dtype=torch.float64)
-            setup = MeasurementSetup("pose", torch.eye(4, dtype=torch.float64), tool,
-                                     rotation_weight=reg.rotation_weight)
-        else:
-            setup = reg
-        rows = []
-        for dm in self.design_models:
-            m = build_model(chain, setup, dm)
-            params = identifiable_parameters(m).kept
-            Js, _, _ = design_blocks(m, qc, params)
-            Tb = _position_rows(m, Js)
-            for k in self.ks:
-                for c in self.criteria:
-                    d = select_from_blocks(Js, k, criterion=c, test_blocks=Tb if c == "test" else None,
-                                           params=params, seed=self.seed, n_random=8)
-                    rows += self._score(chain, cand, held, list(d.indices), c, dm, k, 0, d.value, d.seconds,
-                                        calibrate, evaluate)
-        for k in self.ks:
-            for r in range(self.n_random):
-                idx = torch.randperm(half, generator=torch.Generator().manual_seed(r))[:k].tolist()
-                rows += self._score(chain, cand, held, idx, "random", "-", k, r, float("nan"), 0.0, calibrate,
-                                    evaluate)
-        return pd.DataFrame(rows)
-
-    def _score(self, chain, cand, held, idx, name, dm, k, rep, val, sec, calibrate, evaluate):
-        t0 = time.perf_counter()
-        cal = calibrate(chain, cand.subset(idx), self.model)
-        fit_s = time.perf_counter() - t0
-        s = evaluate(cal, held).summary()
-        base = {"study": "real", "design": name, "design_model": dm, "k": k, "rep": rep, "trial": 0,
-                "criterion_value": val, "select_s": sec, "fit_s": fit_s, "status": int(cal.success),
-                "n_params": len(cal.params)}
-        return [{**base, "metric": "mean_mm", "value": s["position_mean_mm"]},
-                {**base, "metric": "max_mm", "value": s["position_max_mm"]}]

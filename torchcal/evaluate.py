@@ -20,9 +20,13 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .calibrate import data_context, joint_readings, measured_tensor
 from .fixed_points import FixedPoints, consistency, distance_errors
 from .identify import identify
+from .measurement_setup import MeasurementSetup
 from .measurements import Measurements
+from .model import CalibrationModel
+from .registration import kabsch
 
 __all__ = ["Evaluation", "evaluate", "position_errors"]
 
@@ -75,8 +79,6 @@ class Evaluation:
 
 def position_errors(model, q: torch.Tensor, x: torch.Tensor, data: Measurements):
     """``(position (N, K) m, rotation (N,) rad or None)`` of ``model`` at ``x`` on ``data``."""
-    from .calibrate import data_context
-
     pred = model.predict(q, x, data_context(model, data))
     if model.kind == "pose":
         Rp, pp = pred[..., :3, :3], pred[..., :3, 3]
@@ -89,8 +91,6 @@ def position_errors(model, q: torch.Tensor, x: torch.Tensor, data: Measurements)
 
 def evaluate(calibration, data: Measurements, *, reregister: bool = False) -> Evaluation:
     """Errors of ``calibration`` (a :class:`~torchcal.calibrate.Calibration`) on ``data`` (module docstring)."""
-    from .calibrate import joint_readings, measured_tensor
-
     m = calibration.model
     q = joint_readings(m.chain, data)
     if data.kind != m.kind or (m.kind == "markers" and data.n_markers != m.setup.n_markers):
@@ -100,41 +100,44 @@ def evaluate(calibration, data: Measurements, *, reregister: bool = False) -> Ev
     if reregister and m.kind == "fixed_point":
         raise ValueError("reregister: fixed-point data have no instrument frame to register")
     if reregister:
-        inst = [n for n in m.names if n.startswith("instrument.")]
-        if not inst:
-            raise ValueError("reregister needs a model with an instrument frame")
-        from .registration import kabsch
-
-        # closed-form start for a moved instrument: rigid fit of predicted (old frame) to measured positions
-        from .calibrate import data_context
-
-        pred = m.predict(q, x, data_context(m, data))
-        P = pred[:, :3, 3] if m.kind == "pose" else pred.reshape(-1, 3)
-        Mx = data.poses[:, :3, 3] if m.kind == "pose" else data.points.reshape(-1, 3)
-        R, t = kabsch(P, Mx)
-        T = torch.eye(4, dtype=x.dtype)
-        T[:3, :3], T[:3, 3] = R, t
-        from .model import CalibrationModel
-        from .measurement_setup import MeasurementSetup
-
-        s = m.setup
-        inst_now = calibration.frames()["instrument_from_base"]
-        setup = MeasurementSetup(s.kind, T @ inst_now, s.tool, s.identify_instrument, s.identify_tool,
-                                 s.rotation_weight)
-        # the tool keeps its calibrated values: carry x over, instrument increments restart at zero
-        m2 = CalibrationModel(m.chain, setup, m.terms)
-        x0 = x.clone()
-        x0[[m.names.index(n) for n in inst]] = 0.0
-        fit = identify(m2, q, measured_tensor(data), inst, errors0=x0, scaling="jac", max_iter=100,
-                       context=data_context(m2, data))
-        m, x = m2, fit.errors[0]
+        m, x = _reregistered(calibration, data, q)
     if data.kind == "fixed_point":
-        fixed = FixedPoints.of(data, dtype=q.dtype, device=q.device)
-        p = m.predict(q[None], x[None])[..., 0, :]
-        per_point, _ = consistency(p, fixed)
-        pos = m.residual(q[None], x[None], fixed)[0, :3 * len(data)].reshape(-1, 1, 3).norm(dim=-1)
-        return Evaluation(source=data.source, n=len(data), reregistered=False, position_error=pos,
-                          consistency=per_point[0], distance_error=distance_errors(p, fixed)[0, :len(data.distances)],
-                          point_labels=data.point_labels)
+        return _fixed_point_evaluation(m, x, q, data)
     pos, rot = position_errors(m, q, x, data)
     return Evaluation(source=data.source, n=len(data), reregistered=reregister, position_error=pos, rotation_error=rot)
+
+
+def _reregistered(calibration, data: Measurements, q: torch.Tensor) -> tuple[CalibrationModel, torch.Tensor]:
+    """The calibrated model with its instrument frame identified again on ``data`` (the robot and the tool as
+    calibrated): a closed-form rigid fit of the predicted (old frame) to the measured positions, then the
+    instrument increments refined by the LM."""
+    m, x = calibration.model, calibration.x
+    inst = [n for n in m.names if n.startswith("instrument.")]
+    if not inst:
+        raise ValueError("reregister needs a model with an instrument frame")
+    pred = m.predict(q, x, data_context(m, data))
+    P = pred[:, :3, 3] if m.kind == "pose" else pred.reshape(-1, 3)
+    Mx = data.poses[:, :3, 3] if m.kind == "pose" else data.points.reshape(-1, 3)
+    R, t = kabsch(P, Mx)
+    T = torch.eye(4, dtype=x.dtype, device=x.device)
+    T[:3, :3], T[:3, 3] = R, t
+    s = m.setup
+    setup = MeasurementSetup(s.kind, T @ calibration.frames()["instrument_from_base"], s.tool, s.identify_instrument,
+                             s.identify_tool, s.rotation_weight)
+    m2 = CalibrationModel(m.chain, setup, m.terms)
+    x0 = x.clone()  # the tool keeps its calibrated values, the instrument increments restart at zero
+    x0[[m.names.index(n) for n in inst]] = 0.0
+    fit = identify(m2, q, measured_tensor(data), inst, errors0=x0, scaling="jac", max_iter=100,
+                   context=data_context(m2, data))
+    return m2, fit.errors[0]
+
+
+def _fixed_point_evaluation(m: CalibrationModel, x: torch.Tensor, q: torch.Tensor, data: Measurements) -> Evaluation:
+    """Per-point consistency and distance errors of fixed-point data (module docstring)."""
+    fixed = FixedPoints.of(data, dtype=q.dtype, device=q.device)
+    p = m.predict(q[None], x[None])[..., 0, :]
+    per_point, _ = consistency(p, fixed)
+    pos = m.residual(q[None], x[None], fixed)[0, :3 * len(data)].reshape(-1, 1, 3).norm(dim=-1)
+    return Evaluation(source=data.source, n=len(data), reregistered=False, position_error=pos,
+                      consistency=per_point[0], distance_error=distance_errors(p, fixed)[0, :len(data.distances)],
+                      point_labels=data.point_labels)

@@ -30,7 +30,7 @@ import torch
 
 from . import _kernels as kernels
 from .errors import (JointLimitError, ShapeError, check_choice, check_finite, check_floating, check_last_dim,
-                     check_same_dtype)
+                     check_names, check_same_dtype)
 
 __all__ = [
     "KINDS",
@@ -239,8 +239,6 @@ class Chain:
 
     def param_index(self, names: Sequence[str]) -> list[int]:
         """Indices of ``names`` in :attr:`error_names`; unknown names raise with the valid list."""
-        from .errors import check_names
-
         names = check_names("params", names, self.error_names)
         return [self.error_names.index(n) for n in names]
 

@@ -28,6 +28,10 @@ chosen physical model leaves. A candidate is kept only when its mean CV gain ove
 exceeds ``z`` standard errors of the per-fold differences and ``min_rel_gain`` (0.5 %) of the
 simpler model's CV error; otherwise it is switched off and the
 selection says so.
+
+Campaigns (:func:`identify_with_terms`): the Monte Carlo studies of :mod:`torchcal.campaign` fit one
+:class:`ResidualMLP` (a Cartesian correction on ``(sin q, cos q)``) per simulated problem, all problems in
+one batch, bi-level with the LM.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+from torch import nn
 
 from .identifiability import reduction_of
 from .identify import identify
@@ -47,7 +52,7 @@ from .model import CalibrationModel
 from .nongeometric import GravityCompliance, JointHarmonics
 from .progress import progress_bar
 
-__all__ = ["gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "select", "fit_hybrid", "HybridFit",
+__all__ = ["ResidualMLP", "TermIdentification", "identify_with_terms", "gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "select", "fit_hybrid", "HybridFit",
            "physical_candidates", "NET_GRID", "linearize"]
 
 log = logging.getLogger("torchcal")
@@ -468,3 +473,113 @@ def _finish(model, q, meas, params, fit, prior_weight, max_iter, noise_tol):
         return fit
     return identify(model, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter,
                     return_jac=True, errors0=fit.errors[0], noise_tol=noise_tol)
+
+
+# ----------------------------------------------------------------------------------------------
+# The campaigns' learned residual: one Cartesian MLP per Monte Carlo problem, fitted bi-level with the LM
+# ----------------------------------------------------------------------------------------------
+class ResidualMLP(nn.Module):
+    """A learned Cartesian TCP correction, m: ``B`` independent MLPs (one per problem) on the
+    features ``(sin q, cos q)``; ``forward(q (B, N, n)) -> (B, N, 3)``. The output layer starts at
+    zero, so the untrained term changes nothing; outputs are scaled by ``out_scale`` (1 mm)."""
+
+    def __init__(self, n_joints: int, batch: int = 1, hidden: int = 32, depth: int = 2, out_scale: float = 1e-3,
+                 generator: torch.Generator | None = None, dtype=torch.float64):
+        super().__init__()
+        sizes = [2 * n_joints] + [hidden] * depth + [3]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+            last = i == len(sizes) - 2
+            w = torch.zeros(batch, a, b, dtype=dtype) if last else \
+                torch.randn(batch, a, b, generator=generator, dtype=dtype) * math.sqrt(2.0 / a)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(batch, 1, b, dtype=dtype)))
+        self.out_scale = out_scale
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        h = torch.cat([torch.sin(q), torch.cos(q)], -1)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.einsum("bni,bio->bno", h, w) + b
+            if i < len(self.weights) - 1:
+                h = torch.tanh(h)
+        return self.out_scale * h
+
+    def weight_norm2(self) -> torch.Tensor:
+        """Sum of squared weights per problem, ``(B,)`` (the weight-decay penalty)."""
+        return sum((w * w).sum((1, 2)) for w in self.weights)
+
+@dataclass(frozen=True)
+class TermIdentification:
+    """Outcome of :func:`identify_with_terms`: every parameter of the model ``x (B, n_params)`` SI
+    (geometric errors and term parameters), the fitted residual module (or None), the last LM's
+    :class:`~torchcal.solve.SolverResult`, and the identified names."""
+
+    x: torch.Tensor
+    residual: ResidualMLP | None
+    solver: object
+    params: tuple[str, ...]
+    term_names: tuple[str, ...]
+
+    def predict(self, model, q: torch.Tensor) -> torch.Tensor:
+        """Calibrated point at readings ``q (N, n)`` (or ``(B, N, n)``), m, ``(B, N, 3)``."""
+        B = self.x.shape[0]
+        qb = q.expand(B, *q.shape[-2:]) if q.ndim == 2 else q
+        p = model.predict(qb, self.x)[:, :, 0]
+        if self.residual is not None:
+            with torch.no_grad():
+                p = p + self.residual(qb)
+        return p
+
+
+def _fit_residual(mlp: ResidualMLP, q, target, active, *, steps: int, lr: float, weight_decay: float):
+    """Adam on ``mean |target - mlp(q)|^2 (mm^2) + weight_decay * sum W^2`` for problems ``active``."""
+    opt = torch.optim.Adam(mlp.parameters(), lr=lr)
+    w = active.to(q.dtype)
+    for _ in range(steps):
+        opt.zero_grad()
+        err = (mlp(q) - target) * 1e3
+        loss = ((err.pow(2).sum(-1).mean(-1) + weight_decay * mlp.weight_norm2()) * w).sum()
+        loss.backward()
+        opt.step()
+    return mlp
+
+
+def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: Sequence[str], *,
+                        use_terms: torch.Tensor | None = None, use_residual: torch.Tensor | None = None,
+                        rounds: int = 3, mlp_steps: int = 300, mlp_lr: float = 1e-2, weight_decay: float = 1e-3,
+                        hidden: int = 32, seed: int = 0, **solver_options) -> TermIdentification:
+    """Geometric + term parameters of a :class:`~torchcal.model.CalibrationModel` by the batched LM
+    (:func:`torchcal.identify.identify`), optionally with a batched learned Cartesian residual, for
+    ``B`` problems -- one MLP per problem, as the Monte Carlo campaigns need.
+
+    Args:
+        model: a point-measuring model with joint-space terms. q: readings ``(N, n)`` or ``(B, N, n)``.
+        measured: ``(B, N, 3)`` m. params: the geometric columns (the terms' parameters are added).
+        use_terms: ``(B,)`` bool, which problems identify the terms (others keep them 0).
+        use_residual: ``(B,)`` bool, which problems also fit the learned residual: ``rounds`` times the
+            LM on what the network does not explain, then Adam on what the LM leaves.
+        weight_decay: penalty on the network's squared weights (loss in mm^2).
+    """
+    B, N = measured.shape[:2]
+    qb = q.expand(B, N, q.shape[-1]) if q.ndim == 2 else q
+    names = tuple(params) + model.term_names
+    Pg, Pt = len(params), len(model.term_names)
+    use_t = torch.ones(B, dtype=torch.bool) if use_terms is None else use_terms
+    use_r = torch.zeros(B, dtype=torch.bool) if use_residual is None else use_residual
+    mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool), use_t[:, None].expand(B, Pt)], -1)
+    mlp = ResidualMLP(qb.shape[-1], B, hidden=hidden, generator=torch.Generator().manual_seed(seed),
+                      dtype=measured.dtype) if bool(use_r.any()) else None
+    offset = torch.zeros_like(measured)  # what the learned residual explains
+    res = None
+    for _ in range(rounds if mlp is not None else 1):
+        res = identify(model, qb, measured - offset, names, mask=mask, scaling="jac",
+                       errors0=None if res is None else res.errors, **solver_options)
+        if mlp is None:
+            break
+        target = (measured - model.predict(qb, res.errors)[:, :, 0]).detach()
+        _fit_residual(mlp, qb, target, use_r, steps=mlp_steps, lr=mlp_lr, weight_decay=weight_decay)
+        with torch.no_grad():
+            offset = torch.where(use_r[:, None, None], mlp(qb), torch.zeros_like(measured))
+    return TermIdentification(x=res.errors, residual=mlp, solver=res.solver, params=names,
+                              term_names=model.term_names)

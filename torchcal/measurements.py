@@ -26,7 +26,7 @@ import torch
 
 from .errors import ShapeError, check_choice
 
-__all__ = ["KINDS", "Measurements", "DataWarning"]
+__all__ = ["KINDS", "Measurements", "DataWarning", "joint_readings"]
 
 KINDS = ("point", "markers", "pose", "fixed_point")
 
@@ -210,3 +210,19 @@ class Measurements:
             raise ValueError(f"{self.source or 'measurements'}: no readings for joint(s) {missing}; the data hold "
                              f"{list(self.joint_names)}")
         return self.q[:, [self.joint_names.index(n) for n in names]]
+
+
+def joint_readings(chain, data: Measurements) -> torch.Tensor:
+    """The data's joint readings in the order of ``chain``'s joints (a :class:`~torchcal.kinematics.Chain`),
+    ``(N, n_joints)``.
+
+    Matched by name when the chain knows its joint names and the data hold all of them;
+    otherwise by position when the counts agree; otherwise a ValueError naming both lists.
+    """
+    names = chain.meta.get("joints")
+    if names and all(n in data.joint_names for n in names):
+        return data.joints_for(names)
+    if data.q.shape[1] == chain.n_joints:
+        return data.q
+    raise ValueError(f"{data.source or 'data'}: joints {list(data.joint_names)} do not match the robot's "
+                     f"{list(names) if names else chain.n_joints} joints")

@@ -1,13 +1,12 @@
-"""Non-geometric errors: joint compliance, gear transmission harmonics and a learned residual.
+"""Non-geometric errors: joint compliance, gear transmission harmonics, gravity deflections, scalar drift.
 
 Interface. A *physical* term maps joint angles to a joint-space correction that is linear in
 its parameters: ``correction(q, theta) = basis(q) @ theta``, ``q (..., n)`` rad, ``theta (..., P)``
 SI, result ``(..., n)`` rad; ``names`` label the parameters. The actual joint angle is
 ``q + sum of corrections``, and the TCP follows from the geometric chain at that angle, so the
 same batched solver identifies geometric and physical parameters together (the Jacobian of a
-term is ``d p / d q @ basis(q)``). A *learned* term is a torch module whose ``forward(q)`` is a
-Cartesian TCP correction, m, ``(..., 3)``; it is fitted by a gradient optimiser on what the
-physical model leaves (bi-level with the LM, see :func:`identify_with_terms`).
+term is ``d p / d q @ basis(q)``). Learned terms (networks fitted on what the physical model leaves)
+are in :mod:`torchcal.learned`.
 
 Joint compliance: ``dq_j = k_j tau_j(q)`` with ``tau_j`` the gravity torque about joint j of a
 point-mass link model (a mass at the end of every link, at the nominal geometry) and ``k_j`` in
@@ -28,12 +27,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-from torch import nn
 
-from .kinematics import Chain
+from .errors import check_choice
+from .kinematics import Chain, random_configurations
+from .model import CalibrationModel
 from . import _kernels as kernels
 
-__all__ = ["PUMA560_MASSES", "PUMA560_PAYLOAD", "JointCompliance", "GearHarmonics", "ResidualMLP", "gravity_torques"]
+__all__ = ["PUMA560_MASSES", "PUMA560_PAYLOAD", "JointCompliance", "GearHarmonics", "gravity_torques"]
 
 PUMA560_MASSES = (0.0, 17.4, 4.8, 0.82, 0.34, 0.09)  # kg at the end of links 1..6 (after the base link)
 PUMA560_PAYLOAD = 1.0  # kg at the tool point
@@ -121,116 +121,7 @@ class GearHarmonics:
         return (self.basis(q) @ theta.unsqueeze(-1))[..., 0]
 
 
-class ResidualMLP(nn.Module):
-    """A learned Cartesian TCP correction, m: ``B`` independent MLPs (one per problem) on the
-    features ``(sin q, cos q)``; ``forward(q (B, N, n)) -> (B, N, 3)``. The output layer starts at
-    zero, so the untrained term changes nothing; outputs are scaled by ``out_scale`` (1 mm)."""
 
-    def __init__(self, n_joints: int, batch: int = 1, hidden: int = 32, depth: int = 2, out_scale: float = 1e-3,
-                 generator: torch.Generator | None = None, dtype=torch.float64):
-        super().__init__()
-        sizes = [2 * n_joints] + [hidden] * depth + [3]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-            last = i == len(sizes) - 2
-            w = torch.zeros(batch, a, b, dtype=dtype) if last else \
-                torch.randn(batch, a, b, generator=generator, dtype=dtype) * math.sqrt(2.0 / a)
-            self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(torch.zeros(batch, 1, b, dtype=dtype)))
-        self.out_scale = out_scale
-
-    def forward(self, q: torch.Tensor) -> torch.Tensor:
-        h = torch.cat([torch.sin(q), torch.cos(q)], -1)
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.einsum("bni,bio->bno", h, w) + b
-            if i < len(self.weights) - 1:
-                h = torch.tanh(h)
-        return self.out_scale * h
-
-    def weight_norm2(self) -> torch.Tensor:
-        """Sum of squared weights per problem, ``(B,)`` (the weight-decay penalty)."""
-        return sum((w * w).sum((1, 2)) for w in self.weights)
-
-@dataclass(frozen=True)
-class TermIdentification:
-    """Outcome of :func:`identify_with_terms`: every parameter of the model ``x (B, n_params)`` SI
-    (geometric errors and term parameters), the fitted residual module (or None), the last LM's
-    :class:`~torchcal.solve.SolverResult`, and the identified names."""
-
-    x: torch.Tensor
-    residual: ResidualMLP | None
-    solver: object
-    params: tuple[str, ...]
-    term_names: tuple[str, ...]
-
-    def predict(self, model, q: torch.Tensor) -> torch.Tensor:
-        """Calibrated point at readings ``q (N, n)`` (or ``(B, N, n)``), m, ``(B, N, 3)``."""
-        B = self.x.shape[0]
-        qb = q.expand(B, *q.shape[-2:]) if q.ndim == 2 else q
-        p = model.predict(qb, self.x)[:, :, 0]
-        if self.residual is not None:
-            with torch.no_grad():
-                p = p + self.residual(qb)
-        return p
-
-
-def _fit_residual(mlp: ResidualMLP, q, target, active, *, steps: int, lr: float, weight_decay: float):
-    """Adam on ``mean |target - mlp(q)|^2 (mm^2) + weight_decay * sum W^2`` for problems ``active``."""
-    opt = torch.optim.Adam(mlp.parameters(), lr=lr)
-    w = active.to(q.dtype)
-    for _ in range(steps):
-        opt.zero_grad()
-        err = (mlp(q) - target) * 1e3
-        loss = ((err.pow(2).sum(-1).mean(-1) + weight_decay * mlp.weight_norm2()) * w).sum()
-        loss.backward()
-        opt.step()
-    return mlp
-
-
-def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: Sequence[str], *,
-                        use_terms: torch.Tensor | None = None, use_residual: torch.Tensor | None = None,
-                        rounds: int = 3, mlp_steps: int = 300, mlp_lr: float = 1e-2, weight_decay: float = 1e-3,
-                        hidden: int = 32, seed: int = 0, **solver_options) -> TermIdentification:
-    """Geometric + term parameters of a :class:`~torchcal.model.CalibrationModel` by the batched LM
-    (:func:`torchcal.identify.identify`), optionally with a batched learned Cartesian residual, for
-    ``B`` problems -- one MLP per problem, as the Monte Carlo campaigns need.
-
-    Args:
-        model: a point-measuring model with joint-space terms. q: readings ``(N, n)`` or ``(B, N, n)``.
-        measured: ``(B, N, 3)`` m. params: the geometric columns (the terms' parameters are added).
-        use_terms: ``(B,)`` bool, which problems identify the terms (others keep them 0).
-        use_residual: ``(B,)`` bool, which problems also fit the learned residual: ``rounds`` times the
-            LM on what the network does not explain, then Adam on what the LM leaves.
-        weight_decay: penalty on the network's squared weights (loss in mm^2).
-    """
-    from .identify import identify
-
-    B, N = measured.shape[:2]
-    qb = q.expand(B, N, q.shape[-1]) if q.ndim == 2 else q
-    names = tuple(params) + model.term_names
-    Pg, Pt = len(params), len(model.term_names)
-    use_t = torch.ones(B, dtype=torch.bool) if use_terms is None else use_terms
-    use_r = torch.zeros(B, dtype=torch.bool) if use_residual is None else use_residual
-    mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool), use_t[:, None].expand(B, Pt)], -1)
-    mlp = ResidualMLP(qb.shape[-1], B, hidden=hidden, generator=torch.Generator().manual_seed(seed),
-                      dtype=measured.dtype) if bool(use_r.any()) else None
-    offset = torch.zeros_like(measured)  # what the learned residual explains
-    res = None
-    for _ in range(rounds if mlp is not None else 1):
-        res = identify(model, qb, measured - offset, names, mask=mask, scaling="jac",
-                       errors0=None if res is None else res.errors, **solver_options)
-        if mlp is None:
-            break
-        target = (measured - model.predict(qb, res.errors)[:, :, 0]).detach()
-        _fit_residual(mlp, qb, target, use_r, steps=mlp_steps, lr=mlp_lr, weight_decay=weight_decay)
-        with torch.no_grad():
-            offset = torch.where(use_r[:, None, None], mlp(qb), torch.zeros_like(measured))
-    return TermIdentification(x=res.errors, residual=mlp, solver=res.solver, params=names,
-                              term_names=model.term_names)
-
-
-__all__ += ["TermIdentification", "identify_with_terms"]
 
 
 # The scenario's default non-geometric truth: compliance of joints 2, 3, 5 and once/twice-per-turn
@@ -248,8 +139,6 @@ DEFAULT_NONGEOMETRIC = {
 def puma560_terms(chain: Chain):
     """The PUMA-560 as a :class:`~torchcal.model.CalibrationModel` with the default physical terms:
     compliance of joints 2, 3, 5 and harmonics (multiples 1 and 2) of joints 1-3."""
-    from .model import CalibrationModel
-
     return CalibrationModel(chain, terms=(JointCompliance(chain), GearHarmonics(chain.n_joints)))
 
 
@@ -313,8 +202,6 @@ class GravityCompliance:
 
     def __init__(self, chain: Chain, joints: Sequence[int] | None = None, gravity=(0.0, 0.0, -1.0),
                  points: str = "joints+tip", joint_names: Sequence[str] | None = None):
-        from .errors import check_choice
-
         check_choice("points", points, ("joints+tip", "tip"))
         self.chain = chain
         self.gravity = tuple(float(v) for v in gravity)
@@ -341,7 +228,6 @@ class GravityCompliance:
         self.names = tuple(f"grav.{names[j]}@{'tip' if c is None else names[c]}" for j, c in self._pairs)
 
     def _vanishes(self, pair, n: int = 64, rtol: float = 1e-9) -> bool:
-        from .kinematics import random_configurations
 
         q = random_configurations(self.chain, n, torch.Generator().manual_seed(0), torch.float64)
         Rs, ps, (_, p_end) = kernels.elementary_frames(self.chain, q, None)

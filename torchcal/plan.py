@@ -17,7 +17,6 @@ and coordinates; it is never dropped or replaced.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 from collections import OrderedDict
@@ -30,6 +29,7 @@ from . import disk_cache
 from .errors import UnreachableError
 from . import _kernels as kernels
 from .kinematics import Chain
+from .util import one_thread
 
 __all__ = ["Box", "box_surface_points", "draw_wrist_angles", "solve_position_ik", "solve_pose_policy", "Plan", "plan_poses",
            "plan_many", "clear_plan_cache", "is_puma_like"]
@@ -122,28 +122,6 @@ def draw_wrist_angles(n: int, generator: torch.Generator | None = None, dtype=to
     q5 = (20 + 70 * u[:, 1]) * torch.where(u[:, 2] < 0.5, -1.0, 1.0).to(dtype)
     q6 = -180 + 360 * u[:, 3]
     return torch.deg2rad(torch.stack([q4, q5, q6], -1))
-
-
-@contextlib.contextmanager
-def one_thread():
-    """Run torch on one intra-op thread inside the block (restored after); also a decorator.
-
-    The planning solves are many tiny batched ops (3x3 solves and products on a few hundred rows):
-    threads gain nothing there, and on a machine whose other cores are busy every parallel region
-    can cost a scheduler time slice (~8 ms measured on a loaded 2-core machine, per op). The
-    results do not depend on the thread count (each row is computed by the same kernel).
-    """
-    n = torch.get_num_threads()
-    if n == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
-
-
 
 
 def _jacobian_layout(chain: Chain):

@@ -35,10 +35,31 @@ from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
+import torch
+
+from . import _kernels as kernels
+from . import __version__
+from .builders import dh_chain, load_robot
+from .calibrate import build_model, calibrate, register
+from .campaign import campaign_plans, run_campaign, run_nongeometric_campaign, run_robot_campaign
+from .design import design_blocks, draw_candidates, position_rows, select_from_blocks
 from .disk_cache import platform_key
 from .errors import check_choice
+from .evaluate import evaluate
+from .fleet import calibrate_fleet
+from .identifiability import identifiability, identifiable_parameters
+from .identify import identify
+from .measurement_setup import MeasurementSetup
+from .measurements import joint_readings
+from .plan import plan_poses
+from .readers import read_measurements
+from .readers.mukca import placements, select_placements
+from .robots import puma560_params
+from .scenario import CampaignConfig, load_scenario
+from .simulate import move, simulate
+from .util import derive_seed
 
-__all__ = ["Mode", "RealCalibrationCondition", "repository_root", "CampaignCondition", "RobotCampaignCondition", "NonGeometricCondition",
+__all__ = ["Mode", "DesignCondition", "FixedPointCondition", "RealCalibrationCondition", "repository_root", "CampaignCondition", "RobotCampaignCondition", "NonGeometricCondition",
            "IdentifiabilityCondition", "Claim", "Experiment", "run_experiments",
            "load_experiments", "default_experiments_dir", "standard_scenario", "mean_of", "mean_value",
            "increasing", "code_fingerprint", "write_report", "OutputFolderError", "OutputNotAFolderError",
@@ -83,7 +104,6 @@ class CampaignCondition:
         return {"kind": "campaign", "labels": self.labels, "eq25": self.eq25, "config": self.config.to_dict()}
 
     def run(self):
-        from .campaign import run_campaign
 
         res = run_campaign(standard_scenario(self.eq25), self.config, progress=False)
         df = res.frame
@@ -115,8 +135,6 @@ class RobotCampaignCondition:
                                              ("labels", "dh_rows", "tool", "n_points", "trials", "repeatability", "seed")}}
 
     def run(self):
-        from .builders import dh_chain
-        from .campaign import run_robot_campaign
 
         chain = dh_chain([list(r) for r in self.dh_rows], tool=self.tool, name=self.labels.get("robot", "dh"))
         res = run_robot_campaign(chain, n_points=self.n_points, trials=self.trials, repeatability=self.repeatability,
@@ -146,7 +164,6 @@ class NonGeometricCondition:
                                            ("labels", "n_points", "trials", "meas_region", "eval_region", "seed")}}
 
     def run(self):
-        from .campaign import run_nongeometric_campaign
 
         df = run_nongeometric_campaign(standard_scenario(), n_points=self.n_points, trials=self.trials,
                                        meas_region=self.meas_region, eval_region=self.eval_region, seed=self.seed)
@@ -173,11 +190,6 @@ class IdentifiabilityCondition:
 
     def run(self):
         import pandas as pd
-
-        from .campaign import campaign_plans
-        from .identifiability import identifiability
-        from .robots import puma560_params
-        from .scenario import CampaignConfig
 
         sc = standard_scenario(self.eq25)
         target = "flange" if self.data == "flange" else "tcp"
@@ -241,10 +253,6 @@ class RealCalibrationCondition:
 
     def run(self):
         import pandas as pd
-        import torch
-
-        from .calibrate import calibrate, register
-        from .evaluate import evaluate
 
         kind, _, path = self.robot.partition(":")
         chain = _robot_cached(f"{kind}:{repository_root() / path}", self.tip)
@@ -316,14 +324,12 @@ class FixedPointCondition:
             "robust")}}
 
     def _read(self, spec):
-        from .readers.mukca import select_placements
 
         fmt, _, path = spec.partition(":")
         data = _read_cached(f"{fmt}:{repository_root() / path}")
         return select_placements(data, self.exclude, exclude=True) if self.exclude else data
 
     def _splits(self, data):
-        from .readers.mukca import placements, select_placements
 
         names = placements(data)
         if self.protocol == "leave_one_out":
@@ -334,8 +340,6 @@ class FixedPointCondition:
                  [(p, select_placements(data, p)) for p in held])]
 
     def _fit(self, chain, train, model, others):
-        from .calibrate import calibrate
-        from .fleet import calibrate_fleet
 
         if not self.fleet:
             return calibrate(chain, train, model, check_readings=False, robust=self.robust)
@@ -343,10 +347,6 @@ class FixedPointCondition:
 
     def run(self):
         import pandas as pd
-        import torch
-
-        from .evaluate import evaluate
-        from .fleet import calibrate_fleet
 
         kind, _, path = self.robot.partition(":")
         chain = _robot_cached(f"{kind}:{repository_root() / path}", self.tip)
@@ -379,6 +379,158 @@ class FixedPointCondition:
         return pd.DataFrame(rows), None
 
 
+@dataclass(frozen=True)
+class DesignCondition:
+    """Designed vs random pose selections, scored on held-out poses (plain data, picklable).
+
+    ``study="puma"``: the standard simulated PUMA: ``n_candidates`` poses uniform inside the
+    ``region`` box (reached by the pose policy), ``eval_points`` held-out poses on the ``eval_region``
+    box; every design (each criterion, and ``n_random`` random subsets) is measured ``trials``
+    times (:func:`~torchcal.simulate.simulate`, the scenario's joint noise, R = ``repeatability``;
+    the same noise seeds for every design) and identified in one batch (27-parameter identifiable
+    set, ``scaling="jac"``). ``"test"`` designs for the held-out poses.
+
+    ``study="real"``: candidates = the joint readings of a seeded random half of ``data`` (the
+    repository's file), designed on the nominal model only (instrument frame = identity, the file's
+    nominal probe frame: no measurement is used), calibrated (:func:`~torchcal.calibrate.calibrate`,
+    ``model``) on exactly the selected measured rows and evaluated on the other half. ``"test"`` uses
+    the candidate half as test poses; ``design_models`` lists the models designed for.
+
+    Rows: ``study, design (criterion or "random"), design_model, k, rep, trial, metric, value``
+    (+ ``criterion_value``, ``select_s``, ``fit_s``); metrics ``mean_mm`` / ``max_mm`` of the
+    held-out position error.
+    """
+
+    labels: dict
+    study: str = "puma"
+    ks: tuple = (15, 20, 30, 45, 60)
+    criteria: tuple = ("d", "o4", "cond", "test")
+    n_random: int = 5
+    trials: int = 10
+    n_candidates: int = 500
+    region: str = "S2"
+    eval_region: str = "E2"
+    eval_points: int = 64
+    repeatability: float = 5e-5
+    seed: int = 0
+    robot: str = "dh:data/real/ipa_ur10/ur10_cb3_dh.json"
+    data: str = "ipa:data/real/ipa_ur10/Series_C/measurements_random_poses.csv"
+    model: str = "geometric"
+    design_models: tuple = ("geometric",)
+
+    def to_dict(self):
+        return {"kind": "design", **{k: getattr(self, k) for k in (
+            "labels", "study", "ks", "criteria", "n_random", "trials", "n_candidates", "region", "eval_region",
+            "eval_points", "repeatability", "seed", "robot", "data", "model", "design_models")}}
+
+    def run(self):
+        check_choice("study", self.study, ("puma", "real"))
+        df = self._run_puma() if self.study == "puma" else self._run_real()
+        for k, v in self.labels.items():
+            df[k] = v
+        return df, None
+
+    # -- simulated PUMA ----------------------------------------------------------------------
+    def _run_puma(self):
+        import pandas as pd
+
+        sc = load_scenario()
+        chain = sc.chain()
+        truth = sc.true_error_vector(chain)
+        js = torch.tensor(sc.joint_noise_std, dtype=torch.float64)
+        cand = draw_candidates(chain, self.n_candidates, derive_seed(self.seed, "design", "candidates"),
+                               sc.measurement_box(self.region), inside=True)
+        qe = plan_poses(chain, sc.evaluation_box(self.eval_region), self.eval_points,
+                        seed=derive_seed(self.seed, "design", "eval")).q
+        params = identifiable_parameters(chain).kept
+        Js, _, scale = design_blocks(chain, cand, params)
+        Tb = design_blocks(chain, qe, params, scale=scale)[0]
+        T = self.trials
+        dqe = torch.stack([torch.randn(qe.shape[0], 6, generator=torch.Generator().manual_seed(
+            derive_seed(self.seed, "design", "eval-noise", t)), dtype=torch.float64) * js for t in range(T)])
+        actual = move(chain, qe, truth.expand(T, -1), dqe)  # (T, ne, 3)
+        rows = []
+        for k in self.ks:
+            designs = []  # (name, rep, indices, value, seconds)
+            for c in self.criteria:
+                d = select_from_blocks(Js, k, criterion=c, test_blocks=Tb if c == "test" else None, params=params,
+                                       seed=self.seed, n_random=8)
+                designs.append((c, 0, list(d.indices), d.value, d.seconds))
+            g = torch.Generator().manual_seed(derive_seed(self.seed, "design", "random", k))
+            for r in range(self.n_random):
+                designs.append(("random", r, torch.randperm(cand.shape[0], generator=g)[:k].tolist(), float("nan"),
+                                0.0))
+            qb = torch.stack([cand[idx] for _, _, idx, _, _ in designs])  # (D, k, 6)
+            meas = torch.stack([simulate(chain, cand[idx], truth, joint_std=js, repeatability=self.repeatability,
+                                         seed=derive_seed(self.seed, "design", "meas", k), trials=T)
+                                for _, _, idx, _, _ in designs])  # (D, T, k, 3)
+            D = len(designs)
+            t0 = time.perf_counter()
+            res = identify(chain, qb.repeat_interleave(T, 0), meas.reshape(D * T, k, 3), params, scaling="jac",
+                           max_iter=50)
+            fit_s = time.perf_counter() - t0
+            est = res.errors.reshape(D, T, -1)
+            pred = kernels.tcp(chain, qe, est[:, :, None, :])  # (D, T, ne, 3)
+            err = (actual[None] - pred).norm(dim=-1) * 1e3
+            for j, (name, rep, _, val, sec) in enumerate(designs):
+                for t in range(T):
+                    base = {"study": "puma", "design": name, "design_model": "27" if len(params) == 27 else
+                            str(len(params)), "k": k, "rep": rep, "trial": t, "criterion_value": val,
+                            "select_s": sec, "fit_s": fit_s, "status": int(res.status[j * T + t])}
+                    rows.append({**base, "metric": "mean_mm", "value": float(err[j, t].mean())})
+                    rows.append({**base, "metric": "max_mm", "value": float(err[j, t].max())})
+        return pd.DataFrame(rows)
+
+    # -- real data ---------------------------------------------------------------------------
+    def _run_real(self):
+        import pandas as pd
+
+        root = repository_root()
+        kind, _, path = self.robot.partition(":")
+        chain = load_robot(f"{kind}:{root / path}", with_tool=False)
+        fmt, _, dpath = self.data.partition(":")
+        data = read_measurements(f"{fmt}:{root / dpath}")
+        perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(self.seed))
+        half = len(data) // 2
+        cand, held = data.subset(perm[:half]), data.subset(perm[half:])
+        qc = joint_readings(chain, cand)
+        # nominal setup: no measurement used (rotation weight from the file's noise figures, as register does)
+        reg = register(chain, cand, qc)
+        if cand.kind == "pose":
+            tool = cand.tool_nominal if cand.tool_nominal is not None else torch.eye(4, dtype=torch.float64)
+            setup = MeasurementSetup("pose", torch.eye(4, dtype=torch.float64), tool,
+                                     rotation_weight=reg.rotation_weight)
+        else:
+            setup = reg
+        rows = []
+        for dm in self.design_models:
+            m = build_model(chain, setup, dm)
+            params = identifiable_parameters(m).kept
+            Js, _, _ = design_blocks(m, qc, params)
+            Tb = position_rows(m, Js)
+            for k in self.ks:
+                for c in self.criteria:
+                    d = select_from_blocks(Js, k, criterion=c, test_blocks=Tb if c == "test" else None,
+                                           params=params, seed=self.seed, n_random=8)
+                    rows += self._score(chain, cand, held, list(d.indices), c, dm, k, 0, d.value, d.seconds)
+        for k in self.ks:
+            for r in range(self.n_random):
+                idx = torch.randperm(half, generator=torch.Generator().manual_seed(r))[:k].tolist()
+                rows += self._score(chain, cand, held, idx, "random", "-", k, r, float("nan"), 0.0)
+        return pd.DataFrame(rows)
+
+    def _score(self, chain, cand, held, idx, name, dm, k, rep, val, sec):
+        t0 = time.perf_counter()
+        cal = calibrate(chain, cand.subset(idx), self.model)
+        fit_s = time.perf_counter() - t0
+        s = evaluate(cal, held).summary()
+        base = {"study": "real", "design": name, "design_model": dm, "k": k, "rep": rep, "trial": 0,
+                "criterion_value": val, "select_s": sec, "fit_s": fit_s, "status": int(cal.success),
+                "n_params": len(cal.params)}
+        return [{**base, "metric": "mean_mm", "value": s["position_mean_mm"]},
+                {**base, "metric": "max_mm", "value": s["position_max_mm"]}]
+
+
 def _file_stamp(spec: str) -> tuple:
     """``(size, mtime_ns)`` of the file a ``FORMAT:PATH`` spec names (``()`` when it cannot be read):
     part of the per-process caches' keys, so an edited file is read again."""
@@ -391,7 +543,6 @@ def _file_stamp(spec: str) -> tuple:
 
 @lru_cache(maxsize=32)
 def _read_stamped(spec: str, stamp: tuple):
-    from .readers import read_measurements
 
     return read_measurements(spec)
 
@@ -405,7 +556,6 @@ def _read_cached(spec: str):
 
 @lru_cache(maxsize=16)
 def _robot_stamped(spec: str, tip: str | None, stamp: tuple):
-    from .builders import load_robot
 
     return load_robot(spec, tip=tip, with_tool=False)
 
@@ -572,7 +722,6 @@ def _run_condition(cond):
 def standard_scenario(eq25: str = "z"):
     """The shipped standard scenario, one object per process and reading (its plan and scaling
     caches then serve every condition that runs in this process)."""
-    from .scenario import load_scenario
 
     return load_scenario(eq25=eq25)
 
@@ -725,7 +874,6 @@ def run_experiments(experiments: Sequence[Experiment], out: str | Path = "result
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from . import __version__
 
     check_choice("backend", backend, ("loky", "dask"))
     out = _check_out(out)

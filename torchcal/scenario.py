@@ -16,7 +16,6 @@ many trials and the seed. Everything is SI (m, rad); JSON files keep their units
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from collections.abc import Mapping
@@ -28,20 +27,16 @@ import torch
 from .errors import UnknownParameterError, check_choice
 from .kinematics import Chain
 from .plan import Box
-from .robots import load_scenario_json, puma560, puma560_params
+from .builders import dh_chain, urdf_chain
+from .identifiability import check_threshold
+from .robots import load_scenario_json, puma560, puma560_params, scenario_path, to_si
+from .util import derive_seed
 
 __all__ = ["Scenario", "CampaignConfig", "load_scenario", "parse_model", "derive_seed"]
 
 _MODEL_BASES = {"30": "pose", "27": "position", "24": "flange"}
 RANDOM = "random"  # the region of configurations uniform inside the joint limits
 _PUMA_JOINT_STD = tuple(math.radians(v) for v in (0.007, 0.007, 0.007, 0.002, 0.002, 0.002))
-
-
-def derive_seed(*parts) -> int:
-    """A 63-bit seed from any JSON-able parts (config, trial index, purpose): order-independent of
-    execution, so parallel and serial runs draw the same numbers."""
-    h = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).digest()
-    return int.from_bytes(h[:8], "little") >> 1
 
 
 @dataclass(frozen=True)
@@ -119,8 +114,6 @@ class Scenario:
         else:
             if target == "flange":
                 raise ValueError(f"Scenario {self.name!r}: target 'flange' is the paper's PUMA; give the tool point")
-            from .builders import dh_chain, urdf_chain
-
             tool = self.tool if self.tool is not None else (0.0, 0.0, 0.0)
             if spec["kind"] == "dh":
                 ch = dh_chain(spec["rows"], convention=spec.get("convention", "standard"),
@@ -176,8 +169,6 @@ class Scenario:
     @classmethod
     def from_dict(cls, sc: Mapping, eq25: str | None = None, *, base_dir: str | Path | None = None) -> Scenario:
         """From either file layout (module docstring); relative URDF paths resolve against ``base_dir``."""
-        from .robots import to_si
-
         def boxes(d):
             return {k: Box.from_mm(v, k) for k, v in d.items() if k != "about"}
 
@@ -230,8 +221,6 @@ class Scenario:
 def load_scenario(path: str | Path | None = None, *, eq25: str = "z") -> Scenario:
     """Load a scenario file (default: the shipped standard scenario ``puma560_paper.json``); a
     name without a path (``"ur10_marker"``) is a scenario shipped in the package data."""
-    from .robots import scenario_path
-
     if path is not None and not str(path).endswith(".json") and not Path(path).exists():
         path = scenario_path(str(path))
     p = Path(path) if path is not None else scenario_path()
@@ -329,8 +318,6 @@ class CampaignConfig:
         for name in ("meas_region", "true_errors", "target"):
             if not isinstance(getattr(self, name), str):
                 raise TypeError(f"CampaignConfig.{name} must be a string, got {getattr(self, name)!r}")
-        from .identifiability import check_threshold
-
         check_threshold(self.threshold)
         if self.n_points < 1 or self.repeats < 1 or self.trials < 1 or self.eval_points < 1:
             raise ValueError(f"CampaignConfig: n_points, repeats, trials and eval_points must be >= 1, got "

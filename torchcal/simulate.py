@@ -22,6 +22,8 @@ import torch
 from .kinematics import Chain
 from . import _kernels as kernels
 from .jacobian import joint_jacobian
+from .model import as_model
+from .util import derive_seed
 
 __all__ = ["measure", "move", "noise_covariance", "predicted_covariance", "predicted_errors", "instrument_sigma"]
 
@@ -85,8 +87,6 @@ def predicted_errors(J_eval: torch.Tensor, cov: torch.Tensor, bias: torch.Tensor
 def trial_generators(seed: int, trials: int, *parts) -> list[torch.Generator]:
     """One generator per trial, seeded from ``(seed, parts, t)``: trial ``t`` draws the same numbers
     whatever the number of trials, the batch it runs in or the process."""
-    from .scenario import derive_seed
-
     return [torch.Generator().manual_seed(derive_seed(seed, *parts, t)) for t in range(trials)]
 
 
@@ -108,8 +108,6 @@ def simulate(model, q: torch.Tensor, truth: torch.Tensor, *, joint_std, repeatab
         ``(T, N, 3)`` points (chains and point setups), ``(T, N, K, 3)`` marker bodies; pose setups
         are simulated with position noise only on the probe origin, ``(T, N, 4, 4)``.
     """
-    from .model import as_model
-
     m = as_model(model)
     truth = truth if truth.ndim == 2 else truth[None].expand(trials or 1, -1)
     T, N, n = truth.shape[0], q.shape[0], q.shape[-1]

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import re
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -45,7 +46,7 @@ import torch
 
 from ..errors import ShapeError
 from ..measurement_setup import euler_xyz_of as matrix_to_euler_xyz  # the IPA files' intrinsic XYZ angles
-from ..measurements import Measurements
+from ..measurements import DataWarning, Measurements
 
 __all__ = ["read_csv", "write_csv", "distances_file"]
 
@@ -198,10 +199,6 @@ def finish(meas: Measurements, path: str | Path, messages: list, name=_data_row)
     """``meas`` with the readers' checks done: the duplicate samples warned about (``name(i)``: where
     sample ``i`` stands, :func:`duplicate_message`), every message in ``messages`` issued as a
     :class:`~torchcal.measurements.DataWarning` and kept in ``meta["warnings"]``."""
-    import warnings
-
-    from ..measurements import DataWarning
-
     dup = duplicate_message(meas, path, name)
     messages = list(messages) + ([dup] if dup else [])
     for m in messages:
