@@ -229,3 +229,22 @@ def test_cli_real_file_feeds_calibrate(tmp_path, capsys, root):
     assert rc == 0, capsys.readouterr().err  # a converged calibration from the 30 designed poses
     # the geometric model leaves ~0.5 mm on Series C (0.37 mm on these 30 poses), the registration alone ~1 mm
     assert json.loads(cal_out.read_text())["rms_residual_mm"] < 1.0
+
+
+def test_a_registered_criterion_selects_by_its_own_rule():
+    """A new criterion is one function: A-optimality (-trace A^-1) registered by name selects, by the generic
+    greedy + exchange, a design whose trace of the inverse beats the median random subset's by far."""
+    from torchcal.design import CRITERION_FUNCTIONS, register_criterion
+
+    register_criterion("a_test", lambda A, m, G: -torch.diagonal(torch.linalg.inv(A), dim1=-2, dim2=-1).sum(-1))
+    try:
+        g = torch.Generator().manual_seed(5)
+        Js = torch.randn(60, 3, 4, generator=g, dtype=torch.float64)
+        d = select_from_blocks(Js, 6, criterion="a_test", n_random=16)
+        A = (Js[list(d.indices)].mT @ Js[list(d.indices)]).sum(0)
+        ours = float(torch.linalg.inv(A).diagonal().sum())
+        rand = [float(torch.linalg.inv((Js[i].mT @ Js[i]).sum(0)).diagonal().sum())
+                for i in (torch.randperm(60, generator=g)[:6] for _ in range(16))]
+        assert ours < 0.7 * sorted(rand)[8]
+    finally:
+        CRITERION_FUNCTIONS.pop("a_test")

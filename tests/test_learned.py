@@ -12,6 +12,7 @@ from torchcal.measurement_setup import MeasurementSetup
 from torchcal.model import CalibrationModel
 from torchcal.nongeometric import GravityCompliance, JointHarmonics
 from torchcal.plan import one_thread
+from torchcal.terms import ErrorTerm
 
 
 @pytest.fixture(autouse=True)
@@ -132,12 +133,7 @@ def test_learned_term_switched_off_when_truth_is_geometric(ur10):
 
 
 def test_learned_term_kept_when_truth_has_an_unmodelled_smooth_joint_error(ur10):
-    class Truth:  # a smooth gravity-like deflection of joint 3 that no physical candidate here has
-        names, cartesian_offset = (), None
-
-        def basis(self, q):
-            return torch.zeros(q.shape + (0,), dtype=q.dtype)
-
+    class Truth(ErrorTerm):  # a smooth gravity-like deflection of joint 3 that no physical candidate here has
         def joint_offset(self, q):
             d = torch.zeros_like(q)
             d[..., 2] = 4e-4 * torch.cos(q[..., 1] + q[..., 2])

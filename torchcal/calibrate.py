@@ -46,6 +46,8 @@ from .learned import fit_hybrid, physical_candidates, select
 from .model import CalibrationModel
 from .nongeometric import GravityCompliance, ScalarDrift
 from .registration import register_points, register_pose
+from .terms import term_builder
+from . import thermal  # noqa: F401 - registers the "thermal" term
 
 __all__ = ["MODELS", "Calibration", "calibrate", "joint_readings", "model_parameters", "build_model",
            "residual_report", "REGULARIZATION_GRID", "registered_setup", "reading_warnings", "fit_warnings"]
@@ -146,11 +148,14 @@ def data_context(model: CalibrationModel, data: Measurements) -> dict | None:
 
 
 def build_model(chain: Chain, setup: MeasurementSetup, name: str, scalars: Sequence[str] = (),
-                data: Measurements | None = None) -> CalibrationModel:
+                data: Measurements | None = None, terms: Sequence[str] = ()) -> CalibrationModel:
     """The calibration model for a named model: ``physical`` adds gravity-driven deflections; every name
     in ``scalars`` (e.g. ``"temperature"``) adds joint offsets drifting linearly with that measured
-    scalar (:class:`~torchcal.nongeometric.ScalarDrift`, referred to the mean of ``data``)."""
+    scalar (:class:`~torchcal.nongeometric.ScalarDrift`, referred to the mean of ``data``); every name in
+    ``terms`` adds the error term registered under it (:func:`torchcal.terms.register_term`; e.g.
+    ``"thermal"``, :class:`~torchcal.thermal.ThermalGrowth`), built on ``chain`` and ``data``."""
     check_choice("model", name, MODELS)
+    extra = tuple(term_builder(t)(chain, data) for t in terms)
     terms = (GravityCompliance(chain),) if name == "physical" else ()
     for k in scalars:
         check_choice("scalars", k, ("temperature",))
@@ -160,7 +165,7 @@ def build_model(chain: Chain, setup: MeasurementSetup, name: str, scalars: Seque
         terms = terms + (ScalarDrift(chain, scalar=k, reference=0.0 if v is None else float(v.mean())),)
     if name == "hybrid":  # the richest physical candidate; calibrate() keeps what cross-validation selects
         terms = physical_candidates(chain, ("gravity+harmonics",))["gravity+harmonics"]
-    return CalibrationModel(chain, setup, terms)
+    return CalibrationModel(chain, setup, terms + extra)
 
 
 @dataclass(frozen=True)
@@ -389,7 +394,7 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
               setup: MeasurementSetup | None = None, tool: torch.Tensor | None = None, max_iter: int = 100,
               noise_tol: float | None = NOISE_TOL, folds: int = 5, seed: int = 0,
               scalars: Sequence[str] = (), check_readings: bool = True,
-              distance_weight: float | None = None) -> Calibration:
+              distance_weight: float | None = None, terms: Sequence[str] = ()) -> Calibration:
     """Calibrate ``chain`` from measured ``data`` (module docstring).
 
     Args:
@@ -409,6 +414,8 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
             (``("temperature",)``: :class:`~torchcal.nongeometric.ScalarDrift`).
         check_readings: warn about readings past the joint limits or beyond +-2 pi
             (:func:`reading_warnings`; off where a reader has already checked them in the file's units).
+        terms: names of registered error terms to identify with the model (:func:`build_model`; e.g.
+            ``("thermal",)``: link lengths growing with the measured temperature).
         distance_weight: fixed-point data only: the weight of a known distance's row
             (:meth:`torchcal.fixed_points.FixedPoints.of`; default ``sqrt(N_i + N_j)``).
 
@@ -436,22 +443,22 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
         _warnings.warn(n, UserWarning, stacklevel=2)
     if data.kind == "fixed_point":
         return _calibrate_fixed_points(chain, data, q, model, tool, regularization, validation, robust, robust_rounds,
-                                       max_iter, noise_tol, distance_weight, scalars, notes)
+                                       max_iter, noise_tol, distance_weight, tuple(scalars) + tuple(terms), notes)
     start = {}
     if setup is None:
         setup, start = registered_setup(chain, data, q, tool)
     if model == "hybrid":
-        if scalars:
-            raise ValueError("model='hybrid' does not take scalar drift terms yet; use geometric or physical")
+        if scalars or terms:
+            raise ValueError("model='hybrid' does not take drift or other extra terms yet; use geometric or physical")
         cal = _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust, folds, seed, max_iter,
                                 start, noise_tol)
         return replace(cal, warnings=tuple(notes) + tuple(fit_warnings(cal.fit, cal.model, cal.params)))
-    m = build_model(chain, setup, model, scalars, data)
+    m = build_model(chain, setup, model, scalars, data, terms)
     ctx = data_context(m, data)
     reduction = reduction_of(m) if model in ("geometric", "physical") else None
     params = model_parameters(m, model, reduction=reduction)
-    if model in ("registration", "offsets") and scalars:
-        params = params + tuple(n for n in m.term_names if n.startswith("drift."))
+    if model in ("registration", "offsets") and (scalars or terms):  # the extra terms' parameters too
+        params = params + tuple(n for n in m.term_names if n not in params and not n.startswith("grav."))
     meas = measured_tensor(data)
     x0 = m.vector(start, q.dtype)
     cv_table = ()
@@ -485,7 +492,7 @@ def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validat
                             noise_tol, distance_weight, scalars, notes) -> Calibration:
     """:func:`calibrate` of fixed-point data (module docstring): no instrument, the identifiable set on the
     data's Jacobian, the prior weight by leaving one group of points out (or on ``validation``)."""
-    for what, bad in (("scalars", bool(scalars)), ("model='hybrid'", model == "hybrid")):
+    for what, bad in (("scalars / terms", bool(scalars)), ("model='hybrid'", model == "hybrid")):
         if bad:
             raise ValueError(f"{what} is not supported for fixed-point data ({data.source or 'data'}) yet; use "
                              "model='offsets', 'geometric' or 'physical' without it")

@@ -806,7 +806,7 @@ def _calibration_result(args, inp: _CalibrateInputs, cal, rep) -> dict:
         "rms_residual_mm": float(cal.fit.rms_residual[0]) * 1e3, "dof": cal.dof,
         "regularization": cal.regularization, "cross_validation": [{"weight": w, "mean_error_mm": e * 1e3} for w, e in cal.cv],
         "params": [{"name": n, "value": v, "sd": None if sd != sd else sd,
-                    "unit": "rad" if m.param_is_rotation[m.names.index(n)] else "m"}
+                    "unit": m.param_units[m.names.index(n)]}
                    for n, v, sd in zip(cal.params, cal.fit.x[0].tolist(), cal.sd.tolist())],
         "errors": m.as_dict(cal.x),
         "frames": {"instrument_from_base": frames.get("instrument_from_base"), "tool": frames.get("tool")},
@@ -897,7 +897,7 @@ def _cmd_calibrate_fleet(args, specs: list[str]) -> int:
     from .fleet import calibrate_fleet
 
     given = {"--validate": args.validate, "--evaluate": args.evaluate, "--predict": args.predict,
-             "--robust": args.robust, "--drift": args.drift, "--marker-mm": args.marker_mm,
+             "--robust": args.robust, "--drift": args.drift, "--term": args.term, "--marker-mm": args.marker_mm,
              "--regularization": args.regularization}
     bad = [k for k, v in given.items() if v]
     if bad:
@@ -985,6 +985,7 @@ def _cmd_calibrate_unit(args) -> int:
         warnings_module.simplefilter("always")
         cal = calibrate(inp.chain, inp.data, args.model, regularization=inp.regularization, validation=inp.validation,
                         robust=args.robust, tool=inp.tool, scalars=tuple(args.drift or ()), max_iter=args.max_iter,
+                        terms=tuple(args.term or ()),
                         check_readings=inp.check_readings)
     inp.warnings += [str(w.message) for w in caught if str(w.message) not in cal.warnings]
     m = cal.model
@@ -1319,7 +1320,8 @@ def add_design_parser(subparsers):
     p.add_argument("--candidates", required=True, help="FORMAT:PATH of a data file (csv, ipa, mocap; a bare path is "
                    "torchcal's CSV), or N: draw N configurations uniform inside the joint limits")
     p.add_argument("--select", type=int, required=True, help="K: poses to select")
-    p.add_argument("--criterion", choices=("d", "o1", "o4", "cond", "test"), default="d", help="d (default) | o1 | o4 | cond | test")
+    p.add_argument("--criterion", default="d", help="d (default) | o1 | o4 | cond | test, or a criterion "
+                   "registered with torchcal.design.register_criterion")
     p.add_argument("--test-poses", dest="test_poses", help="for --criterion test: CSV q1_deg..qn_deg or FORMAT:PATH "
                    "(default: the candidates)")
     p.add_argument("--model", choices=("geometric", "physical"), default="geometric",
@@ -1401,6 +1403,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--robust", choices=("huber", "cauchy"), help="robust loss (iteratively reweighted)")
     p.add_argument("--drift", action="append", choices=("temperature",),
                    help="also identify joint offsets drifting linearly with this measured per-sample scalar")
+    p.add_argument("--term", action="append",
+                   help="also identify this registered error term with the model (repeatable): thermal = link lengths "
+                   "growing linearly with the measured temperature (ipa: measurement_temperature; csv: temperature_degC)")
     p.add_argument("--out", required=True, help="result JSON")
     p.add_argument("--predict", help="CSV of joint readings to predict the measured point(s) at: per joint "
                    "q<j>_deg or <joint>_deg (prismatic: q<j>_mm or <joint>_mm)")

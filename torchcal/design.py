@@ -68,10 +68,10 @@ from .plan import draw_wrist_angles, is_puma_like, plan_poses, plan_poses_generi
 
 log = logging.getLogger("torchcal")
 
-__all__ = ["CRITERIA", "Design", "select_poses", "select_from_blocks", "design_blocks", "criterion_values",
+__all__ = ["CRITERIA", "CRITERION_FUNCTIONS", "register_criterion", "Design", "select_poses", "select_from_blocks", "design_blocks", "criterion_values",
            "draw_candidates", "position_rows", "RIDGE"]
 
-CRITERIA = ("d", "o1", "o4", "cond", "test")
+CRITERIA = ("d", "o1", "o4", "cond", "test")  # the built-in criteria (register_criterion adds more)
 RIDGE = 1e-9  # relative ridge of the information matrix (module docstring)
 _IMPROVE = 1e-10  # relative improvement an exchange must bring
 
@@ -160,28 +160,52 @@ def _logdet_small(M: torch.Tensor) -> torch.Tensor:
     return torch.where(ok, ld, torch.full_like(ld, -math.inf))
 
 
+def _d_optimal(A, m, G):
+    return _logdet_pd(A)
+
+
+def _o1(A, m, G):
+    return torch.exp(_logdet_pd(A) / (2 * A.shape[-1])) / math.sqrt(m)
+
+
+def _test(A, m, G):
+    if G is None:
+        raise ValueError("criterion 'test' needs test poses")
+    L, info = torch.linalg.cholesky_ex(A)
+    X = torch.cholesky_solve(G.expand(A.shape), L)
+    tr = torch.diagonal(X, dim1=-2, dim2=-1).sum(-1).clamp_min(0)
+    v = -tr.sqrt()
+    return torch.where(info == 0, v, torch.full_like(v, -math.inf))
+
+
+def _o4(A, m, G):
+    lam = torch.linalg.eigvalsh(A).clamp_min(0)
+    return lam[..., 0] / lam[..., -1].sqrt()
+
+
+def _cond(A, m, G):
+    lam = torch.linalg.eigvalsh(A).clamp_min(0)
+    return -0.5 * (torch.log(lam[..., -1]) - torch.log(lam[..., 0].clamp_min(1e-300)))
+
+
+# criterion name -> f(A (..., P, P) information matrices (ridge included), m poses, G test matrix or None) ->
+# (...) values, larger is better; register_criterion adds one
+CRITERION_FUNCTIONS = {"d": _d_optimal, "o1": _o1, "o4": _o4, "cond": _cond, "test": _test}
+
+
+def register_criterion(name: str, fn) -> None:
+    """Make ``fn(A, m, G) -> values`` (module docstring's criteria: ``A (..., P, P)`` the scaled information
+    matrices of ``m`` poses, ridge included, ``G`` the test poses' matrix or None; larger is better) known as
+    ``name`` to :func:`select_poses`, :func:`select_from_blocks` and ``design --criterion``. Selection uses the
+    generic greedy and exchange steps (rank-one shortcuts exist for ``"d"`` only)."""
+    CRITERION_FUNCTIONS[str(name)] = fn
+
+
 def criterion_values(A: torch.Tensor, m: int, criterion: str, G: torch.Tensor | None = None) -> torch.Tensor:
     """The criterion of information matrices ``A (..., P, P)`` (ridge included) of ``m`` poses;
     ``G (P, P)`` the test poses' ``sum J_t^T J_t / n_t`` for ``"test"``. Larger is better."""
-    check_choice("criterion", criterion, CRITERIA)
-    P = A.shape[-1]
-    if criterion == "d":
-        return _logdet_pd(A)
-    if criterion == "o1":
-        return torch.exp(_logdet_pd(A) / (2 * P)) / math.sqrt(m)
-    if criterion == "test":
-        if G is None:
-            raise ValueError("criterion 'test' needs test poses")
-        L, info = torch.linalg.cholesky_ex(A)
-        X = torch.cholesky_solve(G.expand(A.shape), L)
-        tr = torch.diagonal(X, dim1=-2, dim2=-1).sum(-1).clamp_min(0)
-        v = -tr.sqrt()
-        return torch.where(info == 0, v, torch.full_like(v, -math.inf))
-    lam = torch.linalg.eigvalsh(A).clamp_min(0)
-    lo, hi = lam[..., 0], lam[..., -1]
-    if criterion == "o4":
-        return lo / hi.sqrt()
-    return -0.5 * (torch.log(hi) - torch.log(lo.clamp_min(1e-300)))  # cond
+    check_choice("criterion", criterion, tuple(CRITERION_FUNCTIONS))
+    return CRITERION_FUNCTIONS[criterion](A, m, G)
 
 
 def _info(Js: torch.Tensor, idx, ridge: float) -> torch.Tensor:
@@ -331,7 +355,7 @@ def select_from_blocks(Js: torch.Tensor, k: int, *, criterion: str = "d", test_b
     """:func:`select_poses` on given scaled blocks ``Js (N, rows, P)`` (``test_blocks (N_t, rows_t, P)``
     for ``"test"``, scaled alike). ``chunk``: matrices evaluated per batch (the result does not
     depend on it). Module docstring for the algorithm."""
-    check_choice("criterion", criterion, CRITERIA)
+    check_choice("criterion", criterion, tuple(CRITERION_FUNCTIONS))
     t0 = time.perf_counter()
     Js = Js.to(torch.float64)
     N, r, P = Js.shape

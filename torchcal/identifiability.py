@@ -95,7 +95,7 @@ def sample_jacobian(model, q: torch.Tensor, params: Sequence[str] | None = None,
         # enough to tell a drift from a constant offset
         g = torch.Generator().manual_seed(0)
         context = {k: torch.rand(q.shape[0], generator=g, dtype=q.dtype) * 2 - 1 +
-                   next(getattr(t, "reference", 0.0) for t in m.terms if k in getattr(t, "context_keys", ()))
+                   next(getattr(t, "reference", 0.0) for t in m.terms if k in t.context_keys)
                    for k in m.context_keys}
     ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).reshape(1, -1) for k, v in context.items()}
     measured = m.predict(qb, xb, ctx).detach()

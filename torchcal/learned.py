@@ -51,6 +51,7 @@ from . import _kernels as kernels
 from .model import CalibrationModel
 from .nongeometric import GravityCompliance, JointHarmonics
 from .progress import progress_bar
+from .terms import ErrorTerm
 
 __all__ = ["ResidualMLP", "TermIdentification", "identify_with_terms", "gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "select", "fit_hybrid", "HybridFit",
            "physical_candidates", "NET_GRID", "linearize"]
@@ -91,7 +92,7 @@ def gravity_features(chain: Chain, q: torch.Tensor, gravity=(0.0, 0.0, -1.0),
     return torch.cat(out + [torch.sin(qt), torch.cos(qt)], -1)
 
 
-class _Net:
+class _Net(ErrorTerm):
     """A tanh MLP ``features -> out``: weights ``W_i (a, b)``, biases ``(b,)``, fixed (no gradients kept)."""
 
     def __init__(self, chain, weights, biases, mean, std, out_scale, gravity=(0.0, 0.0, -1.0), lo=None, hi=None,
@@ -124,7 +125,7 @@ class _Net:
     def hidden(self) -> int:
         return self.weights[0].shape[1]
 
-    def basis(self, q: torch.Tensor) -> torch.Tensor:
+    def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         return torch.zeros(q.shape + (0,), dtype=q.dtype)
 
     def trust(self, h: torch.Tensor) -> torch.Tensor:
@@ -168,13 +169,14 @@ class LearnedCartesianTerm(_Net):
     """Learned Cartesian offset of the measured point, m, robot base frame: ``cartesian_offset(q) -> (..., 3)``."""
 
     kind = "cartesian"
+    acts_on = "point"
     joint_offset = None
 
     def cartesian_offset(self, q):
         return self.output(q)
 
 
-class _Shift:
+class _Shift(ErrorTerm):
     """A fixed joint offset per sample (for the finite-difference linearisation)."""
 
     names = ()
@@ -183,7 +185,7 @@ class _Shift:
     def __init__(self, dq):
         self.dq = dq
 
-    def basis(self, q):
+    def basis(self, q, context=None):
         return torch.zeros(q.shape + (0,), dtype=q.dtype)
 
     def joint_offset(self, q):

@@ -6,9 +6,11 @@
 1. the chain's geometric errors (``chain.error_names``), the instrument and tool frames'
    errors (:class:`~torchcal.measurement_setup.MeasurementSetup`), marker points, and the
    parameters of every error term, in that order;
-2. joint-space error terms (:mod:`torchcal.nongeometric`: compliance, gear harmonics, ...) turn
-   the readings into the actual joint values, ``q_actual = q + sum_t B_t(q) theta_t`` -- each term
-   is linear in its parameters, with a *basis* ``B_t(q) (..., n_joints, P_t)``;
+2. error terms (:class:`~torchcal.terms.ErrorTerm`) -- each linear in its parameters -- act where they
+   say: joint terms (:mod:`torchcal.nongeometric`: compliance, gear harmonics, ...) turn the readings into
+   the actual joint values, ``q_actual = q + sum_t B_t(q) theta_t`` with a *basis* ``B_t(q) (..., n_joints,
+   P_t)``; elementary terms (:mod:`torchcal.thermal`) change the chain's elementary values per sample,
+   ``e_n = e + sum_t E_t,n theta_t``; fixed (learned) terms add a joint or Cartesian offset;
 3. the chain wrapped by the setup (instrument -> chain -> tool) gives the measured point(s) or
    pose in the instrument frame.
 
@@ -18,7 +20,9 @@ The residual of a sample is ``prediction - measurement``: ``3 K`` rows of m for 
 :class:`~torchcal.fixed_points.FixedPoints`, the rows are the predicted tool points about their fixed
 points' means and the known distances' errors (``3 N + D`` rows). Jacobians
 come from the batched kernels of :mod:`torchcal.jacobian` (``"auto"``: twists for poses, the carried
-point's reverse passes for points; ``"twist"`` or ``"autograd"`` to force one); joint-space terms add their columns through the joint Jacobian, ``J_theta = J_q B(q)``.
+point's reverse passes for points; ``"twist"`` or ``"autograd"`` to force one); joint terms add their
+columns through the joint Jacobian, ``J_theta = J_q B(q)``, elementary terms through the error Jacobian,
+``J_theta = J_e E_n``.
 
 Shapes: ``q (B, N, n_joints)``; ``x (B, P)``; residuals ``(B, N * rows_per_sample)``.
 """
@@ -37,6 +41,7 @@ from . import _kernels as kernels
 from .kinematics import Chain
 from .fixed_points import FixedPoints
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup
+from .terms import ACTS_ON, ErrorTerm
 
 __all__ = ["CalibrationModel", "as_model"]
 
@@ -48,7 +53,7 @@ class CalibrationModel:
     Attributes:
         chain: the robot's kinematic chain with its geometric error parameters.
         setup: what the instrument sees and the instrument / tool frames.
-        terms: joint-space error terms, each with ``names`` and ``basis(q) -> (..., n, P_t)``.
+        terms: error terms, each an :class:`~torchcal.terms.ErrorTerm`.
     """
 
     chain: Chain
@@ -57,6 +62,10 @@ class CalibrationModel:
 
     def __post_init__(self):
         object.__setattr__(self, "terms", tuple(self.terms))
+        for t in self.terms:
+            if not isinstance(t, ErrorTerm) or t.acts_on not in ACTS_ON:
+                raise TypeError(f"CalibrationModel: every term must be a torchcal.terms.ErrorTerm acting on one of "
+                                f"{ACTS_ON}, got {t!r}")
         names = self.names
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})
@@ -95,11 +104,28 @@ class CalibrationModel:
 
     @cached_property
     def param_is_rotation(self) -> tuple[bool, ...]:
-        """Per parameter: True for an angle (rad) -- and for term parameters, which are joint
-        corrections per unit of their regressor -- False for a length (m)."""
+        """Per parameter: True for an angle (rad) -- and for joint-term parameters, which are joint
+        corrections per unit of their regressor -- False for a length (m) or another unit."""
+        return tuple(u == "rad" for u in self.param_units)
+
+    @cached_property
+    def param_units(self) -> tuple[str, ...]:
+        """Per parameter its SI unit: ``"m"``, ``"rad"``, or a term's ``unit`` (e.g. ``"1/K"``)."""
         w = self.wrapped
         rot = dict(zip(w.error_names, w.param_is_rotation))
-        return tuple(rot.get(n, False) if n in rot else not n.startswith("marker") for n in self.names)
+        units = {n: t.unit for t in self.terms for n in t.names}
+        return tuple(("rad" if rot[n] else "m") if n in rot else units.get(n, "m") for n in self.names)
+
+    @cached_property
+    def _term_columns(self) -> dict[str, list[tuple[ErrorTerm, list[int]]]]:
+        """Per ``acts_on`` kind, the terms and the indices of their parameters in ``x``."""
+        out: dict[str, list] = {k: [] for k in ACTS_ON}
+        for t in self.terms:
+            out[t.acts_on].append((t, [self.names.index(n) for n in t.names]))
+        return out
+
+    def _kind_idx(self, kind: str) -> list[int]:
+        return [i for _, idx in self._term_columns[kind] for i in idx]
 
     def param_index(self, names: Sequence[str]) -> list[int]:
         names = check_names("params", names, self.names)
@@ -123,7 +149,7 @@ class CalibrationModel:
     def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> CalibrationModel:
         """The same model with its setup's frames (and terms that have ``.to``) in ``dtype`` on ``device``;
         the chain holds plain numbers and follows its inputs."""
-        terms = tuple(t.to(device=device, dtype=dtype) if callable(getattr(t, "to", None)) else t for t in self.terms)
+        terms = tuple(t.to(device=device, dtype=dtype) for t in self.terms)
         return CalibrationModel(self.chain, self.setup.to(dtype, device), terms)
 
     def points_model(self) -> CalibrationModel:
@@ -167,30 +193,39 @@ class CalibrationModel:
         e[..., marker_pos] = m
         return e
 
-    def actual_joints(self, q: torch.Tensor, x: torch.Tensor, context: dict | None = None) -> torch.Tensor:
-        """Readings plus the joint-space terms' corrections, ``(B, N, n)``; ``x (B, P)``. Terms with a
-        ``joint_offset(q) -> (B, N, n)`` method (fixed learned terms, :mod:`torchcal.learned`) add it.
-        ``context``: per-sample measured scalars ``{name: (B, N)}`` for terms that need them."""
-        if not self.terms:
-            return q
-        th = x[..., self._layout[4]]
-        qa = q + (self.term_basis(q, context) @ th[:, None, :, None])[..., 0]
-        for t in self.terms:
-            f = getattr(t, "joint_offset", None)
-            if f is not None:
-                qa = qa + f(q)
-        return qa
+    def sample_errors(self, x: torch.Tensor, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
+        """:meth:`chain_errors` with a sample axis: ``(B, 1, [K,] P_wrapped)``, or ``(B, N, [K,] P_wrapped)`` where
+        elementary terms change the values per sample (``q (B, N, n)``, ``x (B, P)``)."""
+        e = self.chain_errors(x)[:, None]
+        for t, idx in self._term_columns["elementaries"]:
+            if not idx:
+                continue
+            inc = (t.elementary_basis(self.wrapped, q, context) @ x[:, None, idx, None])[..., 0]  # (B, N, Pw)
+            e = e + (inc[:, :, None, :] if self.kind == "markers" else inc)
+        return e
 
-    @cached_property
-    def _cartesian_terms(self) -> tuple:
-        return tuple(t for t in self.terms if getattr(t, "cartesian_offset", None) is not None)
+    def actual_joints(self, q: torch.Tensor, x: torch.Tensor, context: dict | None = None) -> torch.Tensor:
+        """Readings plus the joint terms' corrections, ``(B, N, n)``; ``x (B, P)``. Fixed (learned) joint terms
+        add their ``joint_offset(q) -> (B, N, n)`` (:mod:`torchcal.learned`). ``context``: per-sample measured
+        scalars ``{name: (B, N)}`` for terms that need them."""
+        joint_terms = self._term_columns["joints"]
+        if not joint_terms:
+            return q
+        th = x[..., self._kind_idx("joints")]
+        qa = q + (self.term_basis(q, context) @ th[:, None, :, None])[..., 0] if th.shape[-1] else q
+        for t, _ in joint_terms:
+            f = t.joint_offset(q)
+            if f is not None:
+                qa = qa + f
+        return qa
 
     def cartesian_offset(self, q: torch.Tensor) -> torch.Tensor | None:
         """Sum of the fixed Cartesian terms' offsets ``cartesian_offset(q) -> (B, N, 3)`` (m, robot base
         frame), turned into the instrument frame by the setup's nominal rotation; None without such terms."""
-        if not self._cartesian_terms:
+        offsets = [d for d in (t.cartesian_offset(q) for t, _ in self._term_columns["point"]) if d is not None]
+        if not offsets:
             return None
-        d = sum(t.cartesian_offset(q) for t in self._cartesian_terms)
+        d = sum(offsets)
         if self.setup.instrument is not None:
             d = d @ self.setup.instrument[:3, :3].to(d.dtype).T
         return d
@@ -198,17 +233,16 @@ class CalibrationModel:
     @cached_property
     def context_keys(self) -> tuple[str, ...]:
         """The per-sample measured scalars the terms need (e.g. ``("temperature",)``)."""
-        return tuple(dict.fromkeys(k for t in self.terms for k in getattr(t, "context_keys", ())))
+        return tuple(dict.fromkeys(k for t in self.terms for k in t.context_keys))
 
     def term_basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
-        """``(..., n_joints, P_terms)``: joint correction per unit term parameter; terms with
+        """``(..., n_joints, P_joint_terms)``: joint correction per unit parameter of the joint terms; terms with
         ``context_keys`` get ``context`` (their measured scalars, broadcastable to ``q.shape[:-1]``)."""
         missing = [k for k in self.context_keys if context is None or k not in context]
         if missing:
             raise ValueError(f"the model's terms need the per-sample measurement(s) {missing}; pass "
                              f"context={{{missing[0]!r}: tensor of shape {tuple(q.shape[:-1])}}}")
-        return torch.cat([t.basis(q, context) if getattr(t, "context_keys", ()) else t.basis(q) for t in self.terms],
-                         -1)
+        return torch.cat([t.basis(q, context) for t, _ in self._term_columns["joints"]], -1)
 
     # ---- prediction ---------------------------------------------------------------------------
     def predict(self, q: torch.Tensor, x: torch.Tensor | None = None, context: dict | None = None):
@@ -231,15 +265,15 @@ class CalibrationModel:
         ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).expand(qb.shape[:-1])
                                              for k, v in context.items()}
         qa = self.actual_joints(qb, xb, ctx)
-        e = self.chain_errors(xb)
+        es = self.sample_errors(xb, qb, ctx)  # (B, 1 or N, [K,] Pw)
         if self.kind == "pose":
-            R, p = kernels.compose(self.wrapped, qa, e[:, None])
+            R, p = kernels.compose(self.wrapped, qa, es)
             out = torch.cat([torch.cat([R, p[..., None]], -1),
                              torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype).expand(R.shape[:-2] + (1, 4))], -2)
         elif self.kind == "markers":
-            out = kernels.tcp(self.wrapped, qa[:, :, None, :], e[:, None])
+            out = kernels.tcp(self.wrapped, qa[:, :, None, :], es)
         else:
-            out = kernels.tcp(self.wrapped, qa, e[:, None])[:, :, None, :]
+            out = kernels.tcp(self.wrapped, qa, es)[:, :, None, :]
         d = self.cartesian_offset(qb)
         if d is not None:
             if self.kind == "pose":
@@ -282,37 +316,43 @@ class CalibrationModel:
         return self._point_rows_and_jacobian(q, x, measured, cols, out_scale, context, method)
 
     def _point_rows_and_jacobian(self, q, x, measured, cols, out_scale, context, method):
+        """Rows and Jacobian columns ``cols`` of instrument data (and of the points of fixed-point data): the
+        kernels' Jacobians w.r.t. the wrapped chain's errors and the joints, then each column -- a frame error,
+        a marker coordinate, a joint term's ``J_q B`` or an elementary term's ``J_e E`` -- assembled."""
         B, N = q.shape[:2]
-        frame_idx, frame_pos, marker_pos, marker_idx, term_idx = self._layout
+        frame_idx, frame_pos, marker_pos, marker_idx, _ = self._layout
+        joint_idx, elem_idx = self._kind_idx("joints"), self._kind_idx("elementaries")
         qa = self.actual_joints(q, x, context).detach()
-        e = self.chain_errors(x).detach()
+        es = self.sample_errors(x, q, context).detach()
         Pw = self.wrapped.n_params
-        want_frames = [c for c in cols if c in frame_idx]
-        wcols = sorted({frame_pos[frame_idx.index(c)] for c in want_frames} |
-                       (set(marker_pos) if any(c in marker_idx for c in cols) else set()))
-        with_joints = any(c in term_idx for c in cols)
+        with_elems = any(c in elem_idx for c in cols)
+        E = torch.cat([t.elementary_basis(self.wrapped, q, context) for t, _ in self._term_columns["elementaries"]],
+                      -1) if with_elems else None  # (B, N, Pw, P_elem)
+        wcols = sorted({frame_pos[frame_idx.index(c)] for c in cols if c in frame_idx} |
+                       (set(marker_pos) if any(c in marker_idx for c in cols) else set()) |
+                       (set(E.abs().sum((0, 1, 3)).nonzero()[:, 0].tolist()) if with_elems else set()))
+        with_joints = any(c in joint_idx for c in cols)
         if self.kind == "pose":
             w = self.setup.rotation_weight
             Jq = None
             if method == "twist":
-                outs = kernels.twist_jacobian(self.wrapped, qa, e[:, None], (B, N), with_joints=with_joints, pose=True)
+                outs = kernels.twist_jacobian(self.wrapped, qa, es, (B, N), with_joints=with_joints, pose=True)
                 (R, p), Jw = outs[0], outs[1]
                 if with_joints:
                     Jq = outs[2]
             else:
-                (R, p), Jw = kernels.pose_jacobian_autograd(self.wrapped, qa, e[:, None], (B, N))
+                (R, p), Jw = kernels.pose_jacobian_autograd(self.wrapped, qa, es, (B, N))
                 if with_joints:
-                    Jq = joint_jacobian(self.wrapped, qa, e[:, None], pose=True)
-            Jw = torch.cat([Jw[..., :3, :], w * Jw[..., 3:, :]], -2) * out_scale  # (B, N, 6, Pw)
+                    Jq = joint_jacobian(self.wrapped, qa, es, pose=True)
+            Jw_full = torch.cat([Jw[..., :3, :], w * Jw[..., 3:, :]], -2) * out_scale  # (B, N, 6, Pw)
             d = self.cartesian_offset(q)
             r = out_scale * _pose_residual(R, p if d is None else p + d, measured, w)
             if Jq is not None:
                 Jq = torch.cat([Jq[..., :3, :], w * Jq[..., 3:, :]], -2) * out_scale
-            Jw_full = Jw
         else:
             K = self.setup.n_markers
             qk = qa[:, :, None, :]
-            ek = e[:, None] if self.kind == "markers" else e[:, None, None, :]
+            ek = es if self.kind == "markers" else es[:, :, None, :]
             if method == "twist":
                 outs = kernels.twist_jacobian(self.wrapped, qk, ek, (B, N, K), wcols, with_joints=with_joints,
                                               out_scale=out_scale)
@@ -326,7 +366,10 @@ class CalibrationModel:
             Jw_full = Jsub.new_zeros(Jsub.shape[:-1] + (Pw,))
             if wcols:
                 Jw_full[..., wcols] = Jsub
-        # assemble the requested columns
+        pose = self.kind == "pose"
+        Jt = Jq @ (self.term_basis(q, context) if pose else self.term_basis(q, context)[:, :, None]) \
+            if with_joints else None
+        Je = Jw_full @ (E if pose else E[:, :, None]) if with_elems else None
         blocks = []
         for c in cols:
             if c in frame_idx:
@@ -334,17 +377,13 @@ class CalibrationModel:
             elif c in marker_idx:
                 k, a = divmod(marker_idx.index(c), 3)
                 col = Jw_full[..., marker_pos[a]]  # (B, N, K, 3): marker k moves only its own point
-                onehot = torch.zeros(self.setup.n_markers, dtype=col.dtype)
+                onehot = torch.zeros(self.setup.n_markers, dtype=col.dtype, device=col.device)
                 onehot[k] = 1.0
                 blocks.append(col * onehot[:, None])
+            elif c in joint_idx:
+                blocks.append(Jt[..., joint_idx.index(c)])
             else:
-                blocks.append(None)
-        if with_joints:
-            Bt = self.term_basis(q, context)  # (B, N, n, Pt)
-            Jt = Jq @ (Bt if self.kind == "pose" else Bt[:, :, None])
-            for i, c in enumerate(cols):
-                if blocks[i] is None:
-                    blocks[i] = Jt[..., term_idx.index(c)]
+                blocks.append(Je[..., elem_idx.index(c)])
         J = torch.stack(blocks, -1).reshape(B, -1, len(cols))
         return r, J
 

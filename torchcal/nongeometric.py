@@ -31,6 +31,7 @@ import torch
 from .errors import check_choice
 from .kinematics import Chain, random_configurations
 from .model import CalibrationModel
+from .terms import ErrorTerm
 from . import _kernels as kernels
 
 __all__ = ["PUMA560_MASSES", "PUMA560_PAYLOAD", "JointCompliance", "GearHarmonics", "gravity_torques"]
@@ -71,7 +72,7 @@ def gravity_torques(chain: Chain, q: torch.Tensor, masses: Sequence[float], payl
 
 
 @dataclass(frozen=True)
-class JointCompliance:
+class JointCompliance(ErrorTerm):
     """``dq_j = k_j tau_j(q)`` for ``joints`` (0-based); parameters ``k<j+1>`` in rad/(N m)."""
 
     chain: Chain
@@ -83,7 +84,7 @@ class JointCompliance:
     def names(self) -> tuple[str, ...]:
         return tuple(f"k{j + 1}" for j in self.joints)
 
-    def basis(self, q: torch.Tensor) -> torch.Tensor:
+    def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """``(..., n_joints, P)``: column p is the correction per unit compliance of joint p."""
         tau = gravity_torques(self.chain, q, self.masses, self.payload)
         B = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype)
@@ -96,7 +97,7 @@ class JointCompliance:
 
 
 @dataclass(frozen=True)
-class GearHarmonics:
+class GearHarmonics(ErrorTerm):
     """``dq_j = sum_n a sin(n q_j) + b cos(n q_j)``; parameters ``h<j+1>s<n>``, ``h<j+1>c<n>`` in rad."""
 
     n_joints: int
@@ -107,7 +108,7 @@ class GearHarmonics:
     def names(self) -> tuple[str, ...]:
         return tuple(f"h{j + 1}{sc}{n}" for j in self.joints for n in self.multiples for sc in "sc")
 
-    def basis(self, q: torch.Tensor) -> torch.Tensor:
+    def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         cols = []
         for j in self.joints:
             for n in self.multiples:
@@ -181,7 +182,7 @@ class _BasisMemo:
         return out
 
 
-class GravityCompliance:
+class GravityCompliance(ErrorTerm):
     """Gravity-driven joint deflections for any serial chain: ``dq_j = sum_c k_jc tau_jc(q)``.
 
     ``tau_jc = ((c(q) - p_j(q)) x g) . a_j(q)`` is the torque about joint j's axis ``a_j`` of a
@@ -239,7 +240,7 @@ class GravityCompliance:
         tau = (torch.linalg.cross(lever, g) * axis).sum(-1)
         return float(tau.abs().max()) <= rtol * max(float(lever.norm(dim=-1).max()), 1e-12)
 
-    def basis(self, q: torch.Tensor) -> torch.Tensor:
+    def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """``(..., n_joints, P)``: joint deflection per unit parameter, rad (memoised by the value of
         ``q (..., n)``: the solver asks again at the same readings every iteration)."""
         defined_by = (self.chain, tuple(float(v) for v in self.gravity))  # a changed term computes afresh
@@ -268,7 +269,7 @@ class GravityCompliance:
 __all__ += ["GravityCompliance"]
 
 
-class JointHarmonics:
+class JointHarmonics(ErrorTerm):
     """Gear transmission harmonics for any serial chain: ``dq_j = sum_n s_jn sin(n q_j) + c_jn cos(n q_j)``.
 
     Parameters ``harm.<joint>.s<n>`` and ``harm.<joint>.c<n>`` (rad) for every joint of ``joints``
@@ -290,7 +291,7 @@ class JointHarmonics:
         self._cols = [(j, n, sc) for j in self.joints for n in self.multiples for sc in (("c",) if n == 0 else "sc")]
         self.names = tuple(f"harm.{names[j]}.{sc}{n}" for j, n, sc in self._cols)
 
-    def basis(self, q: torch.Tensor) -> torch.Tensor:
+    def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """``(..., n_joints, P)``: joint correction per unit parameter, rad."""
         out = torch.zeros(q.shape + (len(self._cols),), dtype=q.dtype)
         for i, (j, n, sc) in enumerate(self._cols):
@@ -307,7 +308,7 @@ class JointHarmonics:
 __all__ += ["JointHarmonics"]
 
 
-class ScalarDrift:
+class ScalarDrift(ErrorTerm):
     """Joint offsets that drift linearly with a measured scalar (e.g. temperature):
     ``dq_j = c_j (s - s_0)``, parameters ``drift.<joint>`` in rad per unit of ``s``.
 
@@ -331,7 +332,7 @@ class ScalarDrift:
         names = list(joint_names or chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)])
         self.names = tuple(f"drift.{names[j]}" for j in self.joints)
 
-    def basis(self, q: torch.Tensor, context: dict) -> torch.Tensor:
+    def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """``(..., n_joints, P)``: joint correction per unit parameter, rad per unit of the scalar."""
         s = torch.as_tensor(context[self.scalar], dtype=q.dtype).expand(q.shape[:-1]) - self.reference
         out = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype)
