@@ -151,6 +151,163 @@ def _check_measured(m: CalibrationModel, q: torch.Tensor, measured: torch.Tensor
     return measured, measured.shape[0], measured.shape[1]
 
 
+def _check_sizes(m, fixed, q, measured, params, mask, B, N):
+    """``q (B, N, n)`` (a shared pose set expanded), the mask of free parameters ``(B, P)``, rows per sample and
+    equations per problem; ShapeError / ValueError naming what does not fit."""
+    P = len(params)
+    if q.ndim == 2:
+        q = q.expand(B, *q.shape)
+    if q.ndim != 3 or q.shape[:2] != (B, N) or q.shape[-1] != m.n_joints:
+        raise ShapeError(f"q must have shape (B={B}, N={N}, {m.n_joints}) to match measured "
+                         f"{tuple(measured.shape) if fixed is None else (B, N)}, got {tuple(q.shape)}")
+    f = m.setup.rows_per_sample
+    n_eq = f * N + (0 if fixed is None else fixed.n_distances)
+    free = torch.ones(B, P, dtype=torch.bool) if mask is None else mask
+    if free.shape != (B, P):
+        raise ShapeError(f"mask must have shape (B={B}, P={P}) for params {list(params)}, got {tuple(free.shape)}")
+    n_free = int(free.sum(-1).max())
+    if fixed is not None:  # every fixed point's mean takes 3 of its samples' equations
+        n_eq_free = n_eq - 3 * int((fixed.counts() > 0).sum(-1).max())
+        if n_free > n_eq_free:
+            raise ValueError(f"{n_free} parameters to identify but only {n_eq_free} equations ({N} samples x 3 + "
+                             f"{fixed.n_distances} distance(s), less 3 per fixed point); measure more samples per point")
+    if n_free > n_eq:
+        raise ValueError(f"{n_free} parameters to identify but only {n_eq} equations ({N} poses x {f}); "
+                         f"at least {-(-n_free // f)} poses are needed")
+    return q, free, f, n_eq
+
+
+def _row_weights(sample_weights, B, N, f, dtype):
+    """Square roots of the samples' weights per residual row ``(B, f N)``, or None without weights."""
+    if sample_weights is None:
+        return None
+    w = torch.as_tensor(sample_weights, dtype=dtype)
+    if w.shape not in ((N,), (B, N), (1, N)):
+        raise ShapeError(f"sample_weights must have shape (N={N},) or (B={B}, N={N}), got {tuple(w.shape)}")
+    w = w.expand(B, N)
+    if not bool((w >= 0).all() & torch.isfinite(w).all()):
+        raise ValueError("sample_weights must be finite and >= 0")
+    return w.sqrt().repeat_interleave(f, -1)
+
+
+def _prior_sqrt(prior_weight, B, P, dtype):
+    """Square roots of the prior weights, ``(B, P)`` or ``(B, 1)``: a float, one per problem or one per problem
+    and parameter."""
+    pw = torch.as_tensor(prior_weight, dtype=dtype)
+    if pw.ndim == 2:  # one weight per problem and parameter
+        if pw.shape not in ((B, P), (1, P)):
+            raise ShapeError(f"prior_weight per parameter must have shape (B={B}, P={P}), got {tuple(pw.shape)}")
+        pw = pw.expand(B, P)
+    else:
+        pw = pw.expand(B)[:, None]
+    if not bool((pw >= 0).all() & torch.isfinite(pw).all()):
+        raise ValueError(f"prior_weight must be finite and >= 0, got {prior_weight}")
+    return pw.sqrt()
+
+
+def _result(m, res, params, errors, r, fixed, free, scale, f, N) -> IdentificationResult:
+    """The :class:`IdentificationResult` in SI of the solver's result ``res`` (mm inside), with the data rows
+    ``r (B, rows)`` m at the solution: the position RMS, the scaled condition number of the free columns."""
+    B = r.shape[0]
+    rows = r[:, :f * N].reshape(B, N, f)
+    pos = rows[..., :3] if m.kind == "pose" else rows.reshape(B, N, -1, 3)
+    if fixed is None:
+        rms = pos.pow(2).sum(-1).reshape(B, -1).mean(-1).sqrt()
+    else:  # about the fixed points' means, over the samples that are not padding
+        rms = (pos.pow(2).sum((-1, -2)).sum(-1) / fixed.valid.sum(-1).clamp_min(1).to(r.dtype)).sqrt()
+    sv = res.singular_values  # of the scaled free columns
+    cond = torch.where(res.rank < res.n_free, torch.full_like(sv[:, 0], float("inf")),
+                       condition_number(sv, res.rank))
+    solver = replace(res, cost=res.cost / MM**2,
+                     cost_history=None if res.cost_history is None else res.cost_history / MM**2,
+                     jac=None if res.jac is None else res.jac / MM)
+    return IdentificationResult(params=params, x=res.x, errors=errors, mask=free, scale=scale, rms_residual=rms,
+                                cost=solver.cost, cond_scaled=cond, rank=res.rank, solver=solver, model=m)
+
+
+def _nonfinite_problems(fixed, q, measured, on_nonfinite) -> torch.Tensor:
+    """``(B,)`` bool: the problems with NaN/Inf readings or measurements; NonFiniteError naming them and their
+    samples unless ``on_nonfinite="mark"``."""
+    meas_ok = torch.isfinite(measured).flatten(2).all(-1) if fixed is None else torch.ones_like(q[..., 0], dtype=torch.bool)
+    bad = ~(torch.isfinite(q).flatten(1).all(-1) & meas_ok.all(-1))
+    if bool(bad.any()) and on_nonfinite == "raise":
+        rows = sorted({int(r) for r in (~meas_ok | ~torch.isfinite(q).all(-1)).nonzero()[:, 1].tolist()})
+        raise NonFiniteError(f"q or measured hold NaN/Inf in problem(s) {bad.nonzero()[:, 0].tolist()[:10]}, "
+                             f"sample(s) {rows[:10]} (0-based); remove those samples or pass on_nonfinite='mark' "
+                             "to solve the other problems")
+    return bad
+
+
+def _data_functions(m, q, measured, fixed, bad, e0, col_list, ctx, jacobian, n_eq):
+    """``data_rows(x, sel)`` and ``data_jac(x, sel)``: the data rows (mm) of the problems ``sel`` at the identified
+    values ``x`` (the other parameters at ``e0``), and with their Jacobian. Marked problems (``bad``) see finite
+    readings and NaN data, so the batched model never meets a NaN."""
+    B = q.shape[0]
+    cols = torch.tensor(col_list, dtype=torch.long)
+    q_ = q.contiguous()  # an expanded (shared) q is slow to index in the model
+    meas_ = _as_samples(m, measured) if fixed is None else fixed
+    if bool(bad.any()):
+        q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
+        if fixed is None:
+            meas_ = torch.where(bad.reshape((B,) + (1,) * (meas_.ndim - 1)), torch.full_like(meas_, float("nan")),
+                                meas_)
+
+    def ctx_at(sel):
+        return None if ctx is None else {k: v[sel] for k, v in ctx.items()}
+
+    def meas_at(sel):
+        return meas_[sel] if fixed is None else fixed.select(sel)
+
+    def data_rows(x, sel):
+        return MM * m.residual(q_[sel], _full_errors(e0[sel], cols, x), meas_at(sel), ctx_at(sel))
+
+    # a bare chain (no setup frames, no terms) takes the chain's own kernels directly
+    chain_only = not m.terms and m.wrapped is m.chain and m.kind in ("point", "pose")
+
+    def data_jac(x, sel):
+        q_s, m_s, e_s = q_[sel], meas_at(sel), _full_errors(e0[sel], cols, x)
+        if jacobian in ("auto", "twist", "autograd") and not chain_only:
+            return m.residual_and_jacobian(q_s, e_s, m_s, col_list, out_scale=MM, context=ctx_at(sel), method=jacobian)
+        out, J = kernels.tcp_and_jacobian_unchecked(m.chain, q_s, e_s.unsqueeze(-2), col_list, jacobian,
+                                                    m.kind == "pose", out_scale=MM)
+        if m.kind == "pose":
+            R, p = out
+            w = m.setup.rotation_weight
+            r = torch.cat([p - m_s[..., :3, 3], w * orientation_error(R, m_s[..., :3, :3])], -1)
+            J = torch.cat([J[..., :3, :], w * J[..., 3:, :]], -2)
+        else:
+            r = out - m_s[..., 0, :]
+        return MM * r.flatten(1), J.reshape(x.shape[0], n_eq, len(col_list))
+
+    return data_rows, data_jac
+
+
+def _solver_functions(data_rows, data_jac, x0, row_w, sq, scale):
+    """``fun(x, idx)`` and ``jac(x, idx)`` for :func:`torchcal.solve.least_squares` (the problems ``idx`` only) and
+    ``weighted(x, sel, r, J)``: the data rows with the samples' weights ``row_w`` and the prior rows
+    ``sq (x - x0) / scale`` added."""
+    prior = bool((sq > 0).any())
+
+    def weighted(x, sel, r, J=None):
+        if row_w is not None:
+            r = r * row_w[sel]
+            J = None if J is None else J * row_w[sel][..., None]
+        if prior:
+            r = torch.cat([r, sq[sel] * (x - x0[sel]) / scale[sel]], -1)
+            J = None if J is None else torch.cat([J, torch.diag_embed(sq[sel] / scale[sel])], -2)
+        return r if J is None else (r, J)
+
+    def fun(x, idx=None):  # idx: the problems x belongs to (the solver computes active ones only)
+        sel = slice(None) if idx is None else idx
+        return weighted(x, sel, data_rows(x, sel))
+
+    def jac(x, idx=None):
+        sel = slice(None) if idx is None else idx
+        return weighted(x, sel, *data_jac(x, sel))
+
+    return fun, jac, weighted
+
+
 def identify(
     model,
     q: torch.Tensor,
@@ -228,32 +385,8 @@ def identify(
     params = tuple(check_names("params", params, m.names)) if params is not None else m.names
     P = len(params)
     shared_q = q.ndim == 2  # one pose set for every problem
-    if q.ndim == 2:
-        q = q.expand(B, *q.shape)
-    if q.ndim != 3 or q.shape[:2] != (B, N) or q.shape[-1] != m.n_joints:
-        raise ShapeError(f"q must have shape (B={B}, N={N}, {m.n_joints}) to match measured "
-                         f"{tuple(measured.shape) if fixed is None else (B, N)}, got {tuple(q.shape)}")
-    f = m.setup.rows_per_sample
-    n_eq = f * N + (0 if fixed is None else fixed.n_distances)
-    free = torch.ones(B, P, dtype=torch.bool) if mask is None else mask
-    if free.shape != (B, P):
-        raise ShapeError(f"mask must have shape (B={B}, P={P}) for params {list(params)}, got {tuple(free.shape)}")
-    n_free = int(free.sum(-1).max())
-    if fixed is not None:  # every fixed point's mean takes 3 of its samples' equations
-        n_eq_free = n_eq - 3 * int((fixed.counts() > 0).sum(-1).max())
-        if n_free > n_eq_free:
-            raise ValueError(f"{n_free} parameters to identify but only {n_eq_free} equations ({N} samples x 3 + "
-                             f"{fixed.n_distances} distance(s), less 3 per fixed point); measure more samples per point")
-    if n_free > n_eq:
-        raise ValueError(f"{n_free} parameters to identify but only {n_eq} equations ({N} poses x {f}); "
-                         f"at least {-(-n_free // f)} poses are needed")
-    meas_ok = torch.isfinite(measured).flatten(2).all(-1) if fixed is None else torch.ones_like(q[..., 0], dtype=torch.bool)
-    bad = ~(torch.isfinite(q).flatten(1).all(-1) & meas_ok.all(-1))
-    if bool(bad.any()) and on_nonfinite == "raise":
-        rows = sorted({int(r) for r in (~meas_ok | ~torch.isfinite(q).all(-1)).nonzero()[:, 1].tolist()})
-        raise NonFiniteError(f"q or measured hold NaN/Inf in problem(s) {bad.nonzero()[:, 0].tolist()[:10]}, "
-                             f"sample(s) {rows[:10]} (0-based); remove those samples or pass on_nonfinite='mark' "
-                             "to solve the other problems")
+    q, free, f, n_eq = _check_sizes(m, fixed, q, measured, params, mask, B, N)
+    bad = _nonfinite_problems(fixed, q, measured, on_nonfinite)
     dtype = q.dtype
     e0 = torch.zeros(m.n_params, dtype=dtype) if errors0 is None else errors0.to(dtype)
     if e0.shape[-1] != m.n_params:
@@ -267,42 +400,8 @@ def identify(
         raise ValueError(f"jacobian={jacobian!r} is a reference method for a bare chain; models use 'auto', "
                          "'twist' or 'autograd'")
 
-    q_ = q.contiguous()  # an expanded (shared) q is slow to index in the model
-    meas_ = _as_samples(m, measured) if fixed is None else fixed
-    if bool(bad.any()) and fixed is not None:
-        q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
-    elif bool(bad.any()):  # marked problems: finite readings (no NaN in the batched model), NaN data
-        q_ = torch.where(bad[:, None, None], torch.zeros_like(q), q)
-        meas_ = torch.where(bad.reshape((B,) + (1,) * (meas_.ndim - 1)), torch.full_like(meas_, float("nan")), meas_)
-
     ctx = None if context is None else {k: torch.as_tensor(v, dtype=dtype).expand(B, N) for k, v in context.items()}
-
-    def ctx_at(sel):
-        return None if ctx is None else {k: v[sel] for k, v in ctx.items()}
-
-    def meas_at(sel):
-        return meas_[sel] if fixed is None else fixed.select(sel)
-
-    def data_rows(x, sel):
-        return MM * m.residual(q_[sel], _full_errors(e0[sel], cols, x), meas_at(sel), ctx_at(sel))
-
-    # a bare chain (no setup frames, no terms) takes the chain's own kernels directly
-    chain_only = not m.terms and m.wrapped is m.chain and m.kind in ("point", "pose")
-
-    def data_jac(x, sel):
-        q_s, m_s, e_s = q_[sel], meas_at(sel), _full_errors(e0[sel], cols, x)
-        if jacobian in ("auto", "twist", "autograd") and not chain_only:
-            return m.residual_and_jacobian(q_s, e_s, m_s, col_list, out_scale=MM, context=ctx_at(sel), method=jacobian)
-        out, J = kernels.tcp_and_jacobian_unchecked(m.chain, q_s, e_s.unsqueeze(-2), col_list, jacobian, m.kind == "pose",
-                                   out_scale=MM)
-        if m.kind == "pose":
-            R, p = out
-            w = m.setup.rotation_weight
-            r = torch.cat([p - m_s[..., :3, 3], w * orientation_error(R, m_s[..., :3, :3])], -1)
-            J = torch.cat([J[..., :3, :], w * J[..., 3:, :]], -2)
-        else:
-            r = out - m_s[..., 0, :]
-        return MM * r.flatten(1), J.reshape(x.shape[0], n_eq, P)
+    data_rows, data_jac = _data_functions(m, q, measured, fixed, bad, e0, col_list, ctx, jacobian, n_eq)
 
     x0 = e0[:, cols].clone()
     # every problem starts at the same model on the same poses: one Jacobian at x0 serves them all
@@ -321,63 +420,11 @@ def identify(
         scale = column_scale(m, params, scaling, J=at_x0[1] / MM if at_x0 is not None else None, data=data,
                              seed=scaling_seed, dtype=dtype)
     scale = scale.to(dtype).expand(B, P)
-    row_w = None
-    if sample_weights is not None:
-        w = torch.as_tensor(sample_weights, dtype=dtype)
-        if w.shape not in ((N,), (B, N), (1, N)):
-            raise ShapeError(f"sample_weights must have shape (N={N},) or (B={B}, N={N}), got {tuple(w.shape)}")
-        w = w.expand(B, N)
-        if not bool((w >= 0).all() & torch.isfinite(w).all()):
-            raise ValueError("sample_weights must be finite and >= 0")
-        row_w = w.sqrt().repeat_interleave(f, -1)  # (B, rows)
-    pw = torch.as_tensor(prior_weight, dtype=dtype)
-    if pw.ndim == 2:  # one weight per problem and parameter
-        if pw.shape not in ((B, P), (1, P)):
-            raise ShapeError(f"prior_weight per parameter must have shape (B={B}, P={P}), got {tuple(pw.shape)}")
-        pw = pw.expand(B, P)
-    else:
-        pw = pw.expand(B)[:, None]
-    if not bool((pw >= 0).all() & torch.isfinite(pw).all()):
-        raise ValueError(f"prior_weight must be finite and >= 0, got {prior_weight}")
-    prior = bool((pw > 0).any())
-    sq = pw.sqrt()
-
-    def fun(x, idx=None):  # idx: the problems x belongs to (the solver computes active ones only)
-        sel = slice(None) if idx is None else idx
-        r = data_rows(x, sel)
-        if row_w is not None:
-            r = r * row_w[sel]
-        if prior:
-            r = torch.cat([r, sq[sel] * (x - x0[sel]) / scale[sel]], -1)
-        return r
-
-    def weighted(x, sel, r, J):  # the data rows and their Jacobian, sample weights and prior rows added
-        if row_w is not None:
-            r, J = r * row_w[sel], J * row_w[sel][..., None]
-        if prior:
-            r = torch.cat([r, sq[sel] * (x - x0[sel]) / scale[sel]], -1)
-            J = torch.cat([J, torch.diag_embed(sq[sel] / scale[sel])], -2)
-        return r, J
-
-    def jac(x, idx=None):
-        sel = slice(None) if idx is None else idx
-        return weighted(x, sel, *data_jac(x, sel))
+    row_w = _row_weights(sample_weights, B, N, f, dtype)
+    sq = _prior_sqrt(prior_weight, B, P, dtype)
+    fun, jac, weighted = _solver_functions(data_rows, data_jac, x0, row_w, sq, scale)
 
     initial = weighted(x0, slice(None), *(at_x0 if at_x0 is not None else start()))
     res = least_squares(fun, x0, jac, initial=initial, method=method, scale=scale, mask=free, **solver_options)
-    errors = _full_errors(e0, cols, res.x)
-    r = data_rows(res.x, slice(None)) / MM
-    rows = r[:, :f * N].reshape(B, N, f)
-    pos = rows[..., :3] if m.kind == "pose" else rows.reshape(B, N, -1, 3)
-    if fixed is None:
-        rms = pos.pow(2).sum(-1).reshape(B, -1).mean(-1).sqrt()
-    else:  # about the fixed points' means, over the samples that are not padding
-        rms = (pos.pow(2).sum((-1, -2)).sum(-1) / fixed.valid.sum(-1).clamp_min(1).to(dtype)).sqrt()
-    sv = res.singular_values  # of the scaled free columns
-    cond = torch.where(res.rank < res.n_free, torch.full_like(sv[:, 0], float("inf")),
-                       condition_number(sv, res.rank))
-    solver = replace(res, cost=res.cost / MM**2,
-                     cost_history=None if res.cost_history is None else res.cost_history / MM**2,
-                     jac=None if res.jac is None else res.jac / MM)
-    return IdentificationResult(params=params, x=res.x, errors=errors, mask=free, scale=scale, rms_residual=rms,
-                                cost=solver.cost, cond_scaled=cond, rank=res.rank, solver=solver, model=m)
+    return _result(m, res, params, _full_errors(e0, cols, res.x), data_rows(res.x, slice(None)) / MM, fixed, free,
+                   scale, f, N)

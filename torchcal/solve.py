@@ -296,12 +296,69 @@ def least_squares(
     check_choice("damping", damping, ("identity", "marquardt"))
     if not 2.5 < factor <= 10:
         raise ValueError(f"factor must lie in (2.5, 10] (Marquardt's lambda), got {factor}")
+    if noise_tol is not None and not (noise_tol >= 0 and noise_tol == noise_tol):
+        raise ValueError(f"noise_tol must be >= 0 (a change of chi^2) or None, got {noise_tol}")
+    jac = jac if jac is not None else autograd_jacobian(fun)
+    st = _init(fun, x0, jac, initial, scale, mask, mu0, max_iter, history)
+    opts = _Options(method, damping, factor, mu_max, ftol, xtol, gtol, noise_tol)
+    for it in range(max_iter):
+        if not _iterate(st, opts, it):
+            break
+        if callback is not None:
+            callback(it, st.x, st.cost, st.active)
+        log.debug("iteration %d: %d active, mean cost %.3e", it, int(st.active.sum()), float(st.cost.mean()))
+    return _finish(st, noise_tol, rank_rtol, return_jac)
+
+
+@dataclass(frozen=True)
+class _Options:
+    """The solver's settings that the steps read (:func:`least_squares`' arguments)."""
+
+    method: str
+    damping: str
+    factor: float
+    mu_max: float
+    ftol: float
+    xtol: float
+    gtol: float
+    noise_tol: float | None
+
+
+@dataclass
+class _State:
+    """Everything :func:`least_squares` carries from one iteration to the next, per problem: the parameters ``x``,
+    the residual ``r`` and Jacobian ``J`` of the last linearisation point with its cached ``J^T J`` and ``J^T r``
+    (``JtJr``; they change only where a step was accepted), the cost, status, activity, damping and counters."""
+
+    f_at: Callable
+    j_at: Callable
+    x: torch.Tensor
+    r: torch.Tensor
+    J: torch.Tensor
+    JtJr: tuple
+    s: torch.Tensor
+    freef: torch.Tensor
+    n_free: torch.Tensor
+    M: int
+    cost: torch.Tensor
+    status: torch.Tensor
+    active: torch.Tensor
+    mu: torch.Tensor
+    n_iter: torch.Tensor
+    nfev: torch.Tensor
+    njev: torch.Tensor
+    hist: torch.Tensor | None
+    details: list
+    all_finite: bool
+
+
+def _init(fun, x0, jac, initial, scale, mask, mu0, max_iter, history) -> _State:
+    """Checked inputs and the state at ``x0``: residual and Jacobian there, their normal equations cached."""
     check_floating("x0", x0)
     if x0.ndim != 2:
         raise ShapeError(f"x0 must have shape (B, P), got {tuple(x0.shape)}")
     B, P = x0.shape
     dtype, device = x0.dtype, x0.device
-    jac = jac if jac is not None else autograd_jacobian(fun)
     s = torch.ones(P, dtype=dtype, device=device) if scale is None else scale.to(dtype)
     s = s.expand(B, P)
     if not bool((s > 0).all() & torch.isfinite(s).all()):
@@ -309,9 +366,6 @@ def least_squares(
     free = torch.ones(B, P, dtype=torch.bool, device=device) if mask is None else mask.to(torch.bool)
     if free.shape != (B, P):
         raise ShapeError(f"mask must have shape {(B, P)} like x0, got {tuple(free.shape)}")
-    freef = free.to(dtype)
-    eyeP = torch.eye(P, dtype=dtype, device=device)
-
     x = x0.detach().clone()
     r, J = jac(x) if initial is None else initial
     if r.ndim != 2 or r.shape[0] != B:
@@ -320,27 +374,17 @@ def least_squares(
     if J.shape != (B, M, P):
         raise ShapeError(f"jac must return J of shape {(B, M, P)}, got {tuple(J.shape)}")
     n_free = free.sum(-1)
-    if noise_tol is not None and not (noise_tol >= 0 and noise_tol == noise_tol):
-        raise ValueError(f"noise_tol must be >= 0 (a change of chi^2) or None, got {noise_tol}")
     if int(n_free.max()) > M:
         raise ValueError(f"{int(n_free.max())} free parameters but only {M} residuals per problem; "
                          "add measurements or fix parameters")
-
     cost = 0.5 * (r * r).sum(-1)
     status = torch.full((B,), int(Status.MAX_ITER), dtype=torch.long, device=device)
     finite = torch.isfinite(cost) & _finite_rows(J)
     status[~finite] = int(Status.NONFINITE)
-    active = finite.clone()
-    mu = torch.full((B,), mu0, dtype=dtype, device=device)
-    n_iter = torch.zeros(B, dtype=torch.long, device=device)
-    nfev = torch.ones(B, dtype=torch.long, device=device)
-    njev = torch.ones(B, dtype=torch.long, device=device)
     hist = torch.full((B, max_iter + 1), float("nan"), dtype=dtype, device=device) if history else None
     if hist is not None:
         hist[:, 0] = cost
-
     subset = _takes_idx(fun) and _takes_idx(jac)
-    details = [""] * B
 
     def f_at(xa, a):  # residuals of problems ``a`` (sorted) at ``xa``; all of them: no gather
         if subset:
@@ -360,158 +404,200 @@ def least_squares(
         JtJr = ((J1.T @ J1).expand(B, P, P).clone(), r0 @ J1)
     else:
         JtJr = (J0.transpose(1, 2) @ J0, (J0.transpose(1, 2) @ r0[..., None])[..., 0])
-    for it in range(max_iter):
-        a = active.nonzero()[:, 0]  # only the active problems are computed
-        if a.numel() == 0:
-            break
-        whole = a.numel() == B  # no gather while every problem is still running
-        sa, fa = (s, freef) if whole else (s[a], freef[a])
-        sf = sa * fa
-        ra = r if whole else r[a]
-        # normal equations in scaled variables from the cached unscaled J^T J and J^T r (they
-        # change only where a step was accepted)
-        g = (JtJr[1] if whole else JtJr[1][a]) * sf
-        JtJ = (JtJr[0] if whole else JtJr[0][a]) * sf[:, :, None] * sf[:, None, :]
-        # gtol: largest |cos| between r and a column of J (MINPACK); column norms from diag(J^T J)
-        rnorm = ra.norm(dim=1)
-        cnorm = torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(0).sqrt()
-        cos = (g.abs() / (cnorm * rnorm[:, None]).clamp_min(torch.finfo(dtype).tiny)).amax(-1)
-        gdone = (rnorm == 0) | (cos <= gtol)
-        stop = gdone
-        if noise_tol is not None:  # at the noise level (gtol decides first where both hold)
-            ndone = _at_noise_level(JtJ, g, fa, rnorm, M - n_free[a], noise_tol) & ~gdone
-            status[a[ndone]] = int(Status.NOISE)
-            stop = gdone | ndone
-        if bool(stop.any()):
-            status[a[gdone]] = int(Status.GTOL)
-            active[a[stop]] = False
-            keep = ~stop
-            a, sa, fa, sf, ra, g, JtJ = a[keep], sa[keep], fa[keep], sf[keep], ra[keep], g[keep], JtJ[keep]
-        if a.numel() == 0:
-            break
-        n = a.numel()
-        if method == "lm":
-            # (J^T J + mu D) on the free block, 1 on the diagonal of fixed parameters (D is diagonal)
-            d = torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(1e-300) if damping == "marquardt" else 1.0
-            A = JtJ.clone()
-            A.diagonal(dim1=1, dim2=2).add_(mu[a, None] * d * fa + (1.0 - fa))
-            L, info = torch.linalg.cholesky_ex(A)
-            ok = info == 0
-            if not bool(ok.all()):
-                L = torch.where(ok[:, None, None], L, eyeP.expand(n, P, P))
-            dz = -torch.cholesky_solve(g[..., None], L)[..., 0]
-        else:
-            Jz = J[a] * sf[:, None, :]
-            dz = torch.linalg.lstsq(Jz, -ra[..., None], driver="gelsd" if Jz.device.type == "cpu" else None).solution[..., 0]
-            ok = torch.isfinite(dz).all(-1)
-        dz = torch.where(ok[:, None], dz, torch.zeros_like(dz)) * fa
-        small = ok & (dz.norm(dim=-1) <= xtol * (xtol + (x[a] / sa).norm(dim=-1)))
-        if method == "gn":
-            status[a[~ok]] = int(Status.SINGULAR)
-            active[a[~ok]] = False
-            a, sa, dz, small = a[ok], sa[ok], dz[ok], small[ok]
-            ok = ok[ok]
-            if a.numel() == 0:
-                break
-        x_try = x[a] + sa * dz
-        r_try = f_at(x_try, a)
-        cost_try = 0.5 * (r_try * r_try).sum(-1)
-        nfev[a] += 1
-        n_iter[a] += 1
-        cost_a = cost[a]
-        finite = torch.isfinite(cost_try)  # of the last trial of each problem
-        if method == "lm":
-            accept = ok & finite & (cost_try < cost_a)
-            full = accept
-        else:
-            # the full GN step, if it does not raise the cost; else halve it until the cost falls
-            accept = finite & (cost_try <= cost_a)
-            full = accept.clone()
-            search = ~accept & ~small  # a small step ends the problem anyway (xtol below)
-            t = 1.0
-            for _ in range(GN_HALVINGS):
-                k = search.nonzero()[:, 0]
-                if k.numel() == 0:
-                    break
-                t *= 0.5
-                x_k = x[a[k]] + sa[k] * (t * dz[k])
-                r_k = f_at(x_k, a[k])
-                c_k = 0.5 * (r_k * r_k).sum(-1)
-                nfev[a[k]] += 1
-                f_k = torch.isfinite(c_k)
-                lower = f_k & (c_k < cost_a[k])  # strictly: a vanishing step leaves the cost equal
-                x_try[k], r_try[k], cost_try[k], finite[k] = x_k, r_k, c_k, f_k
-                accept[k[lower]] = True
-                search[k[lower]] = False
-        # ftol needs a decrease, on a step the linear model predicted (not a halved GN step)
-        decrease = cost_a - cost_try
-        ftol_ok = full & (decrease >= 0) & (decrease <= ftol * cost_a)
-        acc = a[accept]
-        x[acc] = x_try[accept]
-        cost[acc] = cost_try[accept]
-        if method == "lm":
-            mu[a] = torch.where(accept, mu[a] / factor, mu[a] * factor)
-            failed = mu[a] > mu_max
-        else:
-            failed = search
-        # no step lowered the cost: NaN/Inf residuals even on the shortest trial step, or none
-        nan_near = failed & ~finite
-        status[a[failed & finite]] = int(Status.NO_PROGRESS)
-        status[a[nan_near]] = int(Status.NONFINITE)
-        for b in a[nan_near].tolist():
-            details[b] = _NONFINITE_TRIAL
-        # a small step ends the problem whether or not it was accepted (at the rounding floor no
-        # step is accepted any more); it was taken if it reduced the cost
-        xtol_ok = small & ~failed
-        status[a[ftol_ok & xtol_ok]] = int(Status.FTOL_XTOL)
-        status[a[ftol_ok & ~xtol_ok]] = int(Status.FTOL)
-        status[a[xtol_ok & ~ftol_ok]] = int(Status.XTOL)
-        done = failed | ftol_ok | xtol_ok
-        active[a[done]] = False
-        # problems that stop now keep the Jacobian of their last linearisation point (one
-        # converged step away: the same rank and condition), only their residual moves on
-        fin = accept & done
-        r[a[fin]] = r_try[fin]
-        acc = a[accept & ~done]
-        if acc.numel():
-            r_new, J_new = j_at(x[acc], acc)
-            njev[acc] += 1
-            JtJ_new = J_new.transpose(1, 2) @ J_new
-            Jtr_new = (J_new.transpose(1, 2) @ r_new[..., None])[..., 0]
-            if acc.numel() == B:  # every problem moved: take the new tensors, no copy
-                r, J, JtJr = r_new, J_new, (JtJ_new, Jtr_new)
-            else:
-                if J.stride(0) == 0:  # one Jacobian shared by every problem (identify's common start)
-                    J = J.contiguous()
-                r[acc], J[acc] = r_new, J_new
-                JtJr[0][acc], JtJr[1][acc] = JtJ_new, Jtr_new
-            bad = acc[~(_finite_rows(J_new) & torch.isfinite(r_new.sum(-1)))]
-            status[bad] = int(Status.NONFINITE)
-            active[bad] = False
-        if hist is not None:
-            hist[a, it + 1] = cost[a]
-        if callback is not None:
-            callback(it, x, cost, active)
-        log.debug("iteration %d: %d active, mean cost %.3e", it, int(active.sum()), float(cost.mean()))
+    ones = torch.ones(B, dtype=torch.long, device=device)
+    return _State(f_at, j_at, x, r, J, JtJr, s, free.to(dtype), n_free, M, cost, status, finite.clone(),
+                  torch.full((B,), mu0, dtype=dtype, device=device), torch.zeros(B, dtype=torch.long, device=device),
+                  ones, ones.clone(), hist, [""] * B, all_finite)
 
+
+def _iterate(st: _State, o: _Options, it: int) -> bool:
+    """One iteration over the active problems: check (gtol, noise level), step, accept, relinearise. False when
+    no problem is active any more."""
+    a = st.active.nonzero()[:, 0]  # only the active problems are computed
+    if a.numel() == 0:
+        return False
+    B = st.x.shape[0]
+    whole = a.numel() == B  # no gather while every problem is still running
+    sa, fa = (st.s, st.freef) if whole else (st.s[a], st.freef[a])
+    sf = sa * fa
+    ra = st.r if whole else st.r[a]
+    # normal equations in scaled variables from the cached unscaled J^T J and J^T r
+    g = (st.JtJr[1] if whole else st.JtJr[1][a]) * sf
+    JtJ = (st.JtJr[0] if whole else st.JtJr[0][a]) * sf[:, :, None] * sf[:, None, :]
+    keep = _check(st, o, a, fa, ra, g, JtJ)
+    if keep is not None:
+        a, sa, fa, sf, ra, g, JtJ = a[keep], sa[keep], fa[keep], sf[keep], ra[keep], g[keep], JtJ[keep]
+    if a.numel() == 0:
+        return False
+    dz, ok = _step(st, o, a, fa, sf, ra, g, JtJ)
+    small = ok & (dz.norm(dim=-1) <= o.xtol * (o.xtol + (st.x[a] / sa).norm(dim=-1)))
+    if o.method == "gn":
+        st.status[a[~ok]] = int(Status.SINGULAR)
+        st.active[a[~ok]] = False
+        a, sa, dz, small = a[ok], sa[ok], dz[ok], small[ok]
+        ok = ok[ok]
+        if a.numel() == 0:
+            return False
+    x_try, r_try, cost_try, finite, accept, full, search = _trial(st, o, a, sa, dz, ok, small)
+    _accept(st, o, a, x_try, r_try, cost_try, finite, accept, full, search, small)
+    if st.hist is not None:
+        st.hist[a, it + 1] = st.cost[a]
+    return True
+
+
+def _check(st: _State, o: _Options, a, fa, ra, g, JtJ):
+    """The tests before a step: gtol (the largest |cos| between r and a column of J, MINPACK; column norms from
+    diag(J^T J)) and the noise level; stops those problems. Returns the mask of the others, or None if none stopped."""
+    rnorm = ra.norm(dim=1)
+    cnorm = torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(0).sqrt()
+    cos = (g.abs() / (cnorm * rnorm[:, None]).clamp_min(torch.finfo(g.dtype).tiny)).amax(-1)
+    gdone = (rnorm == 0) | (cos <= o.gtol)
+    stop = gdone
+    if o.noise_tol is not None:  # at the noise level (gtol decides first where both hold)
+        ndone = _at_noise_level(JtJ, g, fa, rnorm, st.M - st.n_free[a], o.noise_tol) & ~gdone
+        st.status[a[ndone]] = int(Status.NOISE)
+        stop = gdone | ndone
+    if not bool(stop.any()):
+        return None
+    st.status[a[gdone]] = int(Status.GTOL)
+    st.active[a[stop]] = False
+    return ~stop
+
+
+def _step(st: _State, o: _Options, a, fa, sf, ra, g, JtJ):
+    """The scaled step ``dz`` of every problem ``a`` and whether it could be solved: LM, ``(J^T J + mu D) dz = -g``
+    on the free block (1 on the diagonal of fixed parameters), or GN's minimum-norm least-squares step."""
+    n, P = a.numel(), JtJ.shape[-1]
+    if o.method == "lm":
+        d = torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(1e-300) if o.damping == "marquardt" else 1.0
+        A = JtJ.clone()
+        A.diagonal(dim1=1, dim2=2).add_(st.mu[a, None] * d * fa + (1.0 - fa))
+        L, info = torch.linalg.cholesky_ex(A)
+        ok = info == 0
+        if not bool(ok.all()):
+            L = torch.where(ok[:, None, None], L, torch.eye(P, dtype=JtJ.dtype, device=JtJ.device).expand(n, P, P))
+        dz = -torch.cholesky_solve(g[..., None], L)[..., 0]
+    else:
+        Jz = st.J[a] * sf[:, None, :]
+        dz = torch.linalg.lstsq(Jz, -ra[..., None], driver="gelsd" if Jz.device.type == "cpu" else None).solution[..., 0]
+        ok = torch.isfinite(dz).all(-1)
+    return torch.where(ok[:, None], dz, torch.zeros_like(dz)) * fa, ok
+
+
+def _trial(st: _State, o: _Options, a, sa, dz, ok, small):
+    """The trial point of every problem ``a``: LM's step, or GN's full step halved until the cost falls.
+    Returns ``x_try, r_try, cost_try, finite, accept, full`` (the accepted step is the full one) and ``search``
+    (GN problems whose halving found no lower cost)."""
+    x_try = st.x[a] + sa * dz
+    r_try = st.f_at(x_try, a)
+    cost_try = 0.5 * (r_try * r_try).sum(-1)
+    st.nfev[a] += 1
+    st.n_iter[a] += 1
+    cost_a = st.cost[a]
+    finite = torch.isfinite(cost_try)  # of the last trial of each problem
+    if o.method == "lm":
+        accept = ok & finite & (cost_try < cost_a)
+        return x_try, r_try, cost_try, finite, accept, accept, None
+    # the full GN step, if it does not raise the cost; else halve it until the cost falls
+    accept = finite & (cost_try <= cost_a)
+    full = accept.clone()
+    search = ~accept & ~small  # a small step ends the problem anyway (xtol below)
+    t = 1.0
+    for _ in range(GN_HALVINGS):
+        k = search.nonzero()[:, 0]
+        if k.numel() == 0:
+            break
+        t *= 0.5
+        x_k = st.x[a[k]] + sa[k] * (t * dz[k])
+        r_k = st.f_at(x_k, a[k])
+        c_k = 0.5 * (r_k * r_k).sum(-1)
+        st.nfev[a[k]] += 1
+        f_k = torch.isfinite(c_k)
+        lower = f_k & (c_k < cost_a[k])  # strictly: a vanishing step leaves the cost equal
+        x_try[k], r_try[k], cost_try[k], finite[k] = x_k, r_k, c_k, f_k
+        accept[k[lower]] = True
+        search[k[lower]] = False
+    return x_try, r_try, cost_try, finite, accept, full, search
+
+
+def _accept(st: _State, o: _Options, a, x_try, r_try, cost_try, finite, accept, full, search, small) -> None:
+    """Take the accepted steps, update the damping, decide the stopping tests (ftol, xtol, no progress) and
+    relinearise the problems that moved and go on."""
+    cost_a = st.cost[a]
+    # ftol needs a decrease, on a step the linear model predicted (not a halved GN step)
+    decrease = cost_a - cost_try
+    ftol_ok = full & (decrease >= 0) & (decrease <= o.ftol * cost_a)
+    acc = a[accept]
+    st.x[acc] = x_try[accept]
+    st.cost[acc] = cost_try[accept]
+    if o.method == "lm":
+        st.mu[a] = torch.where(accept, st.mu[a] / o.factor, st.mu[a] * o.factor)
+        failed = st.mu[a] > o.mu_max
+    else:
+        failed = search
+    # no step lowered the cost: NaN/Inf residuals even on the shortest trial step, or none
+    nan_near = failed & ~finite
+    st.status[a[failed & finite]] = int(Status.NO_PROGRESS)
+    st.status[a[nan_near]] = int(Status.NONFINITE)
+    for b in a[nan_near].tolist():
+        st.details[b] = _NONFINITE_TRIAL
+    # a small step ends the problem whether or not it was accepted (at the rounding floor no
+    # step is accepted any more); it was taken if it reduced the cost
+    xtol_ok = small & ~failed
+    st.status[a[ftol_ok & xtol_ok]] = int(Status.FTOL_XTOL)
+    st.status[a[ftol_ok & ~xtol_ok]] = int(Status.FTOL)
+    st.status[a[xtol_ok & ~ftol_ok]] = int(Status.XTOL)
+    done = failed | ftol_ok | xtol_ok
+    st.active[a[done]] = False
+    # problems that stop now keep the Jacobian of their last linearisation point (one
+    # converged step away: the same rank and condition), only their residual moves on
+    fin = accept & done
+    st.r[a[fin]] = r_try[fin]
+    _relinearize(st, a[accept & ~done])
+
+
+def _relinearize(st: _State, acc) -> None:
+    """New residual, Jacobian and cached normal equations at the accepted points of the problems ``acc``."""
+    if not acc.numel():
+        return
+    r_new, J_new = st.j_at(st.x[acc], acc)
+    st.njev[acc] += 1
+    JtJ_new = J_new.transpose(1, 2) @ J_new
+    Jtr_new = (J_new.transpose(1, 2) @ r_new[..., None])[..., 0]
+    if acc.numel() == st.x.shape[0]:  # every problem moved: take the new tensors, no copy
+        st.r, st.J, st.JtJr = r_new, J_new, (JtJ_new, Jtr_new)
+    else:
+        if st.J.stride(0) == 0:  # one Jacobian shared by every problem (identify's common start)
+            st.J = st.J.contiguous()
+        st.r[acc], st.J[acc] = r_new, J_new
+        st.JtJr[0][acc], st.JtJr[1][acc] = JtJ_new, Jtr_new
+    bad = acc[~(_finite_rows(J_new) & torch.isfinite(r_new.sum(-1)))]
+    st.status[bad] = int(Status.NONFINITE)
+    st.active[bad] = False
+
+
+def _finish(st: _State, noise_tol, rank_rtol, return_jac) -> SolverResult:
+    """The noise-level test at the iteration limit, the rank check of the scaled free columns, the result."""
+    status, s, freef = st.status, st.s, st.freef
     if noise_tol is not None:  # the limit reached where the cost no longer falls is convergence at the noise level
         a = (status == int(Status.MAX_ITER)).nonzero()[:, 0]
         if a.numel():  # the cache holds J^T J, J^T r and r at x: a step that ends no problem relinearises there
             sf_a = (s * freef)[a]
-            ok = _at_noise_level(JtJr[0][a] * sf_a[:, :, None] * sf_a[:, None, :], JtJr[1][a] * sf_a, freef[a],
-                                 r[a].norm(dim=1), M - n_free[a], noise_tol)
+            ok = _at_noise_level(st.JtJr[0][a] * sf_a[:, :, None] * sf_a[:, None, :], st.JtJr[1][a] * sf_a,
+                                 freef[a], st.r[a].norm(dim=1), st.M - st.n_free[a], noise_tol)
             status[a[ok]] = int(Status.NOISE)
     converged = status > 0
     # singular values of the scaled free columns, from the cached J^T J of the last linearisation
     # point (exactly what the solver used; a NaN/Inf problem's J is zeroed first)
     sf = s * freef
-    if all_finite and not bool((status == int(Status.NONFINITE)).any()):
-        sv = singular_values(J * sf[:, None, :], gram=JtJr[0] * sf[:, :, None] * sf[:, None, :])
+    J = st.J
+    if st.all_finite and not bool((status == int(Status.NONFINITE)).any()):
+        sv = singular_values(J * sf[:, None, :], gram=st.JtJr[0] * sf[:, :, None] * sf[:, None, :])
     else:
         sv = singular_values(torch.where(torch.isfinite(J), J, torch.zeros_like(J)) * sf[:, None, :])
     rank = numerical_rank(sv, J.shape[-2:], rank_rtol)
-    deficient = converged & (rank < n_free)
+    deficient = converged & (rank < st.n_free)
     status[deficient] = int(Status.RANK_DEFICIENT)
-    return SolverResult(x=x, cost=cost, status=status, n_iter=n_iter, nfev=nfev, njev=njev, rank=rank,
-                        n_free=n_free, mu=mu, singular_values=sv, cost_history=hist, jac=J.contiguous() if return_jac else None,
-                        details=tuple(details))
+    return SolverResult(x=st.x, cost=st.cost, status=status, n_iter=st.n_iter, nfev=st.nfev, njev=st.njev, rank=rank,
+                        n_free=st.n_free, mu=st.mu, singular_values=sv, cost_history=st.hist,
+                        jac=J.contiguous() if return_jac else None, details=tuple(st.details))
