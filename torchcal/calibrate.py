@@ -40,7 +40,7 @@ from .identify import IdentificationResult, identify, residuals
 from .kinematics import Chain, forward_kinematics
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup, euler_xyz_of
 from .measurements import Measurements, joint_readings
-from .fixed_point_fit import choose_prior_weight, fixed_point_reduction, point_groups
+from .fixed_point_fit import choose_prior_weight, fixed_point_reduction, fixed_point_setup, point_groups
 from .fixed_points import FixedPoints
 from .learned import fit_hybrid, physical_candidates, select
 from .model import CalibrationModel
@@ -496,14 +496,7 @@ def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validat
         if bad:
             raise ValueError(f"{what} is not supported for fixed-point data ({data.source or 'data'}) yet; use "
                              "model='offsets', 'geometric' or 'physical' without it")
-    if tool is not None:
-        tool = torch.as_tensor(tool, dtype=q.dtype).reshape(-1, 3)
-        if tool.shape != (1, 3):
-            raise ValueError(f"tool for fixed-point data is the tool point, (1, 3) m in the tip frame, got "
-                             f"shape {tuple(tool.shape)}")
-    elif not any(link.name == "tool" for link in chain.links):  # the tip's origin, with its errors
-        tool = torch.zeros(1, 3, dtype=q.dtype)
-    setup = MeasurementSetup("fixed_point", None, tool)
+    setup = fixed_point_setup(chain, tool, q.dtype)
     m = build_model(chain, setup, model)
     fixed = FixedPoints.of(data, distance_weight=distance_weight, dtype=q.dtype, device=q.device)
     reduction = fixed_point_reduction(m, model, q, fixed)

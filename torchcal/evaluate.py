@@ -137,7 +137,7 @@ def _fixed_point_evaluation(m: CalibrationModel, x: torch.Tensor, q: torch.Tenso
     fixed = FixedPoints.of(data, dtype=q.dtype, device=q.device)
     p = m.predict(q[None], x[None])[..., 0, :]
     per_point, _ = consistency(p, fixed)
-    pos = m.residual(q[None], x[None], fixed)[0, :3 * len(data)].reshape(-1, 1, 3).norm(dim=-1)
+    pos = fixed.centred(p)[0].norm(dim=-1)[:, None]  # each sample's distance to its point's mean
     return Evaluation(source=data.source, n=len(data), reregistered=False, position_error=pos,
                       consistency=per_point[0], distance_error=distance_errors(p, fixed)[0, :len(data.distances)],
                       point_labels=data.point_labels)

@@ -23,11 +23,12 @@ import torch
 from .fixed_points import FixedPoints
 from .identifiability import Reduction, data_reduction
 from .identify import identify
+from .measurement_setup import MeasurementSetup
 from .measurements import Measurements
 from .model import CalibrationModel
 
-__all__ = ["PRIOR_GRID", "stack", "point_groups", "leave_group_out", "fixed_point_reduction", "heldout_score",
-           "choose_prior_weight"]
+__all__ = ["PRIOR_GRID", "fixed_point_setup", "stack", "point_groups", "leave_group_out", "fixed_point_reduction", "heldout_score",
+           "choose_prior_weight", "best_prior_weight"]
 
 PRIOR_GRID = (0.0, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3)  # prior weights tried by cross-validation (mm^2 per scaled unit^2)
 
@@ -74,6 +75,20 @@ def leave_group_out(data: Measurements) -> list[tuple[Measurements, Measurements
     return out
 
 
+def fixed_point_setup(chain, tool=None, dtype=torch.float64) -> MeasurementSetup:
+    """The measurement setup of fixed-point data on ``chain``: no instrument; the tool point ``tool`` (``(1, 3)``
+    m in the tip frame) when given, else the tip's origin -- with its errors -- unless the chain ends in a tool
+    link of its own."""
+    if tool is not None:
+        tool = torch.as_tensor(tool, dtype=dtype).reshape(-1, 3)
+        if tool.shape != (1, 3):
+            raise ValueError(f"tool for fixed-point data is the tool point, (1, 3) m in the tip frame, got "
+                             f"shape {tuple(tool.shape)}")
+    elif not any(link.name == "tool" for link in chain.links):
+        tool = torch.zeros(1, 3, dtype=dtype)
+    return MeasurementSetup("fixed_point", None, tool)
+
+
 def candidate_params(model: CalibrationModel, name: str) -> list[str]:
     """The parameters a named model may identify on fixed-point data (before the reduction): ``registration``
     the tool point, ``offsets`` the joint offsets and the tool point, ``geometric`` / ``physical`` all."""
@@ -109,6 +124,19 @@ def choose_prior_weight(model: CalibrationModel, params: Sequence[str], q_of, da
     ``(P,)`` multiplies the weight per parameter (a fleet's precisions). Returns ``(weight, ((weight, score m^2),
     ...))``; with fewer than two groups and no validation data, ``(0.0, ())``."""
     splits = [(data, validation)] if validation is not None else leave_group_out(data)
+    return best_prior_weight(model, params, q_of, splits, None if centre is None else [centre] * len(splits), grid=grid,
+                             prior_shape=prior_shape, distance_weight=distance_weight, max_iter=max_iter,
+                             noise_tol=noise_tol)
+
+
+def best_prior_weight(model: CalibrationModel, params: Sequence[str], q_of, splits, centres=None, *,
+                      grid: Sequence[float] = PRIOR_GRID, prior_shape: torch.Tensor | None = None,
+                      distance_weight: float | None = None, max_iter: int = 100,
+                      noise_tol: float | None = None) -> tuple[float, tuple[tuple[float, float], ...]]:
+    """The weight of ``grid`` with the lowest mean :func:`heldout_score` over ``splits`` (``(train, test)`` data
+    pairs), each fitted toward its centre of ``centres`` (``(n_params,)`` SI each; None: the nominal), every
+    (split, weight) fit in one batch; ``prior_shape (P,)`` multiplies the weight per parameter. ``(0.0, ())``
+    without splits."""
     if not splits:
         return 0.0, ()
     G = len(grid)
@@ -118,7 +146,8 @@ def choose_prior_weight(model: CalibrationModel, params: Sequence[str], q_of, da
     w = torch.tensor(list(grid) * len(splits), dtype=qt.dtype)
     pw = w[:, None] * (prior_shape.to(qt.dtype)[None] if prior_shape is not None else torch.ones(1, len(params),
                                                                                                    dtype=qt.dtype))
-    fit = identify(model, qt, ft, params, scaling="jac", prior_weight=pw, errors0=centre, max_iter=max_iter,
+    x0 = None if centres is None else torch.stack([c for c in centres for _ in range(G)]).to(qt.dtype)
+    fit = identify(model, qt, ft, params, scaling="jac", prior_weight=pw, errors0=x0, max_iter=max_iter,
                    noise_tol=noise_tol)
     qv, fv = stack(q_of, test, distance_weight=distance_weight)
     score = heldout_score(model, fit.errors, qv, fv).reshape(len(splits), G).mean(0)

@@ -31,12 +31,11 @@ import torch
 from .calibrate import MODELS, Calibration, _dof, _parameter_sd, build_model, fit_warnings, joint_readings, \
     residual_report
 from .errors import check_choice
-from .fixed_point_fit import PRIOR_GRID, choose_prior_weight, fixed_point_reduction, heldout_score, \
-    leave_group_out, point_groups, stack
+from .fixed_point_fit import PRIOR_GRID, best_prior_weight, choose_prior_weight, fixed_point_reduction, \
+    fixed_point_setup, leave_group_out, point_groups, stack
 from .fixed_points import FixedPoints
 from .identify import identify
 from .kinematics import Chain
-from .measurement_setup import MeasurementSetup
 from .measurements import Measurements
 
 __all__ = ["FleetCalibration", "calibrate_fleet"]
@@ -119,8 +118,7 @@ def calibrate_fleet(chain: Chain, data: Sequence[Measurements], model: str = "ge
     names = tuple(names) if names is not None else tuple(d.source or f"unit{b + 1}" for b, d in enumerate(data))
     if len(names) != len(data):
         raise ValueError(f"calibrate_fleet: {len(names)} names for {len(data)} units")
-    tool = None if any(link.name == "tool" for link in chain.links) else torch.zeros(1, 3, dtype=torch.float64)
-    m = build_model(chain, MeasurementSetup("fixed_point", None, tool), model)
+    m = build_model(chain, fixed_point_setup(chain), model)
 
     def q_of(d):
         return joint_readings(chain, d)
@@ -172,27 +170,16 @@ def _unit_weight(m, params, q_of, data, b, centres, shape, grid, distance_weight
     if len(point_groups(data[b])) >= 2:
         return choose_prior_weight(m, params, q_of, data[b], centre=centres[b], grid=grid, prior_shape=shape,
                                    distance_weight=distance_weight, max_iter=max_iter, noise_tol=noise_tol)
-    trains, tests, cents = [], [], []
+    splits, cents = [], []
     for c, d in enumerate(data):
         if c == b:
             continue
         for held, kept in leave_group_out(d):  # trained on one group (the held one), tested on the others
-            trains.append(kept)
-            tests.append(held)
+            splits.append((kept, held))
             others = [u for u in range(len(data)) if u != c]
             cents.append(torch.stack([centres[u] for u in others]).mean(0) if len(others) > 1 else centres[others[0]])
-    if not trains:
-        return 0.0, ()
-    G = len(grid)
-    qt, ft = stack(q_of, [t for t in trains for _ in range(G)], distance_weight=distance_weight)
-    w = torch.tensor(list(grid) * len(trains), dtype=qt.dtype)
-    pw = w[:, None] * (shape[None] if shape is not None else torch.ones(1, len(params), dtype=qt.dtype))
-    x0 = torch.stack([c for c in cents for _ in range(G)])
-    fit = identify(m, qt, ft, params, scaling="jac", prior_weight=pw, errors0=x0, max_iter=max_iter, noise_tol=noise_tol)
-    qv, fv = stack(q_of, [t for t in tests for _ in range(G)], distance_weight=distance_weight)
-    score = heldout_score(m, fit.errors, qv, fv).reshape(len(trains), G).mean(0)
-    best = min(range(G), key=lambda j: (round(float(score[j]), 15), -grid[j]))
-    return float(grid[best]), tuple(zip(grid, score.tolist()))
+    return best_prior_weight(m, params, q_of, splits, cents, grid=grid, prior_shape=shape,
+                             distance_weight=distance_weight, max_iter=max_iter, noise_tol=noise_tol)
 
 
 def _unit(m, model, params, free, fit, data, q, reduction, weight, distance_weight) -> Calibration:
