@@ -176,8 +176,7 @@ def _unit_weight(m, params, q_of, data, b, centres, shape, grid, distance_weight
             continue
         for held, kept in leave_group_out(d):  # trained on one group (the held one), tested on the others
             splits.append((kept, held))
-            others = [u for u in range(len(data)) if u != c]
-            cents.append(torch.stack([centres[u] for u in others]).mean(0) if len(others) > 1 else centres[others[0]])
+            cents.append(centres[c])  # unit c's own prior centre: the mean of the units other than c
     return best_prior_weight(m, params, q_of, splits, cents, grid=grid, prior_shape=shape,
                              distance_weight=distance_weight, max_iter=max_iter, noise_tol=noise_tol)
 
