@@ -337,17 +337,14 @@ def reading_warnings(chain: Chain, q: torch.Tensor, data: Measurements) -> list[
         i, j = (int(v) for v in big.nonzero()[0])
         out.append(f"{src}, row {rows[i]}: joint {names[j]} = {float(q[i, j]):.6g} rad is beyond +-2 pi "
                    f"({int(big.sum())} reading(s) like it): were degrees given as radians?")
-    if chain.joint_limits is not None:
+    out_ = chain.outside_limits(q)  # only limits the robot file states
+    if bool(out_.any()):
         lim = torch.tensor(chain.joint_limits, dtype=q.dtype)
-        tol = 1e-9
-        limited = torch.tensor(chain.meta.get("limited", (True,) * chain.n_joints), dtype=torch.bool)
-        out_ = ((q < lim[:, 0] - tol) | (q > lim[:, 1] + tol)) & limited  # only limits the robot file states
-        if bool(out_.any()):
-            i, j = (int(v) for v in out_.nonzero()[0])
-            more = f" ({int(out_.sum()) - 1} more reading(s) outside the limits)" if int(out_.sum()) > 1 else ""
-            f, unit = (180 / math.pi, "deg") if bool(revolute[j]) else (1e3, "mm")  # reports in deg and mm
-            out.append(f"{src}, row {rows[i]}: joint {names[j]} = {float(q[i, j]) * f:.6g} {unit} is outside its "
-                       f"limits [{float(lim[j, 0]) * f:.6g}, {float(lim[j, 1]) * f:.6g}] {unit}{more}; calibrating anyway")
+        i, j = (int(v) for v in out_.nonzero()[0])
+        more = f" ({int(out_.sum()) - 1} more reading(s) outside the limits)" if int(out_.sum()) > 1 else ""
+        f, unit = (180 / math.pi, "deg") if bool(revolute[j]) else (1e3, "mm")  # reports in deg and mm
+        out.append(f"{src}, row {rows[i]}: joint {names[j]} = {float(q[i, j]) * f:.6g} {unit} is outside its "
+                   f"limits [{float(lim[j, 0]) * f:.6g}, {float(lim[j, 1]) * f:.6g}] {unit}{more}; calibrating anyway")
     return out
 
 

@@ -85,8 +85,7 @@ class _PoseChecks:
         import torch
 
         lim = torch.rad2deg(torch.tensor(limits, dtype=torch.float64))
-        tol = 1e-9
-        bad = (q_deg < lim[:, 0] - tol) | (q_deg > lim[:, 1] + tol)
+        bad = self.chain.outside_limits(torch.deg2rad(q_deg))  # only limits the robot file states
         n = int(bad.sum())
         if n and self.first_outside is None:
             i, j = (int(v) for v in bad.nonzero()[0])
@@ -1184,12 +1183,9 @@ def _design_joint_checks(chain, data, q, warnings: list) -> None:
         checks = _PoseChecks(data.source, [spec[j][0] for j in deg])  # the radians check only
         checks.update(torch.rad2deg(q[:, deg]))
         checks.report(warnings)
-    if chain.joint_limits is None:
-        return
-    lim = torch.tensor(chain.joint_limits, dtype=torch.float64)
-    limited = torch.tensor(chain.meta.get("limited", (True,) * chain.n_joints), dtype=torch.bool)
-    bad = ((q < lim[:, 0] - 1e-9) | (q > lim[:, 1] + 1e-9)) & limited
+    bad = chain.outside_limits(q)
     if bool(bad.any()):
+        lim = torch.tensor(chain.joint_limits, dtype=torch.float64)
         i, j = (int(v) for v in bad.nonzero()[0])
         col, unit, f = spec[j]
         n = int(bad.sum())

@@ -231,6 +231,16 @@ class Chain:
         """Per error parameter (in :attr:`error_names` order): True for an angle (rad), False for a length (m)."""
         return tuple(e.is_rotation for e in self.elementaries if e.error is not None)
 
+    def outside_limits(self, q: torch.Tensor, tol: float = 1e-9) -> torch.Tensor:
+        """``(..., n_joints)`` bool: readings ``q`` (rad, m prismatic) more than ``tol`` past a joint limit the robot
+        file states (``meta["limited"]``: a DH table without limits and a URDF's continuous joints state none);
+        all False for a chain without limits."""
+        if self.joint_limits is None:
+            return torch.zeros(q.shape, dtype=torch.bool, device=q.device)
+        lim = torch.tensor(self.joint_limits, dtype=q.dtype, device=q.device)
+        limited = torch.tensor(self.meta.get("limited", (True,) * self.n_joints), dtype=torch.bool, device=q.device)
+        return ((q < lim[:, 0] - tol) | (q > lim[:, 1] + tol)) & limited
+
     @cached_property
     def joint_is_rotation(self) -> tuple[bool, ...]:
         """Per joint (in joint order): True for a revolute joint (rad), False for a prismatic one (m)."""
