@@ -122,12 +122,11 @@ def model_parameters(model: CalibrationModel, name: str, *, reduction: Reduction
     """The parameters a named model identifies (:data:`MODELS`); ``geometric`` and ``physical``
     take the kept set of ``reduction`` (computed when not given)."""
     check_choice("model", name, MODELS)
-    frames = [n for n in model.names if n.startswith(("instrument.", "tool.", "marker"))]
+    frames = list(model.setup_names)
     if name == "registration":
         return tuple(frames)
     if name == "offsets":
-        offsets = [e.error for e in model.chain.elementaries if e.joint is not None and e.error is not None]
-        red = reduction_of(model, params=frames + offsets)
+        red = reduction_of(model, params=frames + list(model.offset_names))
         return red.kept
     red = reduction or reduction_of(model)
     return red.kept

@@ -92,11 +92,11 @@ def fixed_point_setup(chain, tool=None, dtype=torch.float64) -> MeasurementSetup
 def candidate_params(model: CalibrationModel, name: str) -> list[str]:
     """The parameters a named model may identify on fixed-point data (before the reduction): ``registration``
     the tool point, ``offsets`` the joint offsets and the tool point, ``geometric`` / ``physical`` all."""
-    tool = [n for n in model.names if n.startswith("tool.")]
+    tool = list(model.setup_names)  # fixed-point data: no instrument, no marker body -- the tool point alone
     if name == "registration":
         return tool
     if name == "offsets":
-        return [e.error for e in model.chain.elementaries if e.joint is not None and e.error is not None] + tool
+        return list(model.offset_names) + tool
     return list(model.names)
 
 

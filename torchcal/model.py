@@ -90,6 +90,16 @@ class CalibrationModel:
         """Every parameter: geometric and frame errors, marker points, term parameters."""
         return self._frame_names + self.setup.marker_names() + self.term_names
 
+    @cached_property
+    def setup_names(self) -> tuple[str, ...]:
+        """The parameters of the measurement setup: the instrument and tool frames' errors, the marker points."""
+        return tuple(n for n in self.names if n.startswith(("instrument.", "tool.", "marker")))
+
+    @cached_property
+    def offset_names(self) -> tuple[str, ...]:
+        """The chain's joint offsets (the error parameters of its joint elementaries)."""
+        return tuple(e.error for e in self.chain.elementaries if e.joint is not None and e.error is not None)
+
     @property
     def n_params(self) -> int:
         return len(self.names)
