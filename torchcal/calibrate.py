@@ -290,6 +290,20 @@ def measured_tensor(data: Measurements) -> torch.Tensor:
     return data.points[:, 0] if data.kind == "point" else data.points
 
 
+def _reweighted_fit(fit_once, report, robust, rounds, n, dtype, x0):
+    """``fit_once(weights (N,), errors0)`` once, or -- with a robust loss -- ``rounds`` times, each time with the
+    weights of the residuals ``report(x) -> (N,)`` m of the fit before (iteratively reweighted least squares).
+    Returns ``(fit, weights, residuals at the solution)``."""
+    weights, fit, res = torch.ones(n, dtype=dtype), None, None
+    for _ in range(rounds if robust else 1):
+        fit = fit_once(weights, x0 if fit is None else fit.errors[0])
+        res = report(fit.errors[0])
+        if robust is None:
+            break
+        weights = _robust_weights(res, robust)
+    return fit, weights, res
+
+
 def _flag_outliers(res: torch.Tensor) -> torch.Tensor:
     med = res.median()
     mad = (res - med).abs().median() * 1.4826
@@ -461,18 +475,11 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     if regularization == "cv":
         regularization, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter,
                                                           x0, noise_tol)
-    weights = torch.ones(len(data), dtype=q.dtype)
-    fit = None
-    for _ in range(robust_rounds if robust else 1):
-        fit = identify(m, q, meas, params, scaling="jac", prior_weight=regularization, sample_weights=weights,
-                       max_iter=max_iter, return_jac=True, context=ctx, noise_tol=noise_tol,
-                       errors0=x0 if fit is None else fit.errors[0])
-        if robust is None:
-            break
-        res = residual_report(m, q, fit.errors[0], meas, ctx)
-        weights = _robust_weights(res, robust)
+    fit, weights, res = _reweighted_fit(
+        lambda w, e0: identify(m, q, meas, params, scaling="jac", prior_weight=regularization, sample_weights=w,
+                               max_iter=max_iter, return_jac=True, context=ctx, noise_tol=noise_tol, errors0=e0),
+        lambda x: residual_report(m, q, x, meas, ctx), robust, robust_rounds, len(data), q.dtype, x0)
     x = fit.errors[0]
-    res = residual_report(m, q, x, meas, ctx)
     sd = _parameter_sd(fit, _dof(data, setup, len(params)))
     flagged = _flag_outliers(res)
     outliers = tuple(data.rows[i] for i in flagged.nonzero()[:, 0].tolist())
@@ -502,16 +509,11 @@ def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validat
         regularization, cv_table = choose_prior_weight(m, params, lambda d: joint_readings(chain, d), data,
                                                        validation=validation, distance_weight=distance_weight,
                                                        max_iter=max_iter, noise_tol=noise_tol)
-    weights, fit = torch.ones(len(data), dtype=q.dtype), None
-    for _ in range(robust_rounds if robust else 1):  # iteratively reweighted: each point at its weighted mean
-        fit = identify(m, q, fixed.with_weights(weights), params, scaling="jac", prior_weight=regularization,
-                       max_iter=max_iter, return_jac=True, noise_tol=noise_tol,
-                       errors0=None if fit is None else fit.errors[0])
-        if robust is None:
-            break
-        weights = _robust_weights(residual_report(m, q, fit.errors[0], fixed), robust)
+    fit, weights, res = _reweighted_fit(  # reweighted: each point at its samples' weighted mean
+        lambda w, e0: identify(m, q, fixed.with_weights(w), params, scaling="jac", prior_weight=regularization,
+                               max_iter=max_iter, return_jac=True, noise_tol=noise_tol, errors0=e0),
+        lambda x: residual_report(m, q, x, fixed), robust, robust_rounds, len(data), q.dtype, None)
     x = fit.errors[0]
-    res = residual_report(m, q, x, fixed)
     outliers = tuple(data.rows[i] for i in _flag_outliers(res).nonzero()[:, 0].tolist())
     notes = notes + fit_warnings(fit, m, params)
     if len(point_groups(data)) < 2:

@@ -180,15 +180,19 @@ class FixedPoints:
         """Mean predicted tool point of each fixed point, ``(B, K, 3)`` m, from ``p (B, N, 3)``."""
         return self._group_mean(p)
 
-    def centred(self, p: torch.Tensor) -> torch.Tensor:
-        """``p_n - m_k(n)`` ``(B, N, 3)`` m (0 for padding)."""
-        return (p - self._at_samples(self._group_mean(p))) * self.valid.to(p.dtype)[..., None]
+    def centred(self, p: torch.Tensor, m: torch.Tensor | None = None) -> torch.Tensor:
+        """``p_n - m_k(n)`` ``(B, N, 3)`` m (0 for padding); ``m`` the points' means when already known."""
+        m = self._group_mean(p) if m is None else m
+        return (p - self._at_samples(m)) * self.valid.to(p.dtype)[..., None]
 
     def rows(self, p: torch.Tensor) -> torch.Tensor:
         """The residual rows ``(B, 3 N + D)`` m of predicted tool points ``p (B, N, 3)`` m (module docstring):
-        the samples' ``p_n - m_k(n)`` (zero for padding), then the weighted distance errors."""
+        the samples' ``sqrt(w_n) (p_n - m_k(n))`` (zero for padding), then the weighted distance errors."""
+        return self._rows(p, self._group_mean(p))
+
+    def _rows(self, p: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
         root = self._weights(p.dtype).sqrt()[..., None]
-        return torch.cat([(self.centred(p) * root).flatten(1), self._distance_rows(self._group_mean(p))], -1)
+        return torch.cat([(self.centred(p, m) * root).flatten(1), self._distance_rows(m)], -1)
 
     def _pair_delta(self, m: torch.Tensor) -> torch.Tensor:
         idx = self.pairs.reshape(self.batch, -1)[..., None].expand(-1, -1, m.shape[-1])
@@ -209,13 +213,10 @@ class FixedPoints:
         root = self._weights(p.dtype).sqrt()[..., None]
         Jc = (Jf - self._at_samples(Jm)) * root
         delta = self._pair_delta(m)
-        dist = delta.norm(dim=-1, keepdim=True)
-        u = delta / dist.clamp_min(torch.finfo(p.dtype).tiny)
+        u = delta / delta.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(p.dtype).tiny)
         Jdelta = self._pair_delta(Jm).reshape(B, -1, 3, P)
-        w = self.pair_weight.to(p.dtype)
-        Jd = w[..., None] * (u[..., None] * Jdelta).sum(-2)
-        r = torch.cat([(self.centred(p) * root).flatten(1), w * (dist[..., 0] - self.distance.to(p.dtype))], -1)
-        return r, torch.cat([Jc.reshape(B, 3 * N, P), Jd], 1)
+        Jd = self.pair_weight.to(p.dtype)[..., None] * (u[..., None] * Jdelta).sum(-2)
+        return self._rows(p, m), torch.cat([Jc.reshape(B, 3 * N, P), Jd], 1)
 
     def gauge_free(self, p: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
         """The rows' Jacobian ``(B, 3 N + D, P)`` (of :meth:`rows_and_jacobian`) with the rotations of all

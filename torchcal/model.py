@@ -183,13 +183,12 @@ class CalibrationModel:
         n0 = len(self._frame_names)
         K = self.setup.n_markers
         marker_idx = list(range(n0, n0 + 3 * K)) if self.setup.marker_names() else []
-        term_idx = list(range(n0 + len(marker_idx), self.n_params))
-        return frame_idx, frame_pos, marker_pos, marker_idx, term_idx
+        return frame_idx, frame_pos, marker_pos, marker_idx
 
     def chain_errors(self, x: torch.Tensor) -> torch.Tensor:
         """Error vector of :attr:`wrapped` ``(..., [K,] P_wrapped)`` from ``x (..., P)``; for a marker
         body one vector per marker ``(..., K, P_wrapped)`` (the placeholder holds marker k)."""
-        frame_idx, frame_pos, marker_pos, marker_idx, _ = self._layout
+        frame_idx, frame_pos, marker_pos, marker_idx = self._layout
         Pw = self.wrapped.n_params
         e = x.new_zeros(x.shape[:-1] + (Pw,))
         e[..., frame_pos] = x[..., frame_idx]
@@ -203,16 +202,28 @@ class CalibrationModel:
         e[..., marker_pos] = m
         return e
 
-    def sample_errors(self, x: torch.Tensor, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
+    def marker_points(self, x: torch.Tensor) -> torch.Tensor:
+        """The marker points of a marker body at ``x (P,)`` (nominal plus identified), m in the tip frame, ``(K, 3)``."""
+        return self.chain_errors(x)[..., self._layout[2]]
+
+    def elementary_bases(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor | None:
+        """The elementary terms' bases side by side, ``(B, N, P_wrapped, P_elementary)`` (their parameters in
+        model order), or None without such terms."""
+        terms = self._term_columns["elementaries"]
+        return torch.cat([t.elementary_basis(self.wrapped, q, context) for t, _ in terms], -1) if terms else None
+
+    def sample_errors(self, x: torch.Tensor, q: torch.Tensor, context: dict | None = None,
+                      E: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`chain_errors` with a sample axis: ``(B, 1, [K,] P_wrapped)``, or ``(B, N, [K,] P_wrapped)`` where
-        elementary terms change the values per sample (``q (B, N, n)``, ``x (B, P)``)."""
+        elementary terms change the values per sample (``q (B, N, n)``, ``x (B, P)``; ``E`` their
+        :meth:`elementary_bases` when already computed)."""
         e = self.chain_errors(x)[:, None]
-        for t, idx in self._term_columns["elementaries"]:
-            if not idx:
-                continue
-            inc = (t.elementary_basis(self.wrapped, q, context) @ x[:, None, idx, None])[..., 0]  # (B, N, Pw)
-            e = e + (inc[:, :, None, :] if self.kind == "markers" else inc)
-        return e
+        idx = self._kind_idx("elementaries")
+        if not idx:
+            return e
+        E = self.elementary_bases(q, context) if E is None else E
+        inc = (E @ x[:, None, idx, None])[..., 0]  # (B, N, Pw)
+        return e + (inc[:, :, None, :] if self.kind == "markers" else inc)
 
     def actual_joints(self, q: torch.Tensor, x: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """Readings plus the joint terms' corrections, ``(B, N, n)``; ``x (B, P)``. Fixed (learned) joint terms
@@ -330,14 +341,13 @@ class CalibrationModel:
         kernels' Jacobians w.r.t. the wrapped chain's errors and the joints, then each column -- a frame error,
         a marker coordinate, a joint term's ``J_q B`` or an elementary term's ``J_e E`` -- assembled."""
         B, N = q.shape[:2]
-        frame_idx, frame_pos, marker_pos, marker_idx, _ = self._layout
+        frame_idx, frame_pos, marker_pos, marker_idx = self._layout
         joint_idx, elem_idx = self._kind_idx("joints"), self._kind_idx("elementaries")
         qa = self.actual_joints(q, x, context).detach()
-        es = self.sample_errors(x, q, context).detach()
+        E = self.elementary_bases(q, context) if elem_idx else None  # (B, N, Pw, P_elem)
+        es = self.sample_errors(x, q, context, E).detach()
         Pw = self.wrapped.n_params
         with_elems = any(c in elem_idx for c in cols)
-        E = torch.cat([t.elementary_basis(self.wrapped, q, context) for t, _ in self._term_columns["elementaries"]],
-                      -1) if with_elems else None  # (B, N, Pw, P_elem)
         wcols = sorted({frame_pos[frame_idx.index(c)] for c in cols if c in frame_idx} |
                        (set(marker_pos) if any(c in marker_idx for c in cols) else set()) |
                        (set(E.abs().sum((0, 1, 3)).nonzero()[:, 0].tolist()) if with_elems else set()))

@@ -56,10 +56,17 @@ class ThermalGrowth(ErrorTerm):
             raise ValueError(f"ThermalGrowth: chain {chain.name!r} has no length elementary with an error parameter")
         self._groups = tuple((k, tuple(v)) for k, v in groups.items())
         self.names = tuple(f"thermal.{k}" for k, _ in self._groups)
+        self._maps: dict = {}
 
     def _map(self, names: Sequence[str], dtype, device) -> torch.Tensor:
         """``A (P_chain, P)``: the nominal length of each growing error parameter of a chain with error names
-        ``names``, in the column of its group."""
+        ``names``, in the column of its group (built once per chain, dtype and device)."""
+        key = (tuple(names), dtype, str(device))
+        if key not in self._maps:
+            self._maps[key] = self._build_map(names, dtype, device)
+        return self._maps[key]
+
+    def _build_map(self, names: Sequence[str], dtype, device) -> torch.Tensor:
         A = torch.zeros(len(names), len(self._groups), dtype=dtype, device=device)
         index = {n: i for i, n in enumerate(names)}
         for k, (_, lengths) in enumerate(self._groups):
