@@ -36,7 +36,6 @@ import torch
 
 from .errors import ShapeError, check_choice
 from .kinematics import Chain, Elementary, Link
-from .measurement_setup import MARKER_PLACEHOLDER as _MARKER_PLACEHOLDER
 from .robots import puma560
 from .urdf import chain_to_urdf, matrix_to_xyz_rpy
 from . import _kernels as kernels
@@ -346,9 +345,8 @@ def export_urdf(model, errors: torch.Tensor) -> CalibratedURDF:
         e = e_all[0] if e_all.ndim > 1 else e_all
         markers = None
         if kind == "markers":
-            pos = [wrapped.error_names.index(n) for n in _MARKER_PLACEHOLDER]
-            markers = e_all[:, pos]  # (K, 3): the calibrated marker points in the tip frame
-        terms = tuple(type(t).__name__ for t in model.terms)
+            markers = model.marker_points(e_in)  # (K, 3): the calibrated marker points in the tip frame
+        terms = tuple(type(t).__name__ for t in model.terms if not t.exportable)
     else:
         chain = wrapped = model
         e, markers, terms, kind = e_in, None, (), "point"

@@ -38,7 +38,7 @@ from .errors import check_choice
 from .identifiability import Reduction, reduction_of
 from .identify import IdentificationResult, identify, residuals
 from .kinematics import Chain, forward_kinematics
-from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup, euler_xyz_of
+from .measurement_setup import MeasurementSetup, euler_xyz_of
 from .measurements import Measurements, joint_readings
 from .fixed_point_fit import choose_prior_weight, fixed_point_reduction, fixed_point_setup, point_groups
 from .fixed_points import FixedPoints
@@ -221,11 +221,8 @@ class Calibration:
     def tool_points(self) -> torch.Tensor:
         """The calibrated measured point(s) in the tip frame, m, ``(K, 3)``: the tool point (``K = 1``) or
         every marker of the body; for pose data the probe frame's origin."""
-        m = self.model
-        e = m.chain_errors(self.x)
-        if m.kind == "markers":
-            pos = [m.wrapped.error_names.index(n) for n in MARKER_PLACEHOLDER]
-            return e[:, pos]
+        if self.model.kind == "markers":
+            return self.model.marker_points(self.x)
         fr = self.frames()
         if "tool" in fr:
             return fr["tool"][:3, 3][None]

@@ -934,7 +934,7 @@ def _cmd_calibrate_fleet(args, specs: list[str]) -> int:
             "params": [{"name": n, "value": v, "sd": None if sd != sd else sd} for n, v, sd in
                        zip(cal.params, cal.x[[cal.model.names.index(n) for n in cal.params]].tolist(), cal.sd.tolist())],
             "unobserved": list(cal.reduction.unobserved), "negligible": list(cal.reduction.negligible)})
-    outputs = [("--out", args.out, json.dumps(result, indent=1))]
+    urdfs = []
     if args.urdf_out:
         from .builders import export_urdf
 
@@ -943,9 +943,8 @@ def _cmd_calibrate_fleet(args, specs: list[str]) -> int:
             path = str(Path(args.urdf_out) / f"{name}.urdf")
             urdf = export_urdf(cal.model, cal.x)
             entry["urdf"] = {"path": path, "tool_links": list(urdf.tool_links), "not_exported": list(urdf.not_exported)}
-            outputs.append(("--urdf-out", path, urdf.text))
-        outputs[0] = ("--out", args.out, json.dumps(result, indent=1))
-    failed = _write_outputs(outputs)
+            urdfs.append(("--urdf-out", path, urdf.text))
+    failed = _write_outputs([("--out", args.out, json.dumps(result, indent=1))] + urdfs)
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     print(f"fleet of {len(units)} ({args.model}{', shared prior' if fl.prior else ''}): wrote {args.out}")

@@ -78,7 +78,7 @@ class FleetCalibration:
         mean, spread = x.nanmean(0), _nanstd(x)
         rows = []
         for j, n in enumerate(self.params):
-            unit_si = "rad" if m.param_is_rotation[m.names.index(n)] else "m"
+            unit_si = m.param_units[m.names.index(n)]
             within = float(sd[:, j].nanmean())
             varies = bool(spread[j] > 2 * within) if within == within and spread[j] == spread[j] else None
             for b, name in enumerate(self.names):

@@ -125,9 +125,6 @@ class _Net(ErrorTerm):
     def hidden(self) -> int:
         return self.weights[0].shape[1]
 
-    def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
-        return torch.zeros(q.shape + (0,), dtype=q.dtype)
-
     def trust(self, h: torch.Tensor) -> torch.Tensor:
         """``(...,)`` in (0, 1]: how far standardised features ``h (..., F)`` lie from the training samples."""
         if self.bandwidth is None or self.bandwidth <= 0:
@@ -159,7 +156,6 @@ class LearnedJointTerm(_Net):
     """Learned per-joint corrections, rad: ``joint_offset(q (..., n)) -> (..., n)`` (module docstring)."""
 
     kind = "joint"
-    cartesian_offset = None
 
     def joint_offset(self, q):
         return self.output(q)
@@ -170,7 +166,6 @@ class LearnedCartesianTerm(_Net):
 
     kind = "cartesian"
     acts_on = "point"
-    joint_offset = None
 
     def cartesian_offset(self, q):
         return self.output(q)
@@ -179,14 +174,8 @@ class LearnedCartesianTerm(_Net):
 class _Shift(ErrorTerm):
     """A fixed joint offset per sample (for the finite-difference linearisation)."""
 
-    names = ()
-    cartesian_offset = None
-
     def __init__(self, dq):
         self.dq = dq
-
-    def basis(self, q, context=None):
-        return torch.zeros(q.shape + (0,), dtype=q.dtype)
 
     def joint_offset(self, q):
         return self.dq
