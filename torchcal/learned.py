@@ -49,9 +49,11 @@ from .identify import identify
 from .kinematics import Chain
 from . import _kernels as kernels
 from .model import CalibrationModel
+from .nets import init_mlp, train_linearised
 from .nongeometric import GravityCompliance, JointHarmonics
 from .progress import progress_bar
 from .terms import ErrorTerm
+from .util import derive_seed
 
 __all__ = ["ResidualMLP", "TermIdentification", "identify_with_terms", "gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "select", "fit_hybrid", "HybridFit",
            "physical_candidates", "NET_GRID", "linearize"]
@@ -62,6 +64,10 @@ log = logging.getLogger("torchcal")
 # (kind, hidden) x weight decays tried by the selection
 NET_GRID = {"kinds": ("joint", "cartesian"), "hidden": (4, 16), "weight_decay": (1e-5, 1e-4, 1e-3)}
 OUT_SCALE = {"joint": 1e-4, "cartesian": 1e-4}  # rad / m per unit network output
+# every network is trained from RESTARTS starts, raced: after RACE of its Adam steps only the start of lowest
+# training loss goes on (a network's fit depends on its start: single starts of one candidate differ by up to
+# 30 % in training loss on the UR10, which made the selection a draw of the starts)
+RESTARTS, RACE = 4, 50
 TRUST_REACH = 3.0  # the learned output fades beyond ~3 median nearest-neighbour spacings from the data
 
 
@@ -134,7 +140,10 @@ class _Net(ErrorTerm):
         return torch.exp(-0.5 * (d / self.bandwidth) ** 2).reshape(h.shape[:-1])
 
     def output(self, q: torch.Tensor) -> torch.Tensor:
-        if self._last[0] is q:  # the solver evaluates the same readings many times
+        # the solver evaluates the same readings many times, often through a new view of them: the same
+        # memory (the last readings are kept alive, so an equal address is theirs), layout and version
+        key = (q.data_ptr(), tuple(q.shape), q.stride(), q._version, q.dtype, q.device)
+        if self._last[0] is not None and self._last[0][1] == key:
             return self._last[1]
         h = (gravity_features(self.chain, q, self.gravity, self.trig_joints) - self.mean) / self.std
         w = self.trust(h)
@@ -145,7 +154,7 @@ class _Net(ErrorTerm):
             if i < len(self.weights) - 1:
                 h = torch.tanh(h)
         out = self.out_scale * h * w[..., None]
-        self._last = (q, out)
+        self._last = ((q, key), out)
         return out
 
     def __repr__(self):
@@ -249,7 +258,8 @@ def _gain(err_c, err_base):
 def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical=("none", "gravity",
            "gravity+harmonics"), nets: dict | None = None, folds: int = 5, seed: int = 0, z: float = 1.0,
            prior_weight: float = 0.0, max_iter: int = 100, steps: int = 400,
-           min_rel_gain: float = 0.005, start: dict | None = None, noise_tol: float | None = None) -> dict:
+           min_rel_gain: float = 0.005, start: dict | None = None, noise_tol: float | None = None,
+           restarts: int = RESTARTS, race: int = RACE) -> dict:
     """Which physical terms and which learned term pay, by ``folds``-fold CV on the training data
     (module docstring). Returns the selection dict: ``physical`` (the kept set's name), ``learned``
     (``None`` or ``{"kind", "hidden", "weight_decay"}``), ``learned_off_reason``, and the CV tables
@@ -297,44 +307,12 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
             chosen = name
     for row in phys_table:
         row["chosen"] = row["terms"] == chosen
-    # learned terms on top of the chosen physical model
+    # learned terms on top of the chosen physical model: every candidate x weight decay x fold x restart
+    # is a member of one batched training (torchcal.nets), trained on its fold's training rows only
     m, fit = fits[chosen]
-    trig = periodic_joints(chain, q)
-    feats_all = gravity_features(chain, q, trig_joints=trig)
     base = errs[chosen]
-    net_table, best = [], None
-    for kind in nets["kinds"]:
-        r, A = linearize(m, q, fit.errors, meas, kind)
-        A = A * OUT_SCALE[kind]  # the network's output is in units of OUT_SCALE (as the stored term applies it)
-        wds = torch.tensor(nets["weight_decay"], dtype=q.dtype)
-        Gw = len(wds)
-        for hidden in nets["hidden"]:
-            log.info("hybrid selection: %s network, %d hidden units, %d weight decays x %d folds", kind, hidden,
-                     len(nets["weight_decay"]), folds)
-            # features standardised on each fold's training samples
-            mu = torch.stack([(feats_all * W[k, :, None]).sum(0) / W[k].sum() for k in range(folds)])
-            sd = torch.stack([(((feats_all - mu[k]) ** 2) * W[k, :, None]).sum(0) / W[k].sum() for k in range(folds)]).sqrt()
-            sd = torch.where(sd > 1e-9, sd, torch.full_like(sd, float("inf")))
-            # one batch: fold-major, weight decay minor
-            X = (feats_all[None] - mu[:, None]) / sd[:, None]  # (folds, N, F)
-            big = torch.finfo(X.dtype).max
-            lo = torch.where(W[..., None] > 0, X, torch.full_like(X, big)).amin(1, keepdim=True)
-            hi = torch.where(W[..., None] > 0, X, torch.full_like(X, -big)).amax(1, keepdim=True)
-            X = torch.maximum(torch.minimum(X, hi), lo).repeat_interleave(Gw, 0)  # (folds*Gw, N, F)
-            Wf = _train_batched(X, A.repeat_interleave(Gw, 0), r.repeat_interleave(Gw, 0),
-                                W.repeat_interleave(Gw, 0), hidden, wds.repeat(folds), steps=steps, seed=seed)
-            res = r.repeat_interleave(Gw, 0) + (A.repeat_interleave(Gw, 0) @ Wf[..., None])[..., 0]
-            e = _pos_err(res, m.kind).reshape(folds, Gw, N)
-            e = (e * Tm[:, None]).sum(-1) / ntest[:, None]  # (folds, Gw)
-            for i, wd in enumerate(nets["weight_decay"]):
-                g, se = _gain(e[:, i], base)
-                row = {"kind": kind, "hidden": hidden, "weight_decay": wd, "cv_mean_mm": float(e[:, i].mean()),
-                       "gain_mm": g, "se_mm": se}
-                net_table.append(row)
-                if best is None or row["cv_mean_mm"] < best["cv_mean_mm"]:
-                    best = row
-            if bar is not None:
-                bar.update(1)
+    net_table, best = _net_candidates(chain, m, q, meas, fit.errors, W, nets, seed=seed, steps=steps,
+                                      restarts=restarts, base=base, bar=bar, race=race)
     if bar is not None:
         bar.close()
     learned, reason = None, None
@@ -347,51 +325,82 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
                   f"{min_rel_gain:.1%} of the CV error without it")
     return {"physical": chosen, "physical_cv": phys_table, "learned": learned, "learned_off_reason": reason,
             "learned_cv": net_table, "baseline_cv_mm": float(base.mean()), "folds": folds, "z": z,
-            "min_rel_gain": min_rel_gain}
+            "min_rel_gain": min_rel_gain, "restarts": restarts, "race": race}
 
 
-def _train_batched(X, A, r, w, hidden, wd, *, steps, seed, init=None):
-    """:func:`_train_nets` with per-problem features ``X (G, N, F)``; returns the outputs ``(G, N, n_out)``."""
-    return _train_core(X, A, r, w, hidden, wd, steps=steps, seed=seed, init=init)[2]
+def _net_seed(seed: int, hidden: int, restart: int) -> int:
+    """One network start per (size, restart), shared by every fold, weight decay and kind: the candidates
+    are compared on common random numbers, so their CV differences are about the data."""
+    return derive_seed("learned network", seed, hidden, restart)
 
 
-def _train_core(X, A, r, w, hidden, wd, *, steps, seed, init=None, lr=2e-2):
-    G, N, F = X.shape
-    n_out = A.shape[-1]
-    dt = X.dtype
-    if init is None:
-        gen = torch.Generator().manual_seed(seed)
-        W = [torch.randn(G, F, hidden, generator=gen, dtype=dt) * math.sqrt(1.0 / F),
-             torch.randn(G, hidden, hidden, generator=gen, dtype=dt) * math.sqrt(1.0 / hidden),
-             torch.zeros(G, hidden, n_out, dtype=dt)]
-        b = [torch.zeros(G, 1, hidden, dtype=dt), torch.zeros(G, 1, hidden, dtype=dt),
-             torch.zeros(G, 1, n_out, dtype=dt)]
-    else:
-        W, b = [t.clone() for t in init[0]], [t.clone() for t in init[1]]
-    for t in W + b:
-        t.requires_grad_(True)
-    opt = torch.optim.Adam(W + b, lr=lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-    wn = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+def _standardised(feats: torch.Tensor, W: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Features ``(N, F)`` standardised per fold on its training samples (``W (K, N)`` > 0) and clamped to
+    their range: ``X (K, N, F)``, and the per-fold mean and standard deviation ``(K, F)``."""
+    Wn = W / W.sum(-1, keepdim=True)
+    mu = Wn @ feats
+    sd = torch.stack([(((feats - mu[k]) ** 2) * Wn[k, :, None]).sum(0) for k in range(W.shape[0])]).sqrt()
+    sd = torch.where(sd > 1e-9, sd, torch.full_like(sd, float("inf")))
+    X = (feats[None] - mu[:, None]) / sd[:, None]
+    big = torch.finfo(X.dtype).max
+    lo = torch.where(W[..., None] > 0, X, torch.full_like(X, big)).amin(1, keepdim=True)
+    hi = torch.where(W[..., None] > 0, X, torch.full_like(X, -big)).amax(1, keepdim=True)
+    return torch.maximum(torch.minimum(X, hi), lo), mu, sd
 
-    def forward():
-        h = X
-        for i in range(3):
-            h = torch.baddbmm(b[i], h, W[i])
-            if i < 2:
-                h = torch.tanh(h)
-        return h
 
-    for _ in range(steps):
-        opt.zero_grad()
-        res = r + (A @ forward()[..., None])[..., 0]
-        loss = (res.pow(2).sum(-1) * wn).sum(-1) + wd * sum((t * t).sum((1, 2)) for t in W)
-        loss.sum().backward()
-        opt.step()
-        sched.step()
-    with torch.no_grad():
-        out = forward()
-    return [t.detach() for t in W], [t.detach() for t in b], out
+def _net_candidates(chain, m, q, meas, errors, W, nets, *, seed, steps, restarts, race, base, bar):
+    """CV table of the learned candidates (module docstring): ``(rows, best row)``. One member per kind x
+    hidden size x weight decay x fold x restart, all trained in one :func:`torchcal.nets.train_linearised`
+    call per hidden size (module docstring of :mod:`torchcal.nets`: padding a narrow member to the widest
+    would cost it the wide one's arithmetic); per fold and candidate the restart of lowest training loss
+    is kept."""
+    folds, N = W.shape
+    if not nets["kinds"] or not nets["hidden"] or not nets["weight_decay"]:
+        return [], None
+    X, _, _ = _standardised(gravity_features(chain, q, trig_joints=periodic_joints(chain, q)), W)
+    lin = {}
+    for kind in nets["kinds"]:
+        r, A = linearize(m, q, errors, meas, kind)
+        lin[kind] = (r, A * OUT_SCALE[kind])  # the network's output is in units of OUT_SCALE, as the term applies it
+    O = max(A.shape[-1] for _, A in lin.values())
+    # training rows of each fold (the same count in every fold: the folds are equal-size test sets)
+    train_rows = torch.stack([torch.nonzero(W[k] > 0)[:, 0] for k in range(folds)])  # (K, Nt)
+    Tm = (W == 0).to(q.dtype)
+    ntest = Tm.sum(-1)
+    wds = tuple(float(v) for v in nets["weight_decay"])
+    table, best = [], None
+    for hidden in nets["hidden"]:
+        log.info("hybrid selection: %d-unit networks, %d kinds x %d weight decays x %d folds x %d restarts in one "
+                 "batch", hidden, len(nets["kinds"]), len(wds), folds, restarts)
+        members = [(kind, wd, k, s) for kind in nets["kinds"] for wd in wds for k in range(folds)
+                   for s in range(restarts)]
+        fold = torch.tensor([k for _, _, k, _ in members])
+        r_all = torch.stack([lin[kind][0][k] for kind, _, k, _ in members])  # (G, N, R)
+        A_all = torch.stack([torch.nn.functional.pad(lin[kind][1][k], (0, O - lin[kind][1].shape[-1]))
+                             for kind, _, k, _ in members])  # (G, N, R, O)
+        rows = train_rows[fold]
+        take = lambda t: t.gather(1, rows.reshape(rows.shape + (1,) * (t.ndim - 2)).expand(rows.shape + t.shape[2:]))
+        net0 = init_mlp(X.shape[-1], hidden, O, [_net_seed(seed, hidden, s) for *_, s in members])
+        problem = torch.tensor([i // restarts for i in range(len(members))])  # members differing only in restart
+        trained = train_linearised(take(X[fold]), take(A_all), take(r_all), torch.ones(rows.shape, dtype=q.dtype),
+                                   net0, torch.tensor([wd for _, wd, _, _ in members], dtype=q.dtype), steps=steps,
+                                   groups=problem, race=race if restarts > 1 else None)
+        with torch.no_grad():
+            res = r_all + (A_all @ trained.net(X[fold])[..., None])[..., 0]
+        e = (_pos_err(res, m.kind) * Tm[fold]).sum(-1) / ntest[fold]  # (G,) held-out mean, mm
+        by = {(kind, wd, k): g for g, (kind, wd, k, _) in enumerate(members) if trained.survived[g]}
+        for kind in nets["kinds"]:
+            for wd in wds:
+                ek = torch.stack([e[by[(kind, wd, k)]] for k in range(folds)])
+                g, se = _gain(ek, base)
+                row = {"kind": kind, "hidden": hidden, "weight_decay": wd, "cv_mean_mm": float(ek.mean()),
+                       "gain_mm": g, "se_mm": se}
+                table.append(row)
+                if best is None or row["cv_mean_mm"] < best["cv_mean_mm"]:
+                    best = row
+        if bar is not None:
+            bar.update(len(nets["kinds"]))
+    return table, best
 
 
 @dataclass(frozen=True)
@@ -436,16 +445,24 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
     X = ((feats - mu) / sd)[None]
     w = torch.ones(1, q.shape[0], dtype=q.dtype)
     cls = LearnedJointTerm if kind == "joint" else LearnedCartesianTerm
-    best_model, best_fit, init = m0, fit, None
+    restarts, race = int(selection.get("restarts", 1)), int(selection.get("race", RACE))
+    best_model, best_fit, net = m0, fit, None
     for _ in range(rounds):
         r, A = linearize(m0, q, best_fit.errors[:1], meas, kind)
         A = A * OUT_SCALE[kind]
-        Wt, bt, _ = _train_core(X, A, r, w, hidden, torch.tensor([wd], dtype=q.dtype), steps=steps, seed=seed,
-                                init=init)
-        init = (Wt, bt)
-        net = cls(chain, [t[0] for t in Wt], [t[0, 0] for t in bt], mu, sd, OUT_SCALE[kind], lo=X[0].amin(0),
-                  hi=X[0].amax(0), trig_joints=trig, support=X[0])
-        m1 = m0.with_terms(net)
+        if net is None:  # the first round: every restart, the one of lowest training loss kept
+            start_net = init_mlp(X.shape[-1], hidden, A.shape[-1], [_net_seed(seed, hidden, s) for s in range(restarts)])
+            G = restarts
+        else:  # later rounds continue from the previous round's network
+            start_net, G = net, 1
+        trained = train_linearised(X.expand(G, *X.shape[1:]), A.expand(G, *A.shape[1:]), r.expand(G, *r.shape[1:]),
+                                   w.expand(G, -1), start_net, torch.full((G,), wd, dtype=q.dtype), steps=steps,
+                                   groups=torch.zeros(G, dtype=torch.long), race=race if G > 1 else None)
+        net = trained.net.select(torch.nonzero(trained.survived)[0])
+        Wm, bm = net.member(0)
+        net_term = cls(chain, Wm, bm, mu, sd, OUT_SCALE[kind], lo=X[0].amin(0), hi=X[0].amax(0), trig_joints=trig,
+                       support=X[0])
+        m1 = m0.with_terms(net_term)
         fit1 = identify(m1, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter,
                         return_jac=True, errors0=best_fit.errors[0])
         history.append(float(fit1.cost[0]))
