@@ -8,6 +8,7 @@ import torch
 import torchcal as tc
 from torchcal.identifiability import random_joint_configurations
 from torchcal.learned import ResidualMLP, identify_with_terms
+from torchcal.nets import StackedMLP
 from torchcal.nongeometric import (DEFAULT_NONGEOMETRIC, GearHarmonics, JointCompliance, gravity_torques,
                                    puma560_terms, PUMA560_MASSES)
 
@@ -87,10 +88,12 @@ def test_gradients_of_every_term_are_finite_at_zero(chain):
         gq, gt = torch.autograd.grad(term.correction(q, theta).sum(), (q, theta), allow_unused=True)
         assert gt is not None and torch.isfinite(gt).all()
         assert gq is None or torch.isfinite(gq).all()
-    mlp = ResidualMLP(6, batch=1)
+    start = ResidualMLP.start(6, batch=1).net
+    tensors = [t.clone().requires_grad_(True) for t in start.weights + start.biases]
+    mlp = ResidualMLP(StackedMLP(tuple(tensors[:3]), tuple(tensors[3:])))
     out = mlp(q[None])
     assert float(out.detach().abs().max()) == 0.0  # the untrained residual changes nothing
-    grads = torch.autograd.grad(out.sum(), list(mlp.parameters()) + [q])
+    grads = torch.autograd.grad(out.sum(), tensors + [q])
     assert all(torch.isfinite(g).all() for g in grads)
 
 

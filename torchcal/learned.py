@@ -42,14 +42,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-from torch import nn
 
 from .identifiability import reduction_of
 from .identify import identify
 from .kinematics import Chain
 from . import _kernels as kernels
 from .model import CalibrationModel
-from .nets import init_mlp, train_linearised
+from .nets import StackedMLP, init_mlp, train_linearised
 from .nongeometric import GravityCompliance, JointHarmonics
 from .progress import progress_bar
 from .terms import ErrorTerm
@@ -486,36 +485,48 @@ def _finish(model, q, meas, params, fit, prior_weight, max_iter, noise_tol):
 # ----------------------------------------------------------------------------------------------
 # The campaigns' learned residual: one Cartesian MLP per Monte Carlo problem, fitted bi-level with the LM
 # ----------------------------------------------------------------------------------------------
-class ResidualMLP(nn.Module):
-    """A learned Cartesian TCP correction, m: ``B`` independent MLPs (one per problem) on the
-    features ``(sin q, cos q)``; ``forward(q (B, N, n)) -> (B, N, 3)``. The output layer starts at
-    zero, so the untrained term changes nothing; outputs are scaled by ``out_scale`` (1 mm)."""
+@dataclass(frozen=True)
+class ResidualMLP:
+    """A learned Cartesian TCP correction, m: ``B`` independent tanh MLPs (one per problem, a
+    :class:`~torchcal.nets.StackedMLP`) on the features ``(sin q, cos q)``; ``residual(q (B, N, n)) -> (B, N, 3)``.
+    The output layer starts at zero, so the untrained term changes nothing; outputs are in units of
+    ``out_scale`` (1 mm)."""
 
-    def __init__(self, n_joints: int, batch: int = 1, hidden: int = 32, depth: int = 2, out_scale: float = 1e-3,
-                 generator: torch.Generator | None = None, dtype=torch.float64):
-        super().__init__()
-        sizes = [2 * n_joints] + [hidden] * depth + [3]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-            last = i == len(sizes) - 2
-            w = torch.zeros(batch, a, b, dtype=dtype) if last else \
-                torch.randn(batch, a, b, generator=generator, dtype=dtype) * math.sqrt(2.0 / a)
-            self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(torch.zeros(batch, 1, b, dtype=dtype)))
-        self.out_scale = out_scale
+    net: StackedMLP
+    out_scale: float = 1e-3
 
-    def forward(self, q: torch.Tensor) -> torch.Tensor:
-        h = torch.cat([torch.sin(q), torch.cos(q)], -1)
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.einsum("bni,bio->bno", h, w) + b
-            if i < len(self.weights) - 1:
-                h = torch.tanh(h)
-        return self.out_scale * h
+    @staticmethod
+    def start(n_joints: int, batch: int, hidden: int = 32, depth: int = 2, out_scale: float = 1e-3, seed: int = 0,
+              dtype=torch.float64) -> ResidualMLP:
+        """``batch`` untrained networks, member ``b`` drawn from ``derive_seed(seed, b)``."""
+        return ResidualMLP(init_mlp(2 * n_joints, hidden, 3, [derive_seed("residual mlp", seed, b) for b in range(batch)],
+                                    depth=depth, dtype=dtype), out_scale)
 
-    def weight_norm2(self) -> torch.Tensor:
-        """Sum of squared weights per problem, ``(B,)`` (the weight-decay penalty)."""
-        return sum((w * w).sum((1, 2)) for w in self.weights)
+    @staticmethod
+    def features(q: torch.Tensor) -> torch.Tensor:
+        return torch.cat([torch.sin(q), torch.cos(q)], -1)
+
+    def __call__(self, q: torch.Tensor) -> torch.Tensor:
+        return self.out_scale * self.net(self.features(q)).to(q.dtype)
+
+    def fit(self, q: torch.Tensor, target: torch.Tensor, active: torch.Tensor, *, steps: int, lr: float,
+            weight_decay: float) -> ResidualMLP:
+        """The networks of the problems ``active (B,)`` trained by :func:`torchcal.nets.train_linearised` on
+        ``mean_n |target - residual(q)|^2 (mm^2) + weight_decay sum W^2`` (``q (B, N, n)``, ``target (B, N, 3)``
+        m); the others unchanged."""
+        idx = torch.nonzero(active)[:, 0]
+        if idx.numel() == 0:
+            return self
+        A = torch.eye(3, dtype=q.dtype) * (1e3 * self.out_scale)  # mm per unit output
+        trained = train_linearised(self.features(q[idx]), A, -1e3 * target[idx], torch.ones(q[idx].shape[:2], dtype=q.dtype),
+                                   self.net.select(idx), torch.full((idx.numel(),), weight_decay, dtype=q.dtype),
+                                   steps=steps, lr=lr)
+        weights = [w.clone() for w in self.net.weights]
+        biases = [b.clone() for b in self.net.biases]
+        for full, new in zip(weights + biases, trained.net.weights + trained.net.biases):
+            full[idx] = new.to(full.dtype)
+        return ResidualMLP(StackedMLP(tuple(weights), tuple(biases)), self.out_scale)
+
 
 @dataclass(frozen=True)
 class TermIdentification:
@@ -538,19 +549,6 @@ class TermIdentification:
             with torch.no_grad():
                 p = p + self.residual(qb)
         return p
-
-
-def _fit_residual(mlp: ResidualMLP, q, target, active, *, steps: int, lr: float, weight_decay: float):
-    """Adam on ``mean |target - mlp(q)|^2 (mm^2) + weight_decay * sum W^2`` for problems ``active``."""
-    opt = torch.optim.Adam(mlp.parameters(), lr=lr)
-    w = active.to(q.dtype)
-    for _ in range(steps):
-        opt.zero_grad()
-        err = (mlp(q) - target) * 1e3
-        loss = ((err.pow(2).sum(-1).mean(-1) + weight_decay * mlp.weight_norm2()) * w).sum()
-        loss.backward()
-        opt.step()
-    return mlp
 
 
 def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: Sequence[str], *,
@@ -576,8 +574,7 @@ def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: 
     use_t = torch.ones(B, dtype=torch.bool) if use_terms is None else use_terms
     use_r = torch.zeros(B, dtype=torch.bool) if use_residual is None else use_residual
     mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool), use_t[:, None].expand(B, Pt)], -1)
-    mlp = ResidualMLP(qb.shape[-1], B, hidden=hidden, generator=torch.Generator().manual_seed(seed),
-                      dtype=measured.dtype) if bool(use_r.any()) else None
+    mlp = ResidualMLP.start(qb.shape[-1], B, hidden=hidden, seed=seed, dtype=measured.dtype) if bool(use_r.any()) else None
     offset = torch.zeros_like(measured)  # what the learned residual explains
     res = None
     for _ in range(rounds if mlp is not None else 1):
@@ -586,7 +583,7 @@ def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: 
         if mlp is None:
             break
         target = (measured - model.predict(qb, res.errors)[:, :, 0]).detach()
-        _fit_residual(mlp, qb, target, use_r, steps=mlp_steps, lr=mlp_lr, weight_decay=weight_decay)
+        mlp = mlp.fit(qb, target, use_r, steps=mlp_steps, lr=mlp_lr, weight_decay=weight_decay)
         with torch.no_grad():
             offset = torch.where(use_r[:, None, None], mlp(qb), torch.zeros_like(measured))
     return TermIdentification(x=res.errors, residual=mlp, solver=res.solver, params=names,
