@@ -761,9 +761,14 @@ def mean_of(frame, metric: str = "after_mean", **where) -> float:
     return float(_rows_where(frame, metric, where).value_mm.mean())
 
 
-def _map(conditions, n_jobs, backend, scheduler, callback):
+def _stream(conditions, n_jobs, backend, scheduler):
+    """The outputs of :func:`_run_condition` for ``conditions``, in their order, as they finish: one
+    process (``n_jobs == 1``), a loky pool of ``n_jobs`` workers (``-1``: every core), or a Dask cluster
+    (which returns all at the end)."""
     from joblib import Parallel, delayed, parallel_backend
 
+    if not conditions:
+        return
     if backend == "dask":
         from distributed import Client
 
@@ -773,20 +778,13 @@ def _map(conditions, n_jobs, backend, scheduler, callback):
                 out = Parallel(n_jobs=-1)(delayed(_run_condition)(c) for c in conditions)
         finally:
             client.close()
-        for _ in out:
-            callback()
-        return out
-    if n_jobs == 1:
-        out = []
+        yield from out
+        return
+    if n_jobs == 1 or len(conditions) == 1 or (os.cpu_count() or 1) == 1:  # a pool would only cost its start
         for c in conditions:
-            out.append(_run_condition(c))
-            callback()
-        return out
-    out = []
-    for r in Parallel(n_jobs=n_jobs, return_as="generator")(delayed(_run_condition)(c) for c in conditions):
-        out.append(r)
-        callback()
-    return out
+            yield _run_condition(c)
+        return
+    yield from Parallel(n_jobs=n_jobs, return_as="generator")(delayed(_run_condition)(c) for c in conditions)
 
 
 def _read_results(path: Path):
@@ -897,6 +895,9 @@ def run_experiments(experiments: Sequence[Experiment], out: str | Path = "result
     lines = progress is None and not tty
     results = {}
     t_start = time.perf_counter()
+    # every condition still to run, of every experiment, in one stream: with n_jobs > 1 the pool works
+    # ahead on the next experiments while this process writes an experiment's tables and figure
+    stream = _stream([c for _, conds, _, skip in plans if not skip for c in conds], n_jobs, backend, scheduler)
     for i, (e, conds, key, skip) in enumerate(plans):
         t0 = time.perf_counter()
         tag = f"[{i + 1}/{len(plans)}] {e.name}"
@@ -909,7 +910,10 @@ def run_experiments(experiments: Sequence[Experiment], out: str | Path = "result
             pred_path = out / e.name / "prediction.csv"
             pred = pd.read_csv(pred_path) if pred_path.is_file() else None
         else:
-            outs = _map(conds, n_jobs, backend, scheduler, lambda: bar.update(1))
+            outs = []
+            for _ in conds:
+                outs.append(next(stream))
+                bar.update(1)
             frame = pd.concat([f for f, _, _ in outs], ignore_index=True)
             preds = [p for _, p, _ in outs if p is not None]
             pred = pd.concat(preds, ignore_index=True) if preds else None
