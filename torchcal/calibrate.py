@@ -93,7 +93,7 @@ def registered_setup(chain: Chain, data: Measurements, q: torch.Tensor | None = 
     q = joint_readings(chain, data) if q is None else q
     if tool is None:
         return register(chain, data, q), {}
-    tool = torch.as_tensor(tool, dtype=torch.float64)
+    tool = torch.as_tensor(tool, dtype=torch.float64, device=q.device)
     if data.kind == "pose":
         if tool.shape != (4, 4):
             raise ValueError(f"tool for pose data must be the probe frame, a (4, 4) matrix in the tip frame, got "
@@ -226,7 +226,7 @@ class Calibration:
         fr = self.frames()
         if "tool" in fr:
             return fr["tool"][:3, 3][None]
-        return torch.zeros(1, 3, dtype=self.x.dtype)
+        return torch.zeros(1, 3, dtype=self.x.dtype, device=self.x.device)
 
     def frames(self) -> dict[str, torch.Tensor]:
         """Calibrated ``instrument_from_base`` (``T_ib``: a base point ``p`` is measured at ``T_ib p``) and
@@ -242,7 +242,7 @@ class Calibration:
                 continue
             sub = Chain((ls[0],), None, name=link)
             idx = [names.index(n) for n in sub.error_names]
-            out[key] = forward_kinematics(sub, torch.zeros(0, dtype=e.dtype), e[idx] if idx else None)
+            out[key] = forward_kinematics(sub, torch.zeros(0, dtype=e.dtype, device=e.device), e[idx] if idx else None)
         return out
 
 
@@ -259,7 +259,8 @@ def residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, m
     ``measured`` is a :class:`~torchcal.fixed_points.FixedPoints`)."""
     if model.kind == "fixed_point":
         return model.residual(q[None], x[None], measured)[0, :3 * q.shape[0]].reshape(-1, 3).norm(dim=-1)
-    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).reshape(1, -1) for k, v in context.items()}
+    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).reshape(1, -1)
+                                        for k, v in context.items()}
     return _batched_residual_report(model, q[None], x[None], measured[None], ctx)[0]
 
 
@@ -270,7 +271,8 @@ def _batched_residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.
     ``{name: (B, N)}``; per-sample position residual norms, m, ``(B, N)`` (row ``b`` equals
     ``residual_report`` of problem ``b``)."""
     B, N = q.shape[:2]
-    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).reshape(B, N) for k, v in context.items()}
+    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).reshape(B, N)
+                                        for k, v in context.items()}
     r = residuals(model, q, measured, x, context=ctx).reshape(B, N, -1)
     if model.kind == "pose":
         return r[..., :3].norm(dim=-1)
@@ -287,11 +289,11 @@ def measured_tensor(data: Measurements) -> torch.Tensor:
     return data.points[:, 0] if data.kind == "point" else data.points
 
 
-def _reweighted_fit(fit_once, report, robust, rounds, n, dtype, x0):
+def _reweighted_fit(fit_once, report, robust, rounds, n, q, x0):
     """``fit_once(weights (N,), errors0)`` once, or -- with a robust loss -- ``rounds`` times, each time with the
     weights of the residuals ``report(x) -> (N,)`` m of the fit before (iteratively reweighted least squares).
-    Returns ``(fit, weights, residuals at the solution)``."""
-    weights, fit, res = torch.ones(n, dtype=dtype), None, None
+    Returns ``(fit, weights, residuals at the solution)``; the weights follow the readings ``q``."""
+    weights, fit, res = torch.ones(n, dtype=q.dtype, device=q.device), None, None
     for _ in range(rounds if robust else 1):
         fit = fit_once(weights, x0 if fit is None else fit.errors[0])
         res = report(fit.errors[0])
@@ -316,7 +318,7 @@ def _robust_weights(res: torch.Tensor, loss: str) -> torch.Tensor:
 def _parameter_sd(fit: IdentificationResult, dof: int) -> torch.Tensor:
     J = fit.solver.jac[0] if fit.solver.jac is not None else None
     if J is None or dof <= 0:
-        return torch.full((len(fit.params),), float("nan"), dtype=fit.x.dtype)
+        return torch.full((len(fit.params),), float("nan"), dtype=fit.x.dtype, device=fit.x.device)
     sigma2 = 2 * float(fit.cost[0]) / dof
     A = J.T @ J
     evals, evecs = torch.linalg.eigh(A)
@@ -341,7 +343,7 @@ def reading_warnings(chain: Chain, q: torch.Tensor, data: Measurements) -> list[
     names = chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)]
     src = data.source or "data"
     rows = data.rows or tuple(range(1, len(data) + 1))
-    revolute = torch.tensor(chain.joint_is_rotation, dtype=torch.bool)
+    revolute = torch.tensor(chain.joint_is_rotation, dtype=torch.bool, device=q.device)
     big = (q.abs() > 2 * math.pi * 1.01) & revolute
     if bool(big.any()):
         i, j = (int(v) for v in big.nonzero()[0])
@@ -349,7 +351,7 @@ def reading_warnings(chain: Chain, q: torch.Tensor, data: Measurements) -> list[
                    f"({int(big.sum())} reading(s) like it): were degrees given as radians?")
     out_ = chain.outside_limits(q)  # only limits the robot file states
     if bool(out_.any()):
-        lim = torch.tensor(chain.joint_limits, dtype=q.dtype)
+        lim = torch.tensor(chain.joint_limits, dtype=q.dtype, device=q.device)
         i, j = (int(v) for v in out_.nonzero()[0])
         more = f" ({int(out_.sum()) - 1} more reading(s) outside the limits)" if int(out_.sum()) > 1 else ""
         f, unit = (180 / math.pi, "deg") if bool(revolute[j]) else (1e3, "mm")  # reports in deg and mm
@@ -467,7 +469,7 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     if model in ("registration", "offsets") and (scalars or terms):  # the extra terms' parameters too
         params = params + tuple(n for n in m.term_names if n not in params and not n.startswith("grav."))
     meas = measured_tensor(data)
-    x0 = m.vector(start, q.dtype)
+    x0 = m.vector(start, q.dtype, q.device)
     cv_table = ()
     if regularization == "cv":
         regularization, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter,
@@ -475,7 +477,7 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     fit, weights, res = _reweighted_fit(
         lambda w, e0: identify(m, q, meas, params, scaling="jac", prior_weight=regularization, sample_weights=w,
                                max_iter=max_iter, return_jac=True, context=ctx, noise_tol=noise_tol, errors0=e0),
-        lambda x: residual_report(m, q, x, meas, ctx), robust, robust_rounds, len(data), q.dtype, x0)
+        lambda x: residual_report(m, q, x, meas, ctx), robust, robust_rounds, len(data), q, x0)
     x = fit.errors[0]
     sd = _parameter_sd(fit, _dof(data, setup, len(params)))
     flagged = _flag_outliers(res)
@@ -496,7 +498,7 @@ def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validat
         if bad:
             raise ValueError(f"{what} is not supported for fixed-point data ({data.source or 'data'}) yet; use "
                              "model='offsets', 'geometric' or 'physical' without it")
-    setup = fixed_point_setup(chain, tool, q.dtype)
+    setup = fixed_point_setup(chain, tool, q.dtype, q.device)
     m = build_model(chain, setup, model)
     fixed = FixedPoints.of(data, distance_weight=distance_weight, dtype=q.dtype, device=q.device)
     reduction = fixed_point_reduction(m, model, q, fixed)
@@ -509,7 +511,7 @@ def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validat
     fit, weights, res = _reweighted_fit(  # reweighted: each point at its samples' weighted mean
         lambda w, e0: identify(m, q, fixed.with_weights(w), params, scaling="jac", prior_weight=regularization,
                                max_iter=max_iter, return_jac=True, noise_tol=noise_tol, errors0=e0),
-        lambda x: residual_report(m, q, x, fixed), robust, robust_rounds, len(data), q.dtype, None)
+        lambda x: residual_report(m, q, x, fixed), robust, robust_rounds, len(data), q, None)
     x = fit.errors[0]
     outliers = tuple(data.rows[i] for i in _flag_outliers(res).nonzero()[:, 0].tolist())
     notes = notes + fit_warnings(fit, m, params)
@@ -531,7 +533,7 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
     if validation is not None:
         qv = joint_readings(m.chain, validation)
         fit = identify(m, q.expand(G, *q.shape), meas.expand((G,) + meas.shape), params, scaling="jac",
-                       prior_weight=torch.tensor(grid, dtype=q.dtype), max_iter=max_iter, context=ctx, errors0=x0,
+                       prior_weight=torch.tensor(grid, dtype=q.dtype, device=q.device), max_iter=max_iter, context=ctx, errors0=x0,
                        noise_tol=noise_tol)
         cv_ctx = data_context(m, validation)
         mv = measured_tensor(validation)
@@ -541,13 +543,13 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
     else:
         N = q.shape[0]
         g = torch.Generator().manual_seed(seed)
-        perm = torch.randperm(N, generator=g)
+        perm = torch.randperm(N, generator=g, device=g.device)
         size = N // folds
         test = [perm[k * size:(k + 1) * size] for k in range(folds)]
         train = [torch.cat([perm[:k * size], perm[(k + 1) * size:]]) for k in range(folds)]
         qs = torch.stack([q[t] for t in train]).repeat_interleave(G, 0)
         ms = torch.stack([meas[t] for t in train]).repeat_interleave(G, 0)
-        pw = torch.tensor(grid, dtype=q.dtype).repeat(folds)
+        pw = torch.tensor(grid, dtype=q.dtype, device=q.device).repeat(folds)
         fctx = None if ctx is None else {k: torch.stack([v[t] for t in train]).repeat_interleave(G, 0)
                                          for k, v in ctx.items()}
         fit = identify(m, qs, ms, params, scaling="jac", prior_weight=pw, max_iter=max_iter, context=fctx, errors0=x0,
@@ -556,7 +558,7 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
         tidx = torch.stack(test).repeat_interleave(G, 0)  # (folds * G, size), fold-major like the fits
         tctx = None if ctx is None else {n: v[tidx] for n, v in ctx.items()}
         res = _batched_residual_report(m, q[tidx], fit.errors, meas[tidx], tctx)
-        errs = torch.zeros(folds, G, dtype=q.dtype)
+        errs = torch.zeros(folds, G, dtype=q.dtype, device=q.device)
         for k in range(folds):
             for j in range(G):
                 errs[k, j] = res[k * G + j].mean()
@@ -583,7 +585,7 @@ def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust,
         m = CalibrationModel(chain, setup, physical_candidates(chain, (sel["physical"],), q)[sel["physical"]])
         params = reduction_of(m).kept
         reg, cv_table = _choose_regularization(m, params, q, meas, data, validation, folds, seed, max_iter,
-                                               m.vector(start or {}, q.dtype), noise_tol)
+                                               m.vector(start or {}, q.dtype, q.device), noise_tol)
     hf = fit_hybrid(chain, setup, q, meas, sel, prior_weight=reg, max_iter=max_iter, seed=seed, start=start,
                     noise_tol=noise_tol)
     sel = {**sel, "history": hf.history, "terms": [type(t).__name__ for t in hf.model.terms]}
@@ -596,4 +598,4 @@ def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust,
     outliers = tuple(data.rows[i] for i in flagged.nonzero()[:, 0].tolist())
     return Calibration(model=m, name="hybrid", params=hf.params, x=x, sd=sd, reduction=hf.reduction, fit=fit,
                        regularization=float(reg), cv=cv_table, residuals=res, outliers=outliers,
-                       weights=torch.ones(len(data), dtype=q.dtype), data=data, selection=sel)
+                       weights=torch.ones(len(data), dtype=q.dtype, device=q.device), data=data, selection=sel)

@@ -70,22 +70,22 @@ def leave_group_out(data: Measurements) -> list[tuple[Measurements, Measurements
         return []
     out = []
     for g in groups:
-        held = torch.isin(data.point_id, torch.tensor(g, dtype=torch.long))
+        held = torch.isin(data.point_id, torch.tensor(g, dtype=torch.long, device=data.point_id.device))
         out.append((data.subset((~held).nonzero()[:, 0]), data.subset(held.nonzero()[:, 0])))
     return out
 
 
-def fixed_point_setup(chain, tool=None, dtype=torch.float64) -> MeasurementSetup:
+def fixed_point_setup(chain, tool=None, dtype=torch.float64, device=None) -> MeasurementSetup:
     """The measurement setup of fixed-point data on ``chain``: no instrument; the tool point ``tool`` (``(1, 3)``
     m in the tip frame) when given, else the tip's origin -- with its errors -- unless the chain ends in a tool
     link of its own."""
     if tool is not None:
-        tool = torch.as_tensor(tool, dtype=dtype).reshape(-1, 3)
+        tool = torch.as_tensor(tool, dtype=dtype, device=device).reshape(-1, 3)
         if tool.shape != (1, 3):
             raise ValueError(f"tool for fixed-point data is the tool point, (1, 3) m in the tip frame, got "
                              f"shape {tuple(tool.shape)}")
     elif not any(link.name == "tool" for link in chain.links):
-        tool = torch.zeros(1, 3, dtype=dtype)
+        tool = torch.zeros(1, 3, dtype=dtype, device="cpu" if device is None else device)
     return MeasurementSetup("fixed_point", None, tool)
 
 
@@ -143,9 +143,10 @@ def best_prior_weight(model: CalibrationModel, params: Sequence[str], q_of, spli
     train = [tr for tr, _ in splits for _ in range(G)]
     test = [te for _, te in splits for _ in range(G)]
     qt, ft = stack(q_of, train, distance_weight=distance_weight)
-    w = torch.tensor(list(grid) * len(splits), dtype=qt.dtype)
+    w = torch.tensor(list(grid) * len(splits), dtype=qt.dtype, device=qt.device)
     pw = w[:, None] * (prior_shape.to(qt.dtype)[None] if prior_shape is not None else torch.ones(1, len(params),
-                                                                                                   dtype=qt.dtype))
+                                                                                                   dtype=qt.dtype,
+                                                                                                   device=qt.device))
     x0 = None if centres is None else torch.stack([c for c in centres for _ in range(G)]).to(qt.dtype)
     fit = identify(model, qt, ft, params, scaling="jac", prior_weight=pw, errors0=x0, max_iter=max_iter,
                    noise_tol=noise_tol)

@@ -106,7 +106,7 @@ class FixedPoints:
                     empty = d.point_labels[a] if not counts[a] else d.point_labels[c]
                     raise ValueError(f"{d.source or 'data'}: the distance between {d.point_labels[a]!r} and "
                                      f"{d.point_labels[c]!r} names point {empty!r}, which no sample sat at")
-                pairs[b, i] = torch.tensor([a, c])
+                pairs[b, i, 0], pairs[b, i, 1] = a, c
                 dist[b, i] = float(v)
                 ok[b, i] = True
                 w[b, i] = (float(counts[a] + counts[c]) ** 0.5 if distance_weight is None else float(distance_weight))
@@ -147,7 +147,7 @@ class FixedPoints:
 
     def with_weights(self, weights: torch.Tensor) -> FixedPoints:
         """The same fixed points with sample weights ``(B, N)`` or ``(N,)`` >= 0 (padding keeps 0)."""
-        w = torch.as_tensor(weights).expand(self.batch, self.n_samples)
+        w = torch.as_tensor(weights, device=self.point_id.device).expand(self.batch, self.n_samples)
         if not bool((w >= 0).all() & torch.isfinite(w).all()):
             raise ValueError("sample weights must be finite and >= 0")
         return replace(self, sample_weight=w * self.valid.to(w.dtype))

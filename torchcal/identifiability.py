@@ -68,10 +68,10 @@ _TIE = 1e-3
 
 
 def random_joint_configurations(chain, n: int, generator: torch.Generator | None = None,
-                                dtype=torch.float64) -> torch.Tensor:
+                                dtype=torch.float64, device=None) -> torch.Tensor:
     """``n`` configurations uniform inside the joint limits, rad, ``(n, n_joints)`` (see
     :func:`torchcal.kinematics.random_configurations`); ``chain`` may be a model."""
-    return random_configurations(getattr(chain, "chain", chain), n, generator, dtype)
+    return random_configurations(getattr(chain, "chain", chain), n, generator, dtype, device)
 
 
 def sample_jacobian(model, q: torch.Tensor, params: Sequence[str] | None = None, *, x: torch.Tensor | None = None,
@@ -88,16 +88,17 @@ def sample_jacobian(model, q: torch.Tensor, params: Sequence[str] | None = None,
     """
     m = as_model(model, data).points_model()
     names = m.names if params is None else tuple(check_names("params", params, m.names))
-    x = m.zeros(q.dtype) if x is None else x.to(q.dtype)
+    x = m.zeros(q.dtype, q.device) if x is None else x.to(q.dtype)
     qb, xb = q[None], x.reshape(1, -1)
     if context is None and m.context_keys:
         # no measured scalars given (random poses): draw them uniform in +-1 unit about each term's reference,
         # enough to tell a drift from a constant offset
         g = torch.Generator().manual_seed(0)
-        context = {k: torch.rand(q.shape[0], generator=g, dtype=q.dtype) * 2 - 1 +
+        context = {k: torch.rand(q.shape[0], generator=g, dtype=q.dtype).to(q.device) * 2 - 1 +
                    next(getattr(t, "reference", 0.0) for t in m.terms if k in t.context_keys)
                    for k in m.context_keys}
-    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).reshape(1, -1) for k, v in context.items()}
+    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).reshape(1, -1)
+                                        for k, v in context.items()}
     measured = m.predict(qb, xb, ctx).detach()
     _, J = m.residual_and_jacobian(qb, xb, measured, m.param_index(names), context=ctx)
     return J.reshape(q.shape[0], -1, len(names))
@@ -105,7 +106,7 @@ def sample_jacobian(model, q: torch.Tensor, params: Sequence[str] | None = None,
 
 def extreme_scaling(model, params: Sequence[str], *, q: torch.Tensor | None = None, n_poses: int = 20000,
                     seed: int = 0, errors: torch.Tensor | None = None, deviation: float = 1e-3,
-                    data: str = "position") -> torch.Tensor:
+                    data: str = "position", device=None) -> torch.Tensor:
     """Model-based extreme-value scaling (eqs. 31-33), ``(P,)`` in SI per unit scaled parameter.
 
     Args:
@@ -119,7 +120,7 @@ def extreme_scaling(model, params: Sequence[str], *, q: torch.Tensor | None = No
             setup's rotation weight).
     """
     if q is None:
-        q = random_joint_configurations(model, n_poses, torch.Generator().manual_seed(seed))
+        q = random_joint_configurations(model, n_poses, torch.Generator().manual_seed(seed), device=device)
     J = sample_jacobian(model, q, params, x=errors, data=data)  # (n, rows, P)
     worst = (J * J).sum(-2).amax(0).sqrt()  # the largest column norm (6x faster than norm over a 3-axis)
     dead = [p for p, w in zip(params, worst.tolist()) if w == 0.0]
@@ -142,7 +143,7 @@ def jacobian_scaling(J: torch.Tensor) -> torch.Tensor:
 
 
 def column_scale(model, params: Sequence[str], scaling: str, *, J: torch.Tensor | None = None, data: str = "position",
-                 seed: int = 0, n_poses: int = 20000, dtype=torch.float64) -> torch.Tensor:
+                 seed: int = 0, n_poses: int = 20000, dtype=torch.float64, device=None) -> torch.Tensor:
     """The one scaling dispatch of torchcal (identify, identifiability, campaigns and the CLI use it).
 
     Args:
@@ -155,12 +156,12 @@ def column_scale(model, params: Sequence[str], scaling: str, *, J: torch.Tensor 
     """
     check_choice("scaling", scaling, SCALINGS)
     if scaling == "extreme":
-        return extreme_scaling(model, params, seed=seed, n_poses=n_poses, data=data).to(dtype)
+        return extreme_scaling(model, params, seed=seed, n_poses=n_poses, data=data, device=device).to(dtype)
     if scaling == "jac":
         if J is None:
             raise ValueError("scaling='jac' needs the Jacobian of the data")
         return jacobian_scaling(J)
-    return torch.ones(len(params), dtype=dtype)
+    return torch.ones(len(params), dtype=dtype, device=device)
 
 
 def scaled_jacobian(model, q: torch.Tensor, params: Sequence[str], *, errors=None, scaling="extreme",
@@ -470,7 +471,7 @@ def identifiable_parameters(model, data: str = "position", *, params: Sequence[s
     m = as_model(model, data)
     names = list(params) if params is not None else list(m.names)
     q = random_joint_configurations(m, n_poses, torch.Generator().manual_seed(seed), dtype=dtype)
-    J = sample_jacobian(m, q, names, x=m.zeros(dtype), data=data).reshape(-1, len(names))
+    J = sample_jacobian(m, q, names, x=m.zeros(dtype, q.device), data=data).reshape(-1, len(names))
     return reduce_columns(J, names, rtol=rtol, data=data)
 
 
@@ -483,7 +484,7 @@ def data_reduction(model: CalibrationModel, q: torch.Tensor, measured, *, params
     (:meth:`~torchcal.fixed_points.FixedPoints.gauge_free`), so the base frame's directions come out as
     columns that move nothing the data see: ``Reduction.unobserved`` names them."""
     names = list(params) if params is not None else list(model.names)
-    x = model.zeros(q.dtype) if x is None else x.to(q.dtype)
+    x = model.zeros(q.dtype, q.device) if x is None else x.to(q.dtype)
     cols = model.param_index(names)
     if model.kind == "fixed_point":  # the points' Jacobian, then the fixed points' rows, gauge-free
         p, Jp = model.points_model().residual_and_jacobian(q[None], x[None], q.new_zeros(1, q.shape[0], 1, 3), cols)
@@ -505,7 +506,7 @@ def reduce_columns(J: torch.Tensor, names: Sequence[str], *, rtol: float | None 
     Jn = J / norms.clamp_min(torch.finfo(dtype).tiny)
     kept, removed, groups = [], [], []
     M = Jn.shape[0]
-    Q = torch.zeros(M, len(names), dtype=torch.float64)  # orthonormal basis of the kept columns
+    Q = torch.zeros(M, len(names), dtype=torch.float64, device=J.device)  # orthonormal basis of the kept columns
     zero = norms <= UNOBSERVED_RTOL * norms.max()
     dead = norms <= rt * norms.max()  # moves the measurement by less than rtol of the strongest column, per unit:
     for i, n in enumerate(names):       # zero (e.g. a rotation about an axis through the point, to rounding)

@@ -162,7 +162,7 @@ def _check_sizes(m, fixed, q, measured, params, mask, B, N):
                          f"{tuple(measured.shape) if fixed is None else (B, N)}, got {tuple(q.shape)}")
     f = m.setup.rows_per_sample
     n_eq = f * N + (0 if fixed is None else fixed.n_distances)
-    free = torch.ones(B, P, dtype=torch.bool) if mask is None else mask
+    free = torch.ones(B, P, dtype=torch.bool, device=q.device) if mask is None else mask
     if free.shape != (B, P):
         raise ShapeError(f"mask must have shape (B={B}, P={P}) for params {list(params)}, got {tuple(free.shape)}")
     n_free = int(free.sum(-1).max())
@@ -177,11 +177,11 @@ def _check_sizes(m, fixed, q, measured, params, mask, B, N):
     return q, free, f, n_eq
 
 
-def _row_weights(sample_weights, B, N, f, dtype):
+def _row_weights(sample_weights, B, N, f, dtype, device):
     """Square roots of the samples' weights per residual row ``(B, f N)``, or None without weights."""
     if sample_weights is None:
         return None
-    w = torch.as_tensor(sample_weights, dtype=dtype)
+    w = torch.as_tensor(sample_weights, dtype=dtype, device=device)
     if w.shape not in ((N,), (B, N), (1, N)):
         raise ShapeError(f"sample_weights must have shape (N={N},) or (B={B}, N={N}), got {tuple(w.shape)}")
     w = w.expand(B, N)
@@ -190,10 +190,10 @@ def _row_weights(sample_weights, B, N, f, dtype):
     return w.sqrt().repeat_interleave(f, -1)
 
 
-def _prior_sqrt(prior_weight, B, P, dtype):
+def _prior_sqrt(prior_weight, B, P, dtype, device):
     """Square roots of the prior weights, ``(B, P)`` or ``(B, 1)``: a float, one per problem or one per problem
     and parameter."""
-    pw = torch.as_tensor(prior_weight, dtype=dtype)
+    pw = torch.as_tensor(prior_weight, dtype=dtype, device=device)
     if pw.ndim == 2:  # one weight per problem and parameter
         if pw.shape not in ((B, P), (1, P)):
             raise ShapeError(f"prior_weight per parameter must have shape (B={B}, P={P}), got {tuple(pw.shape)}")
@@ -243,7 +243,7 @@ def _data_functions(m, q, measured, fixed, bad, e0, col_list, ctx, jacobian, n_e
     values ``x`` (the other parameters at ``e0``), and with their Jacobian. Marked problems (``bad``) see finite
     readings and NaN data, so the batched model never meets a NaN."""
     B = q.shape[0]
-    cols = torch.tensor(col_list, dtype=torch.long)
+    cols = torch.tensor(col_list, dtype=torch.long, device=q.device)
     q_ = q.contiguous()  # an expanded (shared) q is slow to index in the model
     meas_ = _as_samples(m, measured) if fixed is None else fixed
     if bool(bad.any()):
@@ -388,19 +388,20 @@ def identify(
     q, free, f, n_eq = _check_sizes(m, fixed, q, measured, params, mask, B, N)
     bad = _nonfinite_problems(fixed, q, measured, on_nonfinite)
     dtype = q.dtype
-    e0 = torch.zeros(m.n_params, dtype=dtype) if errors0 is None else errors0.to(dtype)
+    e0 = torch.zeros(m.n_params, dtype=dtype, device=q.device) if errors0 is None else errors0.to(dtype)
     if e0.shape[-1] != m.n_params:
         raise ShapeError(f"errors0 must have shape (..., {m.n_params}) (one value per model parameter), "
                          f"got {tuple(e0.shape)}")
     check_inputs(m.chain, q[~bad] if bool(bad.any()) else q, None, False)
     e0 = e0.expand(B, m.n_params)
     col_list = m.param_index(params)
-    cols = torch.tensor(col_list, dtype=torch.long)
+    cols = torch.tensor(col_list, dtype=torch.long, device=q.device)
     if jacobian not in ("auto", "twist", "autograd") and not (bare and not m.terms):
         raise ValueError(f"jacobian={jacobian!r} is a reference method for a bare chain; models use 'auto', "
                          "'twist' or 'autograd'")
 
-    ctx = None if context is None else {k: torch.as_tensor(v, dtype=dtype).expand(B, N) for k, v in context.items()}
+    ctx = None if context is None else {k: torch.as_tensor(v, dtype=dtype, device=q.device).expand(B, N)
+                                        for k, v in context.items()}
     data_rows, data_jac = _data_functions(m, q, measured, fixed, bad, e0, col_list, ctx, jacobian, n_eq)
 
     x0 = e0[:, cols].clone()
@@ -418,10 +419,10 @@ def identify(
         if scaling == "jac":
             at_x0 = start()
         scale = column_scale(m, params, scaling, J=at_x0[1] / MM if at_x0 is not None else None, data=data,
-                             seed=scaling_seed, dtype=dtype)
+                             seed=scaling_seed, dtype=dtype, device=q.device)
     scale = scale.to(dtype).expand(B, P)
-    row_w = _row_weights(sample_weights, B, N, f, dtype)
-    sq = _prior_sqrt(prior_weight, B, P, dtype)
+    row_w = _row_weights(sample_weights, B, N, f, dtype, q.device)
+    sq = _prior_sqrt(prior_weight, B, P, dtype, q.device)
     fun, jac, weighted = _solver_functions(data_rows, data_jac, x0, row_w, sq, scale)
 
     initial = weighted(x0, slice(None), *(at_x0 if at_x0 is not None else start()))

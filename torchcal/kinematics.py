@@ -405,11 +405,14 @@ def link_frames(chain: Chain, q: torch.Tensor, errors: torch.Tensor | None = Non
 
 
 def random_configurations(chain: Chain, n: int, generator: torch.Generator | None = None,
-                          dtype=torch.float64) -> torch.Tensor:
-    """``n`` joint configurations uniform inside the chain's joint limits, rad (m), ``(n, n_joints)``."""
-    lim = chain.limits_tensor(dtype)
-    u = torch.rand(n, chain.n_joints, generator=generator, dtype=dtype)
-    return lim[:, 0] + (lim[:, 1] - lim[:, 0]) * u
+                          dtype=torch.float64, device=None) -> torch.Tensor:
+    """``n`` joint configurations uniform inside the chain's joint limits, rad (m), ``(n, n_joints)`` on
+    ``device`` (default the generator's). They are drawn on the generator's device, so one seed gives the
+    same configurations wherever they go."""
+    where = generator.device if generator is not None else torch.device("cpu")
+    lim = chain.limits_tensor(dtype, where)
+    u = torch.rand(n, chain.n_joints, generator=generator, dtype=dtype, device=where)
+    return (lim[:, 0] + (lim[:, 1] - lim[:, 0]) * u).to(where if device is None else device)
 
 
 __all__.append("random_configurations")

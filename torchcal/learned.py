@@ -87,7 +87,7 @@ def gravity_features(chain: Chain, q: torch.Tensor, gravity=(0.0, 0.0, -1.0),
     and ``sin q_j, cos q_j`` of the ``m`` joints ``trig_joints`` (default all; the learned terms use
     :func:`periodic_joints` of their training data). Smooth everywhere (no square roots, no atan2)."""
     Rs, _, (R_end, _) = kernels.elementary_frames(chain, q, None)
-    g = torch.tensor(gravity, dtype=q.dtype)
+    g = torch.tensor(gravity, dtype=q.dtype, device=q.device)
     out = []
     for k, e in enumerate(chain.elementaries):
         if e.joint is not None:
@@ -133,7 +133,7 @@ class _Net(ErrorTerm):
     def trust(self, h: torch.Tensor) -> torch.Tensor:
         """``(...,)`` in (0, 1]: how far standardised features ``h (..., F)`` lie from the training samples."""
         if self.bandwidth is None or self.bandwidth <= 0:
-            return torch.ones(h.shape[:-1], dtype=h.dtype)
+            return torch.ones(h.shape[:-1], dtype=h.dtype, device=h.device)
         flat = h.reshape(-1, h.shape[-1])
         d = torch.cat([torch.cdist(c, self.support.to(h.dtype)).min(-1).values for c in flat.split(4096)])
         return torch.exp(-0.5 * (d / self.bandwidth) ** 2).reshape(h.shape[:-1])
@@ -204,8 +204,8 @@ def linearize(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, meas: t
     R = model.setup.rows_per_sample
     r = 1e3 * model.residual(qb, x, mb).reshape(B, N, R)
     if kind == "cartesian":
-        Ri = torch.eye(3, dtype=q.dtype) if model.setup.instrument is None else model.setup.instrument[:3, :3].to(q.dtype)
-        A = torch.zeros(R, 3, dtype=q.dtype)
+        Ri = torch.eye(3, dtype=q.dtype, device=q.device) if model.setup.instrument is None else model.setup.instrument[:3, :3].to(q.dtype)
+        A = torch.zeros(R, 3, dtype=q.dtype, device=q.device)
         K = 1 if model.kind == "pose" else R // 3
         for k in range(K):
             A[3 * k:3 * k + 3] = 1e3 * Ri
@@ -242,7 +242,8 @@ def physical_candidates(chain: Chain, names: Sequence[str] = ("none", "gravity",
 
 
 def _folds(N, folds, seed):
-    perm = torch.randperm(N, generator=torch.Generator().manual_seed(seed))
+    g = torch.Generator().manual_seed(seed)
+    perm = torch.randperm(N, generator=g, device=g.device)
     size = N // folds
     return [perm[k * size:(k + 1) * size] for k in range(folds)]
 
@@ -268,7 +269,7 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
     nets = NET_GRID if nets is None else nets
     N = q.shape[0]
     test = _folds(N, folds, seed)
-    W = torch.ones(folds, N, dtype=q.dtype)
+    W = torch.ones(folds, N, dtype=q.dtype, device=q.device)
     for k, t in enumerate(test):
         W[k, t] = 0.0
     Tm = 1.0 - W  # held-out masks
@@ -285,7 +286,7 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
         # every fold starts from the fit on all training samples (a start only: each fold converges to its
         # own optimum, its held-out samples weighted 0) -- a few LM iterations instead of a dozen
         full = identify(m, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter,
-                        errors0=m.vector(start or {}, q.dtype), noise_tol=noise_tol)
+                        errors0=m.vector(start or {}, q.dtype, q.device), noise_tol=noise_tol)
         fit = identify(m, qK, mK, params, scaling="jac", sample_weights=W, prior_weight=prior_weight,
                        max_iter=max_iter, errors0=full.errors[0], noise_tol=noise_tol)
         rows = m.residual(qK, fit.errors, _samples(m, mK)).reshape(folds, N, -1) * 1e3
@@ -373,16 +374,16 @@ def _net_candidates(chain, m, q, meas, errors, W, nets, *, seed, steps, restarts
                  "batch", hidden, len(nets["kinds"]), len(wds), folds, restarts)
         members = [(kind, wd, k, s) for kind in nets["kinds"] for wd in wds for k in range(folds)
                    for s in range(restarts)]
-        fold = torch.tensor([k for _, _, k, _ in members])
+        fold = torch.tensor([k for _, _, k, _ in members], device=q.device)
         r_all = torch.stack([lin[kind][0][k] for kind, _, k, _ in members])  # (G, N, R)
         A_all = torch.stack([torch.nn.functional.pad(lin[kind][1][k], (0, O - lin[kind][1].shape[-1]))
                              for kind, _, k, _ in members])  # (G, N, R, O)
         rows = train_rows[fold]
         take = lambda t: t.gather(1, rows.reshape(rows.shape + (1,) * (t.ndim - 2)).expand(rows.shape + t.shape[2:]))
-        net0 = init_mlp(X.shape[-1], hidden, O, [_net_seed(seed, hidden, s) for *_, s in members])
-        problem = torch.tensor([i // restarts for i in range(len(members))])  # members differing only in restart
-        trained = train_linearised(take(X[fold]), take(A_all), take(r_all), torch.ones(rows.shape, dtype=q.dtype),
-                                   net0, torch.tensor([wd for _, wd, _, _ in members], dtype=q.dtype), steps=steps,
+        net0 = init_mlp(X.shape[-1], hidden, O, [_net_seed(seed, hidden, s) for *_, s in members], device=q.device)
+        problem = torch.tensor([i // restarts for i in range(len(members))], device=q.device)  # members differing only in restart
+        trained = train_linearised(take(X[fold]), take(A_all), take(r_all), torch.ones(rows.shape, dtype=q.dtype, device=q.device),
+                                   net0, torch.tensor([wd for _, wd, _, _ in members], dtype=q.dtype, device=q.device), steps=steps,
                                    groups=problem, race=race if restarts > 1 else None)
         with torch.no_grad():
             res = r_all + (A_all @ trained.net(X[fold])[..., None])[..., 0]
@@ -430,7 +431,7 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
     reduction = reduction_of(m0)
     params = reduction.kept
     fit = identify(m0, q, meas, params, scaling="jac", prior_weight=prior_weight, max_iter=max_iter, return_jac=True,
-                   errors0=m0.vector(start or {}, q.dtype))
+                   errors0=m0.vector(start or {}, q.dtype, q.device))
     history = [float(fit.cost[0])]
     spec = selection.get("learned")
     if not spec:
@@ -442,7 +443,7 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
     mu, sd = feats.mean(0), feats.std(0, unbiased=False)
     sd = torch.where(sd > 1e-9, sd, torch.full_like(sd, float("inf")))
     X = ((feats - mu) / sd)[None]
-    w = torch.ones(1, q.shape[0], dtype=q.dtype)
+    w = torch.ones(1, q.shape[0], dtype=q.dtype, device=q.device)
     cls = LearnedJointTerm if kind == "joint" else LearnedCartesianTerm
     restarts, race = int(selection.get("restarts", 1)), int(selection.get("race", RACE))
     best_model, best_fit, net = m0, fit, None
@@ -450,13 +451,14 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
         r, A = linearize(m0, q, best_fit.errors[:1], meas, kind)
         A = A * OUT_SCALE[kind]
         if net is None:  # the first round: every restart, the one of lowest training loss kept
-            start_net = init_mlp(X.shape[-1], hidden, A.shape[-1], [_net_seed(seed, hidden, s) for s in range(restarts)])
+            start_net = init_mlp(X.shape[-1], hidden, A.shape[-1], [_net_seed(seed, hidden, s) for s in range(restarts)],
+                                 device=q.device)
             G = restarts
         else:  # later rounds continue from the previous round's network
             start_net, G = net, 1
         trained = train_linearised(X.expand(G, *X.shape[1:]), A.expand(G, *A.shape[1:]), r.expand(G, *r.shape[1:]),
-                                   w.expand(G, -1), start_net, torch.full((G,), wd, dtype=q.dtype), steps=steps,
-                                   groups=torch.zeros(G, dtype=torch.long), race=race if G > 1 else None)
+                                   w.expand(G, -1), start_net, torch.full((G,), wd, dtype=q.dtype, device=q.device), steps=steps,
+                                   groups=torch.zeros(G, dtype=torch.long, device=q.device), race=race if G > 1 else None)
         net = trained.net.select(torch.nonzero(trained.survived)[0])
         Wm, bm = net.member(0)
         net_term = cls(chain, Wm, bm, mu, sd, OUT_SCALE[kind], lo=X[0].amin(0), hi=X[0].amax(0), trig_joints=trig,
@@ -497,10 +499,10 @@ class ResidualMLP:
 
     @staticmethod
     def start(n_joints: int, batch: int, hidden: int = 32, depth: int = 2, out_scale: float = 1e-3, seed: int = 0,
-              dtype=torch.float64) -> ResidualMLP:
+              dtype=torch.float64, device=None) -> ResidualMLP:
         """``batch`` untrained networks, member ``b`` drawn from ``derive_seed(seed, b)``."""
         return ResidualMLP(init_mlp(2 * n_joints, hidden, 3, [derive_seed("residual mlp", seed, b) for b in range(batch)],
-                                    depth=depth, dtype=dtype), out_scale)
+                                    depth=depth, dtype=dtype, device=device), out_scale)
 
     @staticmethod
     def features(q: torch.Tensor) -> torch.Tensor:
@@ -517,9 +519,9 @@ class ResidualMLP:
         idx = torch.nonzero(active)[:, 0]
         if idx.numel() == 0:
             return self
-        A = torch.eye(3, dtype=q.dtype) * (1e3 * self.out_scale)  # mm per unit output
-        trained = train_linearised(self.features(q[idx]), A, -1e3 * target[idx], torch.ones(q[idx].shape[:2], dtype=q.dtype),
-                                   self.net.select(idx), torch.full((idx.numel(),), weight_decay, dtype=q.dtype),
+        A = torch.eye(3, dtype=q.dtype, device=q.device) * (1e3 * self.out_scale)  # mm per unit output
+        trained = train_linearised(self.features(q[idx]), A, -1e3 * target[idx], torch.ones(q[idx].shape[:2], dtype=q.dtype, device=q.device),
+                                   self.net.select(idx), torch.full((idx.numel(),), weight_decay, dtype=q.dtype, device=q.device),
                                    steps=steps, lr=lr)
         weights = [w.clone() for w in self.net.weights]
         biases = [b.clone() for b in self.net.biases]
@@ -571,10 +573,11 @@ def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: 
     qb = q.expand(B, N, q.shape[-1]) if q.ndim == 2 else q
     names = tuple(params) + model.term_names
     Pg, Pt = len(params), len(model.term_names)
-    use_t = torch.ones(B, dtype=torch.bool) if use_terms is None else use_terms
-    use_r = torch.zeros(B, dtype=torch.bool) if use_residual is None else use_residual
-    mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool), use_t[:, None].expand(B, Pt)], -1)
-    mlp = ResidualMLP.start(qb.shape[-1], B, hidden=hidden, seed=seed, dtype=measured.dtype) if bool(use_r.any()) else None
+    use_t = torch.ones(B, dtype=torch.bool, device=measured.device) if use_terms is None else use_terms
+    use_r = torch.zeros(B, dtype=torch.bool, device=measured.device) if use_residual is None else use_residual
+    mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool, device=measured.device), use_t[:, None].expand(B, Pt)], -1)
+    mlp = ResidualMLP.start(qb.shape[-1], B, hidden=hidden, seed=seed, dtype=measured.dtype,
+                            device=measured.device) if bool(use_r.any()) else None
     offset = torch.zeros_like(measured)  # what the learned residual explains
     res = None
     for _ in range(rounds if mlp is not None else 1):

@@ -69,11 +69,12 @@ def _check_rigid(name: str, T: torch.Tensor, tol: float = 1e-6) -> None:
     if not bool(torch.isfinite(T).all()):
         raise ValueError(f"{name} holds NaN/Inf")
     R = T[:3, :3]
-    err = float((R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max())
+    err = float((R.T @ R - torch.eye(3, dtype=torch.float64, device=T.device)).abs().max())
     if err > tol or float(torch.linalg.det(R)) < 0:
         raise ValueError(f"{name} is not a rigid frame: its rotation part is not orthonormal with det +1 "
                          f"(|R^T R - I| = {err:.2g}, det {float(torch.linalg.det(R)):.4g})")
-    if not torch.allclose(T[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64), rtol=0, atol=tol):
+    if not torch.allclose(T[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=T.device), rtol=0,
+                          atol=tol):
         raise ValueError(f"{name} must have the last row 0 0 0 1, got {T[3].tolist()}")
 
 
@@ -166,7 +167,7 @@ class MeasurementSetup:
             if self.kind == "pose":
                 T = self.tool
             else:
-                T = torch.eye(4, dtype=torch.float64)
+                T = torch.eye(4, dtype=torch.float64, device=self.tool.device)
                 T[:3, 3] = self.tool[0].to(torch.float64)
             links.append(_frame_link("tool", T, self.identify_tool, rotations=self.kind == "pose"))
         if len(links) == len(chain.links):

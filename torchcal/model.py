@@ -141,13 +141,13 @@ class CalibrationModel:
         names = check_names("params", names, self.names)
         return [self.names.index(n) for n in names]
 
-    def zeros(self, dtype=torch.float64) -> torch.Tensor:
-        return torch.zeros(self.n_params, dtype=dtype)
+    def zeros(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        return torch.zeros(self.n_params, dtype=dtype, device=device)
 
-    def vector(self, values: Mapping[str, float], dtype=torch.float64) -> torch.Tensor:
+    def vector(self, values: Mapping[str, float], dtype=torch.float64, device=None) -> torch.Tensor:
         """Parameter vector ``(P,)`` from ``{name: value}`` (SI); missing names are 0."""
         self.param_index(list(values))
-        x = self.zeros(dtype)
+        x = self.zeros(dtype, device)
         for k, v in values.items():
             x[self.names.index(k)] = float(v)
         return x
@@ -279,18 +279,18 @@ class CalibrationModel:
             latter), or frames ``(B, N, 4, 4)`` for pose data (leading B dropped when neither input has it).
         """
         squeeze = q.ndim == 2 and (x is None or x.ndim == 1)
-        x = self.zeros(q.dtype) if x is None else x
+        x = self.zeros(q.dtype, q.device) if x is None else x
         qb, xb = (q if q.ndim == 3 else q[None]), (x if x.ndim == 2 else x[None])
         B = max(qb.shape[0], xb.shape[0])
         qb, xb = qb.expand(B, *qb.shape[1:]), xb.expand(B, xb.shape[-1])
-        ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype).expand(qb.shape[:-1])
+        ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).expand(qb.shape[:-1])
                                              for k, v in context.items()}
         qa = self.actual_joints(qb, xb, ctx)
         es = self.sample_errors(xb, qb, ctx)  # (B, 1 or N, [K,] Pw)
         if self.kind == "pose":
             R, p = kernels.compose(self.wrapped, qa, es)
             out = torch.cat([torch.cat([R, p[..., None]], -1),
-                             torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype).expand(R.shape[:-2] + (1, 4))], -2)
+                             torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype, device=q.device).expand(R.shape[:-2] + (1, 4))], -2)
         elif self.kind == "markers":
             out = kernels.tcp(self.wrapped, qa[:, :, None, :], es)
         else:

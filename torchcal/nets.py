@@ -87,17 +87,19 @@ def init_mlp(features: int, hidden, outputs: int, seeds, *, depth: int = 2, dtyp
     if len(sizes) != G:
         raise ValueError(f"init_mlp: hidden has {len(sizes)} sizes for {G} seeds")
     H = max(sizes)
-    Ws = [torch.zeros(G, features, H, dtype=torch.float64)] + [torch.zeros(G, H, H, dtype=torch.float64)
-                                                               for _ in range(depth - 1)]
+    # drawn on the CPU (the seeds' generators), in float64, then moved: one seed, one start, anywhere
+    Ws = [torch.zeros(G, features, H, dtype=torch.float64, device="cpu")] + \
+        [torch.zeros(G, H, H, dtype=torch.float64, device="cpu") for _ in range(depth - 1)]
     for g, (s, h) in enumerate(zip(seeds, sizes)):
         gen = torch.Generator().manual_seed(s)
         fan = features
         for W in Ws:
-            W[g, :fan, :h] = torch.randn(fan, h, generator=gen, dtype=torch.float64) / math.sqrt(fan)
+            W[g, :fan, :h] = torch.randn(fan, h, generator=gen, dtype=torch.float64, device="cpu") / math.sqrt(fan)
             fan = h
-    Ws.append(torch.zeros(G, H, outputs, dtype=torch.float64))
-    bs = [torch.zeros(G, 1, H, dtype=torch.float64) for _ in range(depth)] + [torch.zeros(G, 1, outputs,
-                                                                                          dtype=torch.float64)]
+    Ws.append(torch.zeros(G, H, outputs, dtype=torch.float64, device="cpu"))
+    bs = [torch.zeros(G, 1, H, dtype=torch.float64, device="cpu") for _ in range(depth)] + \
+        [torch.zeros(G, 1, outputs, dtype=torch.float64, device="cpu")]
+    device = "cpu" if device is None else device
     return StackedMLP(tuple(w.to(dtype=dtype, device=device) for w in Ws),
                       tuple(b.to(dtype=dtype, device=device) for b in bs))
 
@@ -196,10 +198,11 @@ def train_linearised(X: torch.Tensor, A: torch.Tensor, r: torch.Tensor, w: torch
     m2 = [torch.zeros_like(p) for p in params]
     b1, b2, eps = 0.9, 0.999, 1e-8
     final = [p.clone() for p in params]
-    loss_out = torch.zeros(G, dtype=torch.float64)
-    steps_out = torch.full((G,), steps, dtype=torch.long)
-    active = torch.arange(G)
-    survived = torch.ones(G, dtype=torch.bool)
+    dev = X.device
+    loss_out = torch.zeros(G, dtype=torch.float64, device=dev)
+    steps_out = torch.full((G,), steps, dtype=torch.long, device=dev)
+    active = torch.arange(G, device=dev)
+    survived = torch.ones(G, dtype=torch.bool, device=dev)
     previous = None
     for t in range(1, steps + 1):
         loss, gW, gb = _loss_and_grads(params[:n_w], params[n_w:], Xt, At, rt, wn, wd)
@@ -216,7 +219,7 @@ def train_linearised(X: torch.Tensor, A: torch.Tensor, r: torch.Tensor, w: torch
             done[:] = True
         if race is not None and t == race and groups is not None:
             g = groups[active]
-            best = torch.full((int(groups.max()) + 1,), float("inf"), dtype=loss.dtype).scatter_reduce(
+            best = torch.full((int(groups.max()) + 1,), float("inf"), dtype=loss.dtype, device=dev).scatter_reduce(
                 0, g, loss, "amin")
             winner = torch.zeros_like(done)
             for grp in g.unique():  # the first member of lowest loss in each group

@@ -57,13 +57,13 @@ def gravity_torques(chain: Chain, q: torch.Tensor, masses: Sequence[float], payl
         ends.append(ps[k] if k < len(ps) else p_end)
     loads = [(L, m, ends[L]) for L, m in zip(range(1, len(chain.links)), masses) if m] + \
         ([(len(chain.links), payload, p_end)] if payload else [])
-    g = torch.tensor(GRAVITY, dtype=q.dtype)
+    g = torch.tensor(GRAVITY, dtype=q.dtype, device=q.device)
     tau = []
     for j in range(chain.n_joints):
         Lj, kj = where[j]
         e = chain.elementaries[kj]
         axis = Rs[kj][..., :, e.axis] * e.direction
-        t = torch.zeros(q.shape[:-1], dtype=q.dtype)
+        t = torch.zeros(q.shape[:-1], dtype=q.dtype, device=q.device)
         for L, m, c in loads:
             if L >= Lj:
                 t = t + (torch.linalg.cross(c - ps[kj], (m * g).expand_as(c)) * axis).sum(-1)
@@ -87,7 +87,7 @@ class JointCompliance(ErrorTerm):
     def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """``(..., n_joints, P)``: column p is the correction per unit compliance of joint p."""
         tau = gravity_torques(self.chain, q, self.masses, self.payload)
-        B = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype)
+        B = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype, device=q.device)
         for i, j in enumerate(self.joints):
             B[..., j, i] = tau[..., j]
         return B
@@ -113,7 +113,7 @@ class GearHarmonics(ErrorTerm):
         for j in self.joints:
             for n in self.multiples:
                 for f in (torch.sin, torch.cos):
-                    col = torch.zeros(q.shape, dtype=q.dtype)
+                    col = torch.zeros(q.shape, dtype=q.dtype, device=q.device)
                     col[..., j] = f(n * q[..., j])
                     cols.append(col)
         return torch.stack(cols, -1)
@@ -210,9 +210,9 @@ class GravityCompliance(ErrorTerm):
         self._joint_el = {e.joint: k for k, e in enumerate(els) if e.joint is not None}
         names = list(joint_names or chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)])
         if joints is None:
-            q0 = torch.zeros(1, chain.n_joints, dtype=torch.float64)
+            q0 = torch.zeros(1, chain.n_joints, dtype=torch.float64, device="cpu")
             Rs, _, _ = kernels.elementary_frames(chain, q0, None)
-            g = torch.tensor(self.gravity, dtype=torch.float64)
+            g = torch.tensor(self.gravity, dtype=torch.float64, device="cpu")
             joints = [j for j in range(chain.n_joints) if els[self._joint_el[j]].is_rotation and
                       float(torch.linalg.cross(Rs[self._joint_el[j]][0, :, els[self._joint_el[j]].axis], g).norm()) > 1e-6]
         self.joints = tuple(joints)
@@ -236,7 +236,7 @@ class GravityCompliance(ErrorTerm):
         k = self._joint_el[j]
         lever = (p_end if c is None else ps[self._joint_el[c]]) - ps[k]
         axis = Rs[k][..., :, self.chain.elementaries[k].axis]
-        g = torch.tensor(self.gravity, dtype=q.dtype).expand_as(lever)
+        g = torch.tensor(self.gravity, dtype=q.dtype, device=q.device).expand_as(lever)
         tau = (torch.linalg.cross(lever, g) * axis).sum(-1)
         return float(tau.abs().max()) <= rtol * max(float(lever.norm(dim=-1).max()), 1e-12)
 
@@ -252,9 +252,9 @@ class GravityCompliance(ErrorTerm):
     def _basis(self, q: torch.Tensor) -> torch.Tensor:
         """:meth:`basis`, computed."""
         Rs, ps, (_, p_end) = kernels.elementary_frames(self.chain, q, None)
-        g = torch.tensor(self.gravity, dtype=q.dtype)
+        g = torch.tensor(self.gravity, dtype=q.dtype, device=q.device)
         els = self.chain.elementaries
-        out = torch.zeros(q.shape + (len(self._pairs),), dtype=q.dtype)
+        out = torch.zeros(q.shape + (len(self._pairs),), dtype=q.dtype, device=q.device)
         for i, (j, c) in enumerate(self._pairs):
             k = self._joint_el[j]
             axis = Rs[k][..., :, els[k].axis] * els[k].direction
@@ -293,7 +293,7 @@ class JointHarmonics(ErrorTerm):
 
     def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """``(..., n_joints, P)``: joint correction per unit parameter, rad."""
-        out = torch.zeros(q.shape + (len(self._cols),), dtype=q.dtype)
+        out = torch.zeros(q.shape + (len(self._cols),), dtype=q.dtype, device=q.device)
         for i, (j, n, sc) in enumerate(self._cols):
             out[..., j, i] = torch.sin(n * q[..., j]) if sc == "s" else torch.cos(n * q[..., j])
         return out
@@ -334,8 +334,8 @@ class ScalarDrift(ErrorTerm):
 
     def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """``(..., n_joints, P)``: joint correction per unit parameter, rad per unit of the scalar."""
-        s = torch.as_tensor(context[self.scalar], dtype=q.dtype).expand(q.shape[:-1]) - self.reference
-        out = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype)
+        s = torch.as_tensor(context[self.scalar], dtype=q.dtype, device=q.device).expand(q.shape[:-1]) - self.reference
+        out = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype, device=q.device)
         for i, j in enumerate(self.joints):
             out[..., j, i] = s
         return out

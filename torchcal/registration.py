@@ -43,7 +43,7 @@ def _check_frames(name: str, T: torch.Tensor, N: int | None = None) -> None:
 def _proper(U: torch.Tensor, Vh: torch.Tensor) -> torch.Tensor:
     """``U diag(1, 1, d) Vh`` with ``d = det(U Vh)``: the closest proper rotation of an SVD."""
     d = torch.linalg.det(U @ Vh)
-    D = torch.ones(*d.shape, 3, dtype=U.dtype)
+    D = torch.ones(*d.shape, 3, dtype=U.dtype, device=U.device)
     D[..., 2] = torch.where(d < 0, -1.0, 1.0)
     return (U * D[..., None, :]) @ Vh
 
@@ -69,7 +69,7 @@ def kabsch(A: torch.Tensor, B: torch.Tensor, weights: torch.Tensor | None = None
     if A.shape[-2] < 3:
         raise ShapeError(f"A and B need at least 3 points (shape (..., N>=3, 3)), got {tuple(A.shape)}")
     if weights is None:
-        w = torch.ones(A.shape[:-1], dtype=_DT)
+        w = torch.ones(A.shape[:-1], dtype=_DT, device=A.device)
     else:
         w = _as64("weights", weights)
         if w.ndim == 0 or w.shape[-1] != A.shape[-2]:
@@ -103,7 +103,7 @@ def average_rotation(Rs: torch.Tensor) -> torch.Tensor:
 
 
 def _frame(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    T = torch.eye(4, dtype=_DT)
+    T = torch.eye(4, dtype=_DT, device=R.device)
     T[:3, :3] = R
     T[:3, 3] = t
     return T
@@ -147,7 +147,7 @@ def register_pose(flange: torch.Tensor, measured: torch.Tensor, tool0: torch.Ten
     if flange.shape[0] < 3:
         raise ShapeError(f"flange and measured need at least 3 samples, got {flange.shape[0]}")
     if tool0 is None:
-        tool = torch.eye(4, dtype=_DT)
+        tool = torch.eye(4, dtype=_DT, device=flange.device)
     else:
         tool = _as64("tool0", tool0)
         if tool.shape != (4, 4):
@@ -190,8 +190,8 @@ def _joint_translation(flange: torch.Tensor, R_ib: torch.Tensor, measured: torch
     N, K = measured.shape[:2]
     RF = flange[:, :3, :3]
     rhs = (R_ib.T @ measured[..., None])[..., 0] - flange[:, None, :3, 3]            # (N, K, 3)
-    A = torch.zeros(N, K, 3, 3 + 3 * K, dtype=_DT)
-    A[..., :3] = torch.eye(3, dtype=_DT)
+    A = torch.zeros(N, K, 3, 3 + 3 * K, dtype=_DT, device=flange.device)
+    A[..., :3] = torch.eye(3, dtype=_DT, device=flange.device)
     for k in range(K):
         A[:, k, :, 3 + 3 * k: 6 + 3 * k] = RF
     sol = torch.linalg.lstsq(A.reshape(-1, 3 + 3 * K), rhs.reshape(-1, 1), driver="gelsd").solution[:, 0]
@@ -230,7 +230,7 @@ def register_points(flange: torch.Tensor, measured: torch.Tensor, tool0: torch.T
     if N * K < 3 or N < 2:
         raise ShapeError(f"measured needs at least 3 points and 2 samples, got shape {tuple(measured.shape)}")
     if tool0 is None:
-        markers = torch.zeros(K, 3, dtype=_DT)
+        markers = torch.zeros(K, 3, dtype=_DT, device=flange.device)
     else:
         markers = _as64("tool0", tool0)
         if markers.shape != (K, 3):
@@ -239,7 +239,7 @@ def register_points(flange: torch.Tensor, measured: torch.Tensor, tool0: torch.T
     y = measured.reshape(-1, 3)
 
     def step(markers):
-        R, _ = kabsch(_predict(torch.eye(4, dtype=_DT), flange, markers).reshape(-1, 3), y)
+        R, _ = kabsch(_predict(torch.eye(4, dtype=_DT, device=flange.device), flange, markers).reshape(-1, 3), y)
         t, markers = _joint_translation(flange, R, measured)
         T_ib = _frame(R, t)
         return _rms(_predict(T_ib, flange, markers) - measured), T_ib, markers

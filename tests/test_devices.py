@@ -1,0 +1,69 @@
+"""One device policy: every allocation follows its inputs. With the default device set to ``meta`` (a device
+with no data, standing in for an accelerator that CPU inputs must never touch) identify and calibrate run on
+CPU inputs and give what they give with the default device left alone: an allocation that did not follow its
+inputs would land on ``meta`` and fail, or mix devices."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+import torchcal as tc
+from torchcal.builders import urdf_chain
+from torchcal.calibrate import calibrate
+from torchcal.identifiability import random_joint_configurations
+from torchcal.readers import read_measurements
+from torchcal.readers.mukca import read_mukca, select_placements
+
+REAL = Path(__file__).resolve().parents[1] / "data" / "real"
+
+
+@pytest.fixture()
+def meta_default():
+    """Run the body with ``torch.set_default_device("meta")``, restored after."""
+    torch.set_default_device("meta")
+    try:
+        yield
+    finally:
+        torch.set_default_device(None)
+
+
+def _cases(chain, ur10, tiago):
+    q = random_joint_configurations(chain, 40, torch.Generator().manual_seed(0))
+    x = torch.zeros(len(chain.error_names), dtype=torch.float64)
+    x[3] = 1e-3
+    meas = tc.tcp_position(chain, q, x)[None]
+    c = read_measurements(f"ipa:{REAL / 'ipa_ur10' / 'Series_C' / 'measurements_random_poses.csv'}")
+    c200, c80 = c.subset(list(range(200))), c.subset(list(range(80)))
+    mocap = read_measurements(f"mocap:{REAL / 'tiago_mocap' / 'qualisys_2021-11-30_static_postures.csv'}")
+    cases = {
+        "identify, PUMA point data": lambda: tc.identify(tc.CalibrationModel(chain), q, meas,
+                                                         tc.puma560_params("position")).errors,
+        "calibrate geometric, UR10 pose data": lambda: calibrate(ur10, c200, "geometric").x,
+        "calibrate physical, UR10 pose data": lambda: calibrate(ur10, c200, "physical").x,
+        "calibrate geometric, TIAGo marker body": lambda: calibrate(tiago, mocap, "geometric", check_readings=False).x,
+        "calibrate hybrid, UR10 pose data": lambda: calibrate(ur10, c80, "hybrid").x,
+    }
+    return cases
+
+
+def test_identify_and_calibrate_follow_their_inputs_device(chain, ur10, tiago, meta_default):
+    torch.set_default_device(None)
+    cases = _cases(chain, ur10, tiago)
+    expected = {name: fn() for name, fn in cases.items()}
+    torch.set_default_device("meta")
+    for name, fn in cases.items():
+        got = fn()
+        assert got.device.type == "cpu", name
+        torch.testing.assert_close(got, expected[name], rtol=1e-12, atol=1e-15, msg=name)
+
+
+def test_fixed_point_calibration_follows_its_inputs_device(meta_default):
+    torch.set_default_device(None)
+    panda = urdf_chain(REAL / "mukca" / "urdf" / "panda.urdf", "ball_link", base="panda_link0")
+    data = select_placements(read_mukca(REAL / "mukca" / "data" / "panda_3"), ("frontcenter", "backleft", "backright"))
+    expected = calibrate(panda, data, "geometric").x
+    torch.set_default_device("meta")
+    got = calibrate(panda, data, "geometric").x
+    assert got.device.type == "cpu"
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-15)
