@@ -37,11 +37,12 @@ from torchcal.calibrate import calibrate, joint_readings, measured_tensor, regis
 from torchcal.evaluate import evaluate  # noqa: E402
 from torchcal.identifiability import reduction_of  # noqa: E402
 from torchcal.identify import identify  # noqa: E402
-from torchcal.learned import (OUT_SCALE, RACE, _folds, _standardised, gravity_features, linearize,  # noqa: E402
+from torchcal.learned import (OUT_SCALE, RACE, _standardised, gravity_features, linearize,  # noqa: E402
                               periodic_joints, physical_candidates)
 from torchcal.model import CalibrationModel  # noqa: E402
 from torchcal.nets import init_mlp, train_linearised  # noqa: E402
 from torchcal.readers import read_measurements  # noqa: E402
+from torchcal.util import kfold  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 UR10 = f"dh:{ROOT / 'data/real/ipa_ur10/ur10_cb3_dh.json'}"
@@ -105,7 +106,7 @@ def kernel(restarts: int):
     folds = 5
     N = q.shape[0]
     W = torch.ones(folds, N, dtype=q.dtype)
-    for k, t in enumerate(_folds(N, folds, 0)):
+    for k, (_, t) in enumerate(kfold(N, folds, 0)):
         W[k, t] = 0.0
     fit = identify(m, q.expand(folds, *q.shape).contiguous(), meas.expand((folds,) + meas.shape).contiguous(),
                    params, scaling="jac", sample_weights=W)

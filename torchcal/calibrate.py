@@ -47,6 +47,7 @@ from .model import CalibrationModel
 from .nongeometric import GravityCompliance, ScalarDrift
 from .registration import register_points, register_pose
 from .terms import term_builder
+from .util import kfold
 from . import thermal  # noqa: F401 - registers the "thermal" term
 
 __all__ = ["MODELS", "Calibration", "calibrate", "joint_readings", "model_parameters", "build_model",
@@ -273,10 +274,7 @@ def _batched_residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.
     B, N = q.shape[:2]
     ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).reshape(B, N)
                                         for k, v in context.items()}
-    r = residuals(model, q, measured, x, context=ctx).reshape(B, N, -1)
-    if model.kind == "pose":
-        return r[..., :3].norm(dim=-1)
-    return r.reshape(B, N, -1, 3).norm(dim=-1).pow(2).mean(-1).sqrt()
+    return model.position_error(residuals(model, q, measured, x, context=ctx).reshape(B, N, -1))
 
 
 def measured_tensor(data: Measurements) -> torch.Tensor:
@@ -541,12 +539,7 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
                                        None if cv_ctx is None else {k: v.expand(G, -1) for k, v in cv_ctx.items()})
         err = [float(res[g].mean()) for g in range(G)]
     else:
-        N = q.shape[0]
-        g = torch.Generator().manual_seed(seed)
-        perm = torch.randperm(N, generator=g, device=g.device)
-        size = N // folds
-        test = [perm[k * size:(k + 1) * size] for k in range(folds)]
-        train = [torch.cat([perm[:k * size], perm[(k + 1) * size:]]) for k in range(folds)]
+        train, test = zip(*kfold(q.shape[0], folds, seed))
         qs = torch.stack([q[t] for t in train]).repeat_interleave(G, 0)
         ms = torch.stack([meas[t] for t in train]).repeat_interleave(G, 0)
         pw = torch.tensor(grid, dtype=q.dtype, device=q.device).repeat(folds)

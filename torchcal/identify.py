@@ -399,7 +399,6 @@ def identify(
     if jacobian not in ("auto", "twist", "autograd") and not (bare and not m.terms):
         raise ValueError(f"jacobian={jacobian!r} is a reference method for a bare chain; models use 'auto', "
                          "'twist' or 'autograd'")
-
     ctx = None if context is None else {k: torch.as_tensor(v, dtype=dtype, device=q.device).expand(B, N)
                                         for k, v in context.items()}
     data_rows, data_jac = _data_functions(m, q, measured, fixed, bad, e0, col_list, ctx, jacobian, n_eq)

@@ -52,7 +52,7 @@ from .nets import StackedMLP, init_mlp, train_linearised
 from .nongeometric import GravityCompliance, JointHarmonics
 from .progress import progress_bar
 from .terms import ErrorTerm
-from .util import derive_seed
+from .util import derive_seed, kfold
 
 __all__ = ["ResidualMLP", "TermIdentification", "identify_with_terms", "gravity_features", "LearnedJointTerm", "LearnedCartesianTerm", "select", "fit_hybrid", "HybridFit",
            "physical_candidates", "NET_GRID", "linearize"]
@@ -220,13 +220,6 @@ def linearize(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, meas: t
     return r, torch.stack(cols, -1)
 
 
-def _pos_err(rows: torch.Tensor, kind: str) -> torch.Tensor:
-    """Per-sample position error (same units as rows) from residual rows ``(..., N, R)``."""
-    if kind == "pose":
-        return rows[..., :3].norm(dim=-1)
-    return rows.reshape(rows.shape[:-1] + (-1, 3)).norm(dim=-1).pow(2).mean(-1).sqrt()
-
-
 def physical_candidates(chain: Chain, names: Sequence[str] = ("none", "gravity", "gravity+harmonics"),
                         q: torch.Tensor | None = None) -> dict:
     """Named sets of physical terms, simplest first: ``none``, ``gravity``
@@ -239,13 +232,6 @@ def physical_candidates(chain: Chain, names: Sequence[str] = ("none", "gravity",
 
     table = {"none": lambda: (), "gravity": lambda: (GravityCompliance(chain),), "gravity+harmonics": harmonics}
     return {n: table[n]() for n in names}
-
-
-def _folds(N, folds, seed):
-    g = torch.Generator().manual_seed(seed)
-    perm = torch.randperm(N, generator=g, device=g.device)
-    size = N // folds
-    return [perm[k * size:(k + 1) * size] for k in range(folds)]
 
 
 def _gain(err_c, err_base):
@@ -268,7 +254,7 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
     errors, :func:`torchcal.calibrate.registered_setup`); ``noise_tol``: the solver's noise-level stop."""
     nets = NET_GRID if nets is None else nets
     N = q.shape[0]
-    test = _folds(N, folds, seed)
+    test = [t for _, t in kfold(N, folds, seed)]
     W = torch.ones(folds, N, dtype=q.dtype, device=q.device)
     for k, t in enumerate(test):
         W[k, t] = 0.0
@@ -290,7 +276,7 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
         fit = identify(m, qK, mK, params, scaling="jac", sample_weights=W, prior_weight=prior_weight,
                        max_iter=max_iter, errors0=full.errors[0], noise_tol=noise_tol)
         rows = m.residual(qK, fit.errors, _samples(m, mK)).reshape(folds, N, -1) * 1e3
-        e = _pos_err(rows, m.kind)
+        e = m.position_error(rows)
         errs[name] = (e * Tm).sum(-1) / ntest  # (folds,) mm
         fits[name] = (m, fit)
         if bar is not None:
@@ -387,7 +373,7 @@ def _net_candidates(chain, m, q, meas, errors, W, nets, *, seed, steps, restarts
                                    groups=problem, race=race if restarts > 1 else None)
         with torch.no_grad():
             res = r_all + (A_all @ trained.net(X[fold])[..., None])[..., 0]
-        e = (_pos_err(res, m.kind) * Tm[fold]).sum(-1) / ntest[fold]  # (G,) held-out mean, mm
+        e = (m.position_error(res) * Tm[fold]).sum(-1) / ntest[fold]  # (G,) held-out mean, mm
         by = {(kind, wd, k): g for g, (kind, wd, k, _) in enumerate(members) if trained.survived[g]}
         for kind in nets["kinds"]:
             for wd in wds:

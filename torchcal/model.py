@@ -304,6 +304,13 @@ class CalibrationModel:
                 out = out + d[:, :, None, :]
         return out[0] if squeeze else out
 
+    def position_error(self, rows: torch.Tensor) -> torch.Tensor:
+        """Per-sample position error ``(..., N)`` from this model's residual rows ``(..., N, R)`` (their units):
+        the probe origin's for pose data, the RMS over the points for point and marker data."""
+        if self.kind == "pose":
+            return rows[..., :3].norm(dim=-1)
+        return rows.reshape(rows.shape[:-1] + (-1, 3)).norm(dim=-1).pow(2).mean(-1).sqrt()
+
     def residual(self, q: torch.Tensor, x: torch.Tensor, measured: torch.Tensor | FixedPoints,
                  context: dict | None = None) -> torch.Tensor:
         """Prediction minus measurement, ``(B, N * rows_per_sample)`` m (module docstring); for fixed-point data

@@ -1,4 +1,5 @@
-"""Small helpers with no calibration meaning: seeds derived from their purpose, one torch thread in a block."""
+"""Small helpers with no calibration meaning: seeds derived from their purpose, one torch thread in a block,
+the k-fold split."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import json
 
 import torch
 
-__all__ = ["derive_seed", "one_thread"]
+__all__ = ["derive_seed", "one_thread", "kfold"]
 
 
 def derive_seed(*parts) -> int:
@@ -36,3 +37,13 @@ def one_thread():
         yield
     finally:
         torch.set_num_threads(n)
+
+
+def kfold(n: int, folds: int, seed: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``folds`` (train, test) index pairs of ``n`` samples: a permutation drawn with ``seed`` cut into
+    ``folds`` test sets of ``n // folds`` samples each; the ``n % folds`` samples left over are in every
+    training set (so all training sets have the same size and stack into one batch)."""
+    g = torch.Generator().manual_seed(seed)
+    perm = torch.randperm(n, generator=g, device=g.device)
+    size = n // folds
+    return [(torch.cat([perm[:k * size], perm[(k + 1) * size:]]), perm[k * size:(k + 1) * size]) for k in range(folds)]
