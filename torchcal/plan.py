@@ -241,21 +241,37 @@ def solve_position_ik(chain: Chain, targets: torch.Tensor, q_init: torch.Tensor,
     Returns:
         ``(q, residual)``: ``q (n, n_joints)`` and the remaining distance to the target, m, ``(n,)``.
     """
+    q, _, _ = _damped_newton(chain, targets, q_init, list(joints), errors=errors, iters=iters, tol=tol, damping=damping)
+    p = kernels.tcp(chain, q, errors)
+    return q, (targets - p).norm(dim=-1)
+
+
+def _damped_newton(chain: Chain, targets: torch.Tensor, q_init: torch.Tensor, js: list, *, errors=None, iters: int,
+                   tol: float, damping: float, keep: bool = False):
+    """The one damped-Newton position IK loop of planning (:func:`solve_position_ik`, :func:`_newton_history`):
+    steps on the joints ``js`` from ``q_init``, the nominal joint Jacobian steering (the TCP of ``errors``'
+    robot when given), until every row is within ``tol`` or after ``iters`` steps. Returns ``(q, qs, rn)``:
+    with ``keep`` the iterates ``qs`` (``qs[t]`` after ``t`` steps) and the residual norm ``rn`` each
+    convergence check saw (check ``t`` precedes step ``t``); else two empty lists."""
     q = q_init.clone()
-    js = list(joints)
     eye = damping * torch.eye(len(js), dtype=q.dtype, device=q.device)
+    qs, rn = ([q.clone()] if keep else []), []
     for _ in range(iters):
-        p, J = _joint_jacobian(chain, q, js)  # the nominal joint Jacobian steers well enough
+        p, J = _joint_jacobian(chain, q, js)
         if errors is not None:
             p = kernels.tcp(chain, q, errors)
         r = targets - p
-        if float(r.norm(dim=-1).max()) < tol:
+        nr = r.norm(dim=-1)
+        if keep:
+            rn.append(nr)
+        if float(nr.max()) < tol:
             break
         Jt = J.transpose(-1, -2)
         dq = torch.linalg.solve(Jt @ J + eye, (Jt @ r[..., None]))[..., 0]
         q[:, js] = q[:, js] + dq.clamp(-0.5, 0.5)
-    p = kernels.tcp(chain, q, errors)
-    return q, (targets - p).norm(dim=-1)
+        if keep:
+            qs.append(q.clone())
+    return q, qs, rn
 
 
 def _arm_checks(chain: Chain, q: torch.Tensor, targets: torch.Tensor):
@@ -308,21 +324,7 @@ def _newton_history(chain: Chain, targets: torch.Tensor, q_init: torch.Tensor, *
     ``tol`` -- so the iterate a batch of the original loop returns can be picked afterwards
     (:func:`_batch_stop`). Stops early once every row is within ``tol``.
     """
-    q = q_init.clone()
-    js = [0, 1, 2]
-    eye = damping * torch.eye(3, dtype=q.dtype, device=q.device)
-    qs, rn = [q.clone()], []
-    for _ in range(iters):
-        p, J = _joint_jacobian(chain, q, js)
-        r = targets - p
-        nr = r.norm(dim=-1)
-        rn.append(nr)
-        if float(nr.max()) < tol:
-            break
-        Jt = J.transpose(-1, -2)
-        dq = torch.linalg.solve(Jt @ J + eye, (Jt @ r[..., None]))[..., 0]
-        q[:, js] = q[:, js] + dq.clamp(-0.5, 0.5)
-        qs.append(q.clone())
+    _, qs, rn = _damped_newton(chain, targets, q_init, [0, 1, 2], iters=iters, tol=tol, damping=damping, keep=True)
     return torch.stack(qs), torch.stack(rn)
 
 
