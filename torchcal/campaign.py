@@ -426,7 +426,7 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
         dq = torch.stack([torch.randn(n, 6, generator=g, dtype=torch.float64) for g in gens]) * js
         noise = torch.stack([torch.randn(n, 3, generator=g, dtype=torch.float64) for g in gens]) * sigma
         dqe = torch.stack([torch.randn(ep.n, 6, generator=g, dtype=torch.float64) for g in gens]) * js
-        meas = model.predict(plan.q + dq, x_true)[:, :, 0] + noise  # (T, n, 3)
+        meas = measure(model, plan.q, x_true.expand(trials, -1), dq[:, None], noise[:, None])  # (T, n, 3)
         t0 = time.perf_counter()
         fit = identify_with_terms(model, plan.q, meas.repeat_interleave(K, 0), params, use_terms=use_terms,
                                   use_residual=use_res, weight_decay=weight_decay, mlp_steps=mlp_steps,

@@ -35,20 +35,35 @@ def instrument_sigma(repeatability: float) -> float:
     return repeatability / math.sqrt(3.0)
 
 
-def measure(chain: Chain, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor, instrument: torch.Tensor):
-    """Averaged measured TCP positions, m.
+def measure(model, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor, instrument: torch.Tensor):
+    """The one simulator of a measurement: what the instrument reports of the actual robot at the planned
+    readings, with the given draws, averaged over the repeats (:func:`simulate` draws them; a campaign
+    draws its own in its own order and calls this).
 
     Args:
+        model: a chain (its end point is measured) or a :class:`~torchcal.model.CalibrationModel`.
         q: planned joint readings, rad, ``(n, n_joints)``.
-        e_true: true errors, ``(T, n_params)``.
-        joint_dq: joint errors, rad, ``(T, repeats, n, n_joints)``.
-        instrument: instrument noise, m, ``(T, repeats, n, 3)``.
+        e_true: the true parameters of ``model``, SI, ``(T, n_params)``.
+        joint_dq: joint-encoder errors, rad, ``(T, repeats, n, n_joints)``.
+        instrument: instrument noise, m, ``(T, repeats, n, 3)`` (``(T, repeats, n, K, 3)`` for a marker
+            body; on the probe origin for a pose setup).
 
     Returns:
-        ``(T, n, 3)``.
+        ``(T, n, 3)`` points, ``(T, n, K, 3)`` marker bodies, ``(T, n, 4, 4)`` poses (averaging frames is
+        first-order: use one repeat for poses).
     """
-    p = kernels.tcp(chain, q + joint_dq, e_true[:, None, None, :]) + instrument
-    return p.mean(1)
+    if isinstance(model, Chain):
+        p = kernels.tcp(model, q + joint_dq, e_true[:, None, None, :]) + instrument
+        return p.mean(1)
+    T, r = joint_dq.shape[:2]
+    y = model.predict((q + joint_dq).reshape(T * r, *joint_dq.shape[2:]), e_true.repeat_interleave(r, 0))
+    y = y.reshape((T, r) + y.shape[1:])
+    if model.kind == "pose":
+        y = y.clone()
+        y[..., :3, 3] = y[..., :3, 3] + instrument.reshape(y.shape[:3] + (3,))
+        return y.mean(1)
+    y = y + instrument.reshape(y.shape)
+    return (y[:, :, :, 0] if model.kind == "point" else y).mean(1)
 
 
 def move(chain: Chain, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor) -> torch.Tensor:
@@ -111,22 +126,14 @@ def simulate(model, q: torch.Tensor, truth: torch.Tensor, *, joint_std, repeatab
     m = as_model(model)
     truth = truth if truth.ndim == 2 else truth[None].expand(trials or 1, -1)
     T, N, n = truth.shape[0], q.shape[0], q.shape[-1]
-    js = torch.as_tensor(joint_std, dtype=q.dtype).expand(n)
+    js = torch.as_tensor(joint_std, dtype=q.dtype, device=q.device).expand(n)
     sigma = instrument_sigma(repeatability)
     K = m.setup.n_markers
-    out = []
-    for t, g in enumerate(trial_generators(seed, T, "simulate")):
-        dq = torch.randn(repeats, N, n, generator=g, dtype=q.dtype) * js
-        y = m.predict(q[None] + dq, truth[t].expand(repeats, -1))
-        noise = torch.randn(repeats, N, K, 3, generator=g, dtype=q.dtype) * sigma
-        if m.kind == "pose":
-            y = y.clone()
-            y[..., :3, 3] = y[..., :3, 3] + noise[:, :, 0]
-            out.append(y.mean(0))  # averaging frames is first-order; use repeats=1 for poses
-        else:
-            out.append((y + noise).mean(0))
-    y = torch.stack(out)
-    return y[:, :, 0] if m.kind == "point" else y
+    dq, noise = [], []
+    for g in trial_generators(seed, T, "simulate"):  # drawn on the CPU, one generator per trial
+        dq.append(torch.randn(repeats, N, n, generator=g, dtype=q.dtype).to(q.device) * js)
+        noise.append(torch.randn(repeats, N, K, 3, generator=g, dtype=q.dtype).to(q.device) * sigma)
+    return measure(m, q, truth, torch.stack(dq), torch.stack(noise))
 
 
 __all__ += ["simulate", "trial_generators"]
