@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -987,8 +988,11 @@ def _cmd_calibrate_unit(args) -> int:
                         check_readings=inp.check_readings)
     inp.warnings += [str(w.message) for w in caught if str(w.message) not in cal.warnings]
     m = cal.model
+    # the analysis at the solution on the fit's own column scale: its cond_scaled is the fit's (one number
+    # per name), and it adds the weakest directions, the dependencies and the pruning
     rep = _fit_report(cal) if inp.data.kind == "fixed_point" else \
-        identifiability(m, joint_readings(inp.chain, inp.data), cal.params, errors=cal.x, scaling="jac")
+        dataclasses.replace(identifiability(m, joint_readings(inp.chain, inp.data), cal.params, errors=cal.x,
+                                            scale=cal.fit.scale[0]), scaling="jac (the fit's, at its start)")
     result = _calibration_result(args, inp, cal, rep)
     failed = _write_outputs([("--out", args.out, json.dumps(result, indent=1))])  # the fit is safe from here on
     if failed:
