@@ -72,7 +72,7 @@ def test_learned_residual_with_noise_only_is_bounded_by_the_noise(chain, true_er
 
 def test_identifiability_flags_a_harmonic_that_duplicates_a_joint_offset(chain):
     # the one identifiability analysis covers term parameters like any other
-    model = tc.CalibrationModel(chain, terms=(GearHarmonics(6, joints=(1,), multiples=(0, 1)),))
+    model = tc.CalibrationModel(chain, terms=(GearHarmonics(chain, joints=(1,), multiples=(0, 1)),))
     rep = tc.identifiability(model, _q(chain, 64, 86), PARAMS + model.term_names, scaling="jac")
     assert ("dq2", "h2c0") in rep.dependencies  # cos(0 q2) = 1: a constant, i.e. the joint-2 offset
     assert ("h2s0",) in rep.dependencies  # sin(0 q2) = 0 never moves anything
@@ -83,7 +83,7 @@ def test_identifiability_flags_a_harmonic_that_duplicates_a_joint_offset(chain):
 
 def test_gradients_of_every_term_are_finite_at_zero(chain):
     q = _q(chain, 5, 88).requires_grad_(True)
-    for term in (JointCompliance(chain), GearHarmonics(6)):
+    for term in (JointCompliance(chain), GearHarmonics(chain)):
         theta = torch.zeros(len(term.names), dtype=torch.float64, requires_grad=True)
         gq, gt = torch.autograd.grad(term.correction(q, theta).sum(), (q, theta), allow_unused=True)
         assert gt is not None and torch.isfinite(gt).all()

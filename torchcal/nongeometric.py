@@ -96,35 +96,6 @@ class JointCompliance(ErrorTerm):
         return (self.basis(q) @ theta.unsqueeze(-1))[..., 0]
 
 
-@dataclass(frozen=True)
-class GearHarmonics(ErrorTerm):
-    """``dq_j = sum_n a sin(n q_j) + b cos(n q_j)``; parameters ``h<j+1>s<n>``, ``h<j+1>c<n>`` in rad."""
-
-    n_joints: int
-    joints: tuple[int, ...] = (0, 1, 2)
-    multiples: tuple[int, ...] = (1, 2)
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return tuple(f"h{j + 1}{sc}{n}" for j in self.joints for n in self.multiples for sc in "sc")
-
-    def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
-        cols = []
-        for j in self.joints:
-            for n in self.multiples:
-                for f in (torch.sin, torch.cos):
-                    col = torch.zeros(q.shape, dtype=q.dtype, device=q.device)
-                    col[..., j] = f(n * q[..., j])
-                    cols.append(col)
-        return torch.stack(cols, -1)
-
-    def correction(self, q, theta):
-        return (self.basis(q) @ theta.unsqueeze(-1))[..., 0]
-
-
-
-
-
 # The scenario's default non-geometric truth: compliance of joints 2, 3, 5 and once/twice-per-turn
 # harmonics of joints 1-3, scaled so that their mean effect over the standard E2 evaluation poses is
 # 10 % of the geometric initial error (1.66 of 16.6 mm), as the paper's "90 % geometric" suggests.
@@ -140,7 +111,7 @@ DEFAULT_NONGEOMETRIC = {
 def puma560_terms(chain: Chain):
     """The PUMA-560 as a :class:`~torchcal.model.CalibrationModel` with the default physical terms:
     compliance of joints 2, 3, 5 and harmonics (multiples 1 and 2) of joints 1-3."""
-    return CalibrationModel(chain, terms=(JointCompliance(chain), GearHarmonics(chain.n_joints)))
+    return CalibrationModel(chain, terms=(JointCompliance(chain), GearHarmonics(chain)))
 
 
 __all__ += ["DEFAULT_NONGEOMETRIC", "puma560_terms"]
@@ -279,7 +250,8 @@ class JointHarmonics(ErrorTerm):
     """
 
     def __init__(self, chain: Chain, joints: Sequence[int] | None = None, multiples: Sequence[int] = (1, 2),
-                 joint_names: Sequence[str] | None = None):
+                 joint_names: Sequence[str] | None = None, naming: str = "harm"):
+        check_choice("naming", naming, ("harm", "puma"))
         els = chain.elementaries
         rev = [e.joint for e in els if e.joint is not None and e.is_rotation]
         self.chain = chain
@@ -288,8 +260,13 @@ class JointHarmonics(ErrorTerm):
         if any(n < 0 for n in self.multiples) or len(set(self.multiples)) != len(self.multiples):
             raise ValueError(f"JointHarmonics: multiples must be distinct integers >= 0, got {multiples}")
         names = list(joint_names or chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)])
-        self._cols = [(j, n, sc) for j in self.joints for n in self.multiples for sc in (("c",) if n == 0 else "sc")]
-        self.names = tuple(f"harm.{names[j]}.{sc}{n}" for j, n, sc in self._cols)
+        # the paper-style table (naming="puma") keeps the sine of a multiple 0 too: a zero column, named as such
+        # by the identifiability analysis
+        self._cols = [(j, n, sc) for j in self.joints for n in self.multiples
+                      for sc in (("c",) if n == 0 and naming == "harm" else "sc")]
+        self.naming = naming
+        self.names = tuple(f"harm.{names[j]}.{sc}{n}" if naming == "harm" else f"h{j + 1}{sc}{n}"
+                           for j, n, sc in self._cols)
 
     def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """``(..., n_joints, P)``: joint correction per unit parameter, rad."""
@@ -303,6 +280,14 @@ class JointHarmonics(ErrorTerm):
 
     def __repr__(self) -> str:
         return f"JointHarmonics(joints={self.joints}, multiples={self.multiples}, {len(self.names)} parameters)"
+
+
+
+
+def GearHarmonics(chain: Chain, joints: Sequence[int] = (0, 1, 2), multiples: Sequence[int] = (1, 2)) -> JointHarmonics:
+    """The PUMA-560's gear harmonics, a preset of :class:`JointHarmonics`: joints 1-3 (0-based ``joints``), once-
+    and twice-per-turn, parameters ``h<j+1>s<n>``, ``h<j+1>c<n>`` in rad (the names of :data:`DEFAULT_NONGEOMETRIC`)."""
+    return JointHarmonics(chain, joints=joints, multiples=multiples, naming="puma")
 
 
 __all__ += ["JointHarmonics"]
