@@ -5,6 +5,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 ARGS   ?= --quick
+JOBS   ?= -1
 
 .PHONY: setup run test bench clean
 
@@ -21,7 +22,7 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml
 setup: $(VENV)/.installed
 
 run: setup
-	$(BIN)/python -m torchcal reproduce $(ARGS)
+	$(BIN)/python -m torchcal reproduce $(ARGS) --n-jobs $(JOBS)
 
 # the notebook's kernel keeps its plan cache in build/test-cache (git-ignored, emptied first), never in
 # ~/.cache/torchcal; the tests themselves use a folder of their own per run (tests/conftest.py)

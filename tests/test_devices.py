@@ -67,3 +67,33 @@ def test_fixed_point_calibration_follows_its_inputs_device(meta_default):
     got = calibrate(panda, data, "geometric").x
     assert got.device.type == "cpu"
     torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-15)
+
+
+def test_campaign_design_and_simulation_follow_their_inputs_device(chain, meta_default):
+    """A campaign (no input tensors: its plan and draws are made on the CPU), pose design and simulation on CPU
+    inputs give with the meta default device what they give without."""
+    from torchcal.campaign import CampaignConfig, run_campaign
+    from torchcal.design import select_poses
+    from torchcal.scenario import load_scenario
+    from torchcal.simulate import simulate
+
+    torch.set_default_device(None)
+    scenario = load_scenario()  # an object of its own: the tests' shared scenario keeps its caches untouched
+    cand = random_joint_configurations(chain, 200, torch.Generator().manual_seed(0))
+    test_q = random_joint_configurations(chain, 40, torch.Generator().manual_seed(1))
+    truth = scenario.true_error_vector(chain)
+    js = torch.full((6,), 1e-4, dtype=torch.float64)
+    config = CampaignConfig(trials=2, n_points=32)
+    cases = {
+        "campaign": lambda: torch.tensor(run_campaign(scenario, config).frame.value_mm.to_numpy(), device="cpu"),
+        "design d": lambda: torch.tensor(select_poses(chain, cand, 16, criterion="d").indices, device="cpu"),
+        "design test": lambda: torch.tensor(select_poses(chain, cand, 16, criterion="test", test_q=test_q).indices,
+                                            device="cpu"),
+        "simulate": lambda: simulate(chain, cand[:30], truth, joint_std=js, trials=3),
+    }
+    expected = {name: fn() for name, fn in cases.items()}
+    torch.set_default_device("meta")
+    for name, fn in cases.items():
+        got = fn()
+        assert got.device.type == "cpu", name
+        torch.testing.assert_close(got, expected[name], rtol=1e-12, atol=1e-15, msg=name)

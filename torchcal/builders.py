@@ -241,9 +241,9 @@ def urdf_chain(urdf: str | Path, tip: str, *, base: str | None = None, tool: Seq
 def _origin_of(chain: Chain, link: Link, errors: torch.Tensor):
     """The corrected URDF origin of a link built by :func:`urdf_chain`: every elementary of the link
     at joint value zero, errors folded in (a joint offset becomes a turn about the joint axis)."""
-    R, p = kernels.identity(torch.Size(), torch.float64, None)
+    R, p = kernels.identity(torch.Size(), torch.float64, errors.device)
     for el in link.elementaries:
-        v = torch.tensor(el.nominal, dtype=torch.float64)
+        v = torch.tensor(el.nominal, dtype=torch.float64, device=errors.device)
         if el.error is not None:
             v = v + errors[chain.error_names.index(el.error)]
         R, p = kernels.apply(R, p, el, v)
@@ -251,7 +251,7 @@ def _origin_of(chain: Chain, link: Link, errors: torch.Tensor):
 
 
 def _as4(R, p):
-    T = torch.eye(4, dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64, device=R.device)
     T[:3, :3], T[:3, 3] = R, p
     return T
 
@@ -371,7 +371,7 @@ def export_urdf(model, errors: torch.Tensor) -> CalibratedURDF:
     if markers is not None:
         tool_links = []
         for k, p in enumerate(markers):
-            T = torch.eye(4, dtype=torch.float64)
+            T = torch.eye(4, dtype=torch.float64, device="cpu")
             T[:3, 3] = p
             tool_links.append(_add_fixed(root, taken_links, taken_joints, tip, f"{tip}_marker{k + 1}", T))
         tool_links = tuple(tool_links)

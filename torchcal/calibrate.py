@@ -530,8 +530,9 @@ def _choose_regularization(m, params, q, meas, data, validation, folds, seed, ma
     ctx = data_context(m, data)
     if validation is not None:
         qv = joint_readings(m.chain, validation)
+        weights = torch.tensor(grid, dtype=q.dtype, device=q.device)
         fit = identify(m, q.expand(G, *q.shape), meas.expand((G,) + meas.shape), params, scaling="jac",
-                       prior_weight=torch.tensor(grid, dtype=q.dtype, device=q.device), max_iter=max_iter, context=ctx, errors0=x0,
+                       prior_weight=weights, max_iter=max_iter, context=ctx, errors0=x0,
                        noise_tol=noise_tol)
         cv_ctx = data_context(m, validation)
         mv = measured_tensor(validation)

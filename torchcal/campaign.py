@@ -167,24 +167,26 @@ def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, 
     ``{region: (T, n_e, nj)}`` rad, and the true errors ``(T, n_params)`` SI (the scenario's, or
     drawn per trial)."""
     T, n, r, nj = len(seeds), plan.n, config.repeats, chain.n_joints
-    dq_meas = torch.empty(T, r, n, nj, dtype=torch.float64)
-    noise = torch.empty(T, r, n, 3, dtype=torch.float64)
-    dq_eval = {k: torch.empty(T, p.n, nj, dtype=torch.float64) for k, p in eval_plans.items()}
-    truth = scenario.true_error_vector(chain).expand(T, -1).clone()
-    kinds = torch.tensor(chain.param_is_rotation)
+    cpu = torch.device("cpu")  # drawn where the generators are, moved to the plan's device by the caller
+    dq_meas = torch.empty(T, r, n, nj, dtype=torch.float64, device=cpu)
+    noise = torch.empty(T, r, n, 3, dtype=torch.float64, device=cpu)
+    dq_eval = {k: torch.empty(T, p.n, nj, dtype=torch.float64, device=cpu) for k, p in eval_plans.items()}
+    truth = scenario.true_error_vector(chain).to(cpu).expand(T, -1).clone()
+    kinds = torch.tensor(chain.param_is_rotation, device=cpu)
+    joint_std = joint_std.to(cpu)
     draw = config.true_error_std if config.true_errors == "random" else scenario.true_error_std
     # position data cannot see the tool orientation: its true errors stay zero
     unseen = [i for i, nm in enumerate(chain.error_names) if nm in ("dgt", "dbt", "dat", "tool.yaw", "tool.pitch",
                                                                      "tool.roll")]
     for t, sd in enumerate(seeds):
         g = torch.Generator().manual_seed(sd)
-        dq_meas[t] = torch.randn(r, n, nj, generator=g, dtype=torch.float64) * joint_std
-        noise[t] = torch.randn(r, n, 3, generator=g, dtype=torch.float64) * sigma
+        dq_meas[t] = torch.randn(r, n, nj, generator=g, dtype=torch.float64, device=cpu) * joint_std
+        noise[t] = torch.randn(r, n, 3, generator=g, dtype=torch.float64, device=cpu) * sigma
         for k in eval_plans:
-            dq_eval[k][t] = torch.randn(eval_plans[k].n, nj, generator=g, dtype=torch.float64) * joint_std
+            dq_eval[k][t] = torch.randn(eval_plans[k].n, nj, generator=g, dtype=torch.float64, device=cpu) * joint_std
         if draw is not None:
             std = torch.where(kinds, draw["angle"], draw["length"])
-            truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64) * std
+            truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64, device=cpu) * std
             truth[t, unseen] = 0.0
     return dq_meas, noise, dq_eval, truth
 
@@ -250,14 +252,15 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
         if bad:
             raise ValueError(f"models {bad} use tool parameters, which flange data cannot identify; use 24")
     K, T, P = len(config.models), config.trials, len(base)
-    masks = torch.tensor([[p in model_params[s] for p in base] for s in config.models])
+    masks = torch.tensor([[p in model_params[s] for p in base] for s in config.models], device=plan.q.device)
     cond_plan = {}
     for k, s in enumerate(config.models):
         sv = torch.linalg.svdvals((J_plan * scale_all)[:, masks[k]])
         cond_plan[s] = float(sv[0] / sv[-1])
 
     t0 = time.perf_counter()
-    joint_std = torch.tensor(config.joint_noise_std or scenario.joint_noise_std, dtype=torch.float64)
+    joint_std = torch.tensor(config.joint_noise_std or scenario.joint_noise_std, dtype=torch.float64,
+                             device=plan.q.device)
     R = scenario.repeatability if config.repeatability is None else config.repeatability
     key = config.simulation_key(scenario)
     seeds = [derive_seed(key, t) for t in range(T)]
@@ -319,10 +322,10 @@ def _prediction(chain, config, plan, eval_plans, base, masks, J, est, truth, joi
         cov = predicted_covariance(Jf, C)
         ok = status[:, k] > 0
         x = est[ok, k][:, [idx_base[i] for i in free]]
-        obs_sd = x.std(0, unbiased=True) if x.shape[0] > 1 else torch.full((len(free),), float("nan"))
+        obs_sd = x.std(0, unbiased=True) if x.shape[0] > 1 else J.new_full((len(free),), float("nan"))
         true_free = e_true[[idx_base[i] for i in free]]
-        e_out = e_true[[idx_base[i] for i in out]] if out else torch.zeros(0, dtype=J.dtype)
-        shift = torch.linalg.solve(Jf.T @ Jf, Jf.T @ (J[:, out] @ e_out)) if out else torch.zeros(len(free), dtype=J.dtype)
+        e_out = e_true[[idx_base[i] for i in out]] if out else J.new_zeros(0)
+        shift = torch.linalg.solve(Jf.T @ Jf, Jf.T @ (J[:, out] @ e_out)) if out else J.new_zeros(len(free))
         for j, i in enumerate(free):
             rows.append({"model": spec, "kind": "param_sd", "name": base[i], "eval_region": "",
                          "predicted": float(cov[j, j].sqrt()), "observed": float(obs_sd[j]),
@@ -332,7 +335,7 @@ def _prediction(chain, config, plan, eval_plans, base, masks, J, est, truth, joi
             Je, Ce = at_eval[region]
             # model-structure error at the evaluation points: what the kept columns cannot absorb
             bias = (Je[..., free] @ shift - (Je[..., out] @ e_out if out else 0.0)) if out else \
-                torch.zeros(ep.n, 3, dtype=J.dtype)
+                J.new_zeros(ep.n, 3)
             pred_rms = predicted_errors(Je[..., free], cov, bias, Ce).pow(2).mean().sqrt() * 1e3
             obs_rms = evals[region][ok, k].pow(2).mean().sqrt() if bool(ok.any()) else float("nan")
             rows.append({"model": spec, "kind": "rms_mm", "name": "after_rms", "eval_region": region,

@@ -1423,9 +1423,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--only", action="append", help="experiment names (repeatable or comma list)")
     p.add_argument("--trials", type=int, default=None, help="trials per condition (overrides the mode)")
     p.add_argument("--out", default="results")
-    p.add_argument("--n-jobs", dest="n_jobs", type=int, default=-1,
-                   help="worker processes for the conditions of every experiment (default -1: one per core, "
-                        "one torch thread each; 1: in this process)")
+    p.add_argument("--n-jobs", dest="n_jobs", type=int, default=1,
+                   help="worker processes for the conditions of every experiment (-1: one per core, one torch "
+                        "thread each, what `make run` uses; default 1: in this process)")
     p.add_argument("--backend", choices=("loky", "dask"), default="loky")
     p.add_argument("--scheduler", help="Dask scheduler address (with --backend dask)")
     p.add_argument("--force", action="store_true", help="recompute cached experiments")

@@ -146,8 +146,8 @@ def _logdet_small(M: torch.Tensor) -> torch.Tensor:
     the batch (much faster than batched LAPACK for r <= ~12); ``-inf`` where a pivot is not > 0."""
     M = M.clone()
     r = M.shape[-1]
-    prod = torch.ones(M.shape[:-2], dtype=M.dtype)  # product of the pivots (r small: no overflow), one log
-    ok = torch.ones(M.shape[:-2], dtype=torch.bool)
+    prod = M.new_ones(M.shape[:-2])  # product of the pivots (r small: no overflow), one log
+    ok = torch.ones(M.shape[:-2], dtype=torch.bool, device=M.device)
     for j in range(r):
         d = M[..., j, j]
         ok &= d > 0
@@ -211,7 +211,7 @@ def criterion_values(A: torch.Tensor, m: int, criterion: str, G: torch.Tensor | 
 def _info(Js: torch.Tensor, idx, ridge: float) -> torch.Tensor:
     B = Js[list(idx)]
     P = Js.shape[-1]
-    return torch.einsum("nrp,nrq->pq", B, B) + ridge * torch.eye(P, dtype=Js.dtype)
+    return torch.einsum("nrp,nrq->pq", B, B) + ridge * torch.eye(P, dtype=Js.dtype, device=Js.device)
 
 
 def _argmax(v: torch.Tensor) -> int:
@@ -227,8 +227,8 @@ def _d_gains(A: torch.Tensor, Js: torch.Tensor, chunk: int) -> torch.Tensor:
     """``log det(A + J_c^T J_c) - log det A`` for every candidate ``c``, ``(N,)``."""
     N, r, P = Js.shape
     L = torch.linalg.cholesky(A)
-    out = torch.empty(N, dtype=Js.dtype)
-    eye = torch.eye(r, dtype=Js.dtype)
+    out = torch.empty(N, dtype=Js.dtype, device=Js.device)
+    eye = torch.eye(r, dtype=Js.dtype, device=Js.device)
     for a, b in _chunks(N, chunk):
         Y = torch.linalg.solve_triangular(L, Js[a:b].reshape(-1, P).T, upper=False).T.reshape(b - a, r, P)
         out[a:b] = _logdet_small(eye + (Y[:, :, None, :] * Y[:, None, :, :]).sum(-1))
@@ -237,7 +237,7 @@ def _d_gains(A: torch.Tensor, Js: torch.Tensor, chunk: int) -> torch.Tensor:
 
 def _generic_add(A: torch.Tensor, m: int, Js: torch.Tensor, cand: torch.Tensor, criterion: str, G, chunk: int):
     JtJ = Js.mT @ Js  # (N, P, P)
-    out = torch.empty(len(cand), dtype=Js.dtype)
+    out = torch.empty(len(cand), dtype=Js.dtype, device=Js.device)
     for a, b in _chunks(len(cand), chunk):
         out[a:b] = criterion_values(A + JtJ[cand[a:b]], m + 1, criterion, G)
     return out
@@ -249,7 +249,7 @@ def _greedy(Js, k, criterion, G, ridge, chunk, start=()):
     A = _info(Js, sel, ridge)
     hist = []
     while len(sel) < k:
-        free = torch.ones(N, dtype=torch.bool)
+        free = torch.ones(N, dtype=torch.bool, device=Js.device)
         free[sel] = False
         if criterion in ("d", "o1"):
             g = _d_gains(A, Js, chunk)
@@ -271,14 +271,14 @@ def _d_swaps(A: torch.Tensor, Js: torch.Tensor, sel: list[int], chunk: int) -> t
     N, r, P = Js.shape
     L = torch.linalg.cholesky(A)
     Y = torch.linalg.solve_triangular(L, Js.reshape(-1, P).T, upper=False).T.reshape(N, r, P)  # rows of L^-1 J^T
-    eye = torch.eye(r, dtype=Js.dtype)
+    eye = torch.eye(r, dtype=Js.dtype, device=Js.device)
     Yi = Y[sel]  # (K, r, P)
     Mi = eye - (Yi[:, :, None, :] * Yi[:, None, :, :]).sum(-1)  # I - Y_i^T Y_i  (K, r, r)
     rm = _logdet_small(Mi)  # log det(A_-i) - log det A
     R = torch.linalg.cholesky(torch.linalg.inv(Mi))  # Minv = R R^T
     Z = (R.mT @ Yi).reshape(-1, P)  # (K r, P): rows of (Y_i R)^T
     K = len(sel)
-    out = torch.empty(K, N, dtype=Js.dtype)
+    out = torch.empty(K, N, dtype=Js.dtype, device=Js.device)
     cc_all = eye + (Y[:, :, None, :] * Y[:, None, :, :]).sum(-1)  # (N, r, r)
     step = max(1, chunk // max(1, K))
     for a, b in _chunks(N, step):
@@ -296,7 +296,7 @@ def _exchange(Js, sel, criterion, G, ridge, chunk, rounds, pool):
     n_swaps = 0
     JtJ = Js.mT @ Js if criterion not in ("d", "o1") else None
     while n_swaps < rounds:
-        free = torch.ones(N, dtype=torch.bool)
+        free = torch.ones(N, dtype=torch.bool, device=Js.device)
         free[sel] = False
         if criterion in ("d", "o1"):
             g = _d_swaps(A, Js, sel, chunk)
@@ -313,10 +313,10 @@ def _exchange(Js, sel, criterion, G, ridge, chunk, rounds, pool):
                 order = torch.argsort(-add, stable=True)[:pool]
                 cand = cand[torch.sort(order).values]
             K, M = len(sel), len(cand)
-            pairs = torch.empty(K * M, dtype=Js.dtype)
-            ii = torch.arange(K).repeat_interleave(M)
+            pairs = torch.empty(K * M, dtype=Js.dtype, device=Js.device)
+            ii = torch.arange(K, device=Js.device).repeat_interleave(M)
             cc = cand.repeat(K)
-            selt = torch.tensor(sel)
+            selt = torch.tensor(sel, device=Js.device)
             for a, b in _chunks(K * M, chunk):
                 pairs[a:b] = criterion_values(A - JtJ[selt[ii[a:b]]] + JtJ[cc[a:b]], len(sel), criterion, G)
             j = _argmax(pairs)
@@ -340,7 +340,8 @@ def _exchange(Js, sel, criterion, G, ridge, chunk, rounds, pool):
 def _random_baseline(Js, k, criterion, G, ridge, seed, n_random):
     N = Js.shape[0]
     g = torch.Generator().manual_seed(seed)
-    A = torch.stack([_info(Js, torch.randperm(N, generator=g)[:k].tolist(), ridge) for _ in range(n_random)])
+    draws = [torch.randperm(N, generator=g, device=g.device)[:k].tolist() for _ in range(n_random)]
+    A = torch.stack([_info(Js, idx, ridge) for idx in draws])
     v = criterion_values(A, k, criterion, G)
     v = v[torch.isfinite(v)]
     if v.numel() == 0:
@@ -389,6 +390,11 @@ def select_from_blocks(Js: torch.Tensor, k: int, *, criterion: str = "d", test_b
                   ridge=ridge, greedy_value=ghist[-1], n_exchanges=n_sw, seconds=time.perf_counter() - t0)
 
 
+def _as_readings(q) -> torch.Tensor:
+    """Joint readings as float64 where they are (a list or array: on the CPU)."""
+    return q.to(torch.float64) if isinstance(q, torch.Tensor) else torch.as_tensor(q, dtype=torch.float64, device="cpu")
+
+
 def select_poses(model, candidates_q, k: int, *, criterion: str = "d", params: Sequence[str] | None = None,
                  test_q: torch.Tensor | None = None, seed: int = 0, exchange: bool = True,
                  max_exchange_rounds: int = 200, chunk: int = 4096, pool: int | None = 64,
@@ -415,13 +421,13 @@ def select_poses(model, candidates_q, k: int, *, criterion: str = "d", params: S
     m = as_model(model)
     if isinstance(candidates_q, Measurements):
         candidates_q = joint_readings(m.chain, candidates_q)
-    q = torch.as_tensor(candidates_q, dtype=torch.float64)
+    q = _as_readings(candidates_q)
     if q.ndim != 2 or q.shape[1] != m.n_joints:
         raise ValueError(f"candidates must have shape (N, {m.n_joints}), got {tuple(q.shape)}")
     Js, params, scale = design_blocks(m, q, params)
     Tb = None
     if criterion == "test":
-        Tb = Js if test_q is None else design_blocks(m, torch.as_tensor(test_q, dtype=torch.float64), params,
+        Tb = Js if test_q is None else design_blocks(m, _as_readings(test_q), params,
                                                    scale=scale)[0]
         Tb = position_rows(m, Tb)
     d = select_from_blocks(Js, k, criterion=criterion, test_blocks=Tb, params=params, seed=seed, exchange=exchange,
@@ -433,9 +439,9 @@ def select_poses(model, candidates_q, k: int, *, criterion: str = "d", params: S
 # candidates
 # ----------------------------------------------------------------------------------------------
 def _box_points_inside(box, n, g):
-    lo = torch.tensor(box.lo, dtype=torch.float64)
-    hi = torch.tensor(box.hi, dtype=torch.float64)
-    return lo + (hi - lo) * torch.rand(n, 3, generator=g, dtype=torch.float64)
+    lo = torch.tensor(box.lo, dtype=torch.float64, device=g.device)
+    hi = torch.tensor(box.hi, dtype=torch.float64, device=g.device)
+    return lo + (hi - lo) * torch.rand(n, 3, generator=g, dtype=torch.float64, device=g.device)
 
 
 def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = False,
@@ -468,7 +474,8 @@ def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = Fa
             q = q[found]
         else:
             try:
-                q = plan_poses_generic(chain, pts, seed=int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
+                seed_k = int(torch.randint(0, 2**31 - 1, (1,), generator=g, device=g.device))
+                q = plan_poses_generic(chain, pts, seed=seed_k)
             except UnreachableError:
                 keep = []
                 for i in range(m):  # slow path: keep what one point at a time reaches
@@ -476,7 +483,7 @@ def draw_candidates(chain, n: int, seed: int = 0, box=None, *, inside: bool = Fa
                         keep.append(plan_poses_generic(chain, pts[i:i + 1], seed=seed + i))
                     except UnreachableError:
                         pass
-                q = torch.cat(keep) if keep else torch.zeros(0, chain.n_joints, dtype=torch.float64)
+                q = torch.cat(keep) if keep else torch.zeros(0, chain.n_joints, dtype=torch.float64, device="cpu")
         out.append(q[:need])
         have += min(need, q.shape[0])
     if have < n:

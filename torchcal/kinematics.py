@@ -67,7 +67,7 @@ def elementary(kind: str, value: torch.Tensor | float) -> torch.Tensor:
         Tensor of shape ``(..., 4, 4)``.
     """
     check_choice("kind", kind, KINDS)
-    v = torch.as_tensor(value, dtype=torch.float64) if not isinstance(value, torch.Tensor) else value
+    v = torch.as_tensor(value, dtype=torch.float64, device="cpu") if not isinstance(value, torch.Tensor) else value
     check_floating("value", v)
     axis = _AXIS[kind[1]]
     T = torch.zeros(v.shape + (4, 4), dtype=v.dtype, device=v.device)
@@ -256,12 +256,12 @@ class Chain:
         """Joint limits as a tensor of shape ``(n_joints, 2)``, rad."""
         if self.joint_limits is None:
             raise ValueError(f"Chain {self.name!r} has no joint limits")
-        return torch.tensor(self.joint_limits, dtype=dtype, device=device)
+        return torch.tensor(self.joint_limits, dtype=dtype, device="cpu" if device is None else device)
 
     def errors_from_dict(self, values: dict[str, float], dtype=torch.float64, device=None) -> torch.Tensor:
         """Error vector ``(n_params,)`` from a ``{name: value}`` mapping (SI); missing names are 0."""
         self.param_index(list(values))
-        e = torch.zeros(self.n_params, dtype=dtype, device=device)
+        e = torch.zeros(self.n_params, dtype=dtype, device="cpu" if device is None else device)
         for k, v in values.items():
             e[self.error_names.index(k)] = float(v)
         return e

@@ -204,7 +204,8 @@ def linearize(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, meas: t
     R = model.setup.rows_per_sample
     r = 1e3 * model.residual(qb, x, mb).reshape(B, N, R)
     if kind == "cartesian":
-        Ri = torch.eye(3, dtype=q.dtype, device=q.device) if model.setup.instrument is None else model.setup.instrument[:3, :3].to(q.dtype)
+        eye = torch.eye(3, dtype=q.dtype, device=q.device)
+        Ri = eye if model.setup.instrument is None else model.setup.instrument[:3, :3].to(q.dtype)
         A = torch.zeros(R, 3, dtype=q.dtype, device=q.device)
         K = 1 if model.kind == "pose" else R // 3
         for k in range(K):
@@ -367,9 +368,10 @@ def _net_candidates(chain, m, q, meas, errors, W, nets, *, seed, steps, restarts
         rows = train_rows[fold]
         take = lambda t: t.gather(1, rows.reshape(rows.shape + (1,) * (t.ndim - 2)).expand(rows.shape + t.shape[2:]))
         net0 = init_mlp(X.shape[-1], hidden, O, [_net_seed(seed, hidden, s) for *_, s in members], device=q.device)
-        problem = torch.tensor([i // restarts for i in range(len(members))], device=q.device)  # members differing only in restart
-        trained = train_linearised(take(X[fold]), take(A_all), take(r_all), torch.ones(rows.shape, dtype=q.dtype, device=q.device),
-                                   net0, torch.tensor([wd for _, wd, _, _ in members], dtype=q.dtype, device=q.device), steps=steps,
+        problem = torch.tensor([i // restarts for i in range(len(members))], device=q.device)  # differing in start only
+        decay = q.new_tensor([wd for _, wd, _, _ in members])
+        trained = train_linearised(take(X[fold]), take(A_all), take(r_all), q.new_ones(rows.shape), net0, decay,
+                                   steps=steps,
                                    groups=problem, race=race if restarts > 1 else None)
         with torch.no_grad():
             res = r_all + (A_all @ trained.net(X[fold])[..., None])[..., 0]
@@ -443,8 +445,8 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
         else:  # later rounds continue from the previous round's network
             start_net, G = net, 1
         trained = train_linearised(X.expand(G, *X.shape[1:]), A.expand(G, *A.shape[1:]), r.expand(G, *r.shape[1:]),
-                                   w.expand(G, -1), start_net, torch.full((G,), wd, dtype=q.dtype, device=q.device), steps=steps,
-                                   groups=torch.zeros(G, dtype=torch.long, device=q.device), race=race if G > 1 else None)
+                                   w.expand(G, -1), start_net, q.new_full((G,), wd), steps=steps,
+                                   groups=q.new_zeros(G, dtype=torch.long), race=race if G > 1 else None)
         net = trained.net.select(torch.nonzero(trained.survived)[0])
         Wm, bm = net.member(0)
         net_term = cls(chain, Wm, bm, mu, sd, OUT_SCALE[kind], lo=X[0].amin(0), hi=X[0].amax(0), trig_joints=trig,
@@ -506,8 +508,8 @@ class ResidualMLP:
         if idx.numel() == 0:
             return self
         A = torch.eye(3, dtype=q.dtype, device=q.device) * (1e3 * self.out_scale)  # mm per unit output
-        trained = train_linearised(self.features(q[idx]), A, -1e3 * target[idx], torch.ones(q[idx].shape[:2], dtype=q.dtype, device=q.device),
-                                   self.net.select(idx), torch.full((idx.numel(),), weight_decay, dtype=q.dtype, device=q.device),
+        trained = train_linearised(self.features(q[idx]), A, -1e3 * target[idx], q.new_ones(q[idx].shape[:2]),
+                                   self.net.select(idx), q.new_full((idx.numel(),), weight_decay),
                                    steps=steps, lr=lr)
         weights = [w.clone() for w in self.net.weights]
         biases = [b.clone() for b in self.net.biases]

@@ -290,7 +290,7 @@ class CalibrationModel:
         if self.kind == "pose":
             R, p = kernels.compose(self.wrapped, qa, es)
             out = torch.cat([torch.cat([R, p[..., None]], -1),
-                             torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype, device=q.device).expand(R.shape[:-2] + (1, 4))], -2)
+                             q.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(R.shape[:-2] + (1, 4))], -2)
         elif self.kind == "markers":
             out = kernels.tcp(self.wrapped, qa[:, :, None, :], es)
         else:

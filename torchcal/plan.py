@@ -112,12 +112,12 @@ def box_surface_points(box: Box, m: int, layers: int = 4, dtype=torch.float64) -
                 pts.append((x1 - (s - w - d), y1, z))
             else:
                 pts.append((x0, y1 - (s - 2 * w - d), z))
-    return torch.tensor(pts, dtype=dtype)
+    return torch.tensor(pts, dtype=dtype, device="cpu")
 
 
 def draw_wrist_angles(n: int, generator: torch.Generator | None = None, dtype=torch.float64) -> torch.Tensor:
     """Wrist angles ``(q4, q5, q6)`` of the pose policy, rad, ``(n, 3)``."""
-    u = torch.rand(n, 4, generator=generator, dtype=dtype)
+    u = torch.rand(n, 4, generator=generator, dtype=dtype, device=generator.device if generator is not None else "cpu")
     q4 = -90 + 180 * u[:, 0]
     q5 = (20 + 70 * u[:, 1]) * torch.where(u[:, 2] < 0.5, -1.0, 1.0).to(dtype)
     q6 = -180 + 360 * u[:, 3]
@@ -394,7 +394,7 @@ def _seed_starts(pts: torch.Tensor, wrist: torch.Tensor):
     d = 0.149  # lateral offset of the arm plane: a first guess for q1 only
     r_xy = pts[:, :2].norm(dim=-1).clamp_min(1e-9)
     q1 = torch.atan2(pts[:, 1], pts[:, 0]) - torch.acos((d / r_xy).clamp(-1, 1))
-    arm = torch.deg2rad(torch.tensor(_SEEDS_DEG, dtype=torch.float64))  # (S, 2)
+    arm = torch.deg2rad(torch.tensor(_SEEDS_DEG, dtype=torch.float64, device=pts.device))  # (S, 2)
     q0 = torch.cat([q1.expand(S, m)[..., None], arm[:, None, :].expand(S, m, 2), wrist.expand(S, m, 3)], -1)
     return q0.reshape(S * m, -1), pts.expand(S, m, 3).reshape(-1, 3)
 
@@ -428,7 +428,7 @@ def _seed_schedule(runs: _SeedRuns, ok: torch.Tensor) -> list:
     """The loop of :func:`_pick` with validity ``ok (S, n)`` assumed: per seed ``(rows still unsolved,
     the step their batch stops at)``, until every row is solved or the seeds run out."""
     S, m = ok.shape
-    found = torch.zeros(m, dtype=torch.bool)
+    found = torch.zeros(m, dtype=torch.bool, device=ok.device)
     out = []
     for s in range(S):
         todo = (~found).nonzero()[:, 0]
@@ -471,9 +471,10 @@ def _pick(chain: Chain, runs: _SeedRuns):
     where the schedule guessed wrong.
     """
     S, m = runs.ok_end.shape
-    best = torch.full((m, chain.n_joints), float("nan"), dtype=torch.float64)
-    found = torch.zeros(m, dtype=torch.bool)
-    which = torch.full((m,), -1, dtype=torch.long)
+    dev = runs.ok_end.device
+    best = torch.full((m, chain.n_joints), float("nan"), dtype=torch.float64, device=dev)
+    found = torch.zeros(m, dtype=torch.bool, device=dev)
+    which = torch.full((m,), -1, dtype=torch.long, device=dev)
     last = runs.qs.shape[0] - 1
     schedule = _seed_schedule(runs, runs.ok_end)
     checked = _validate_schedule(chain, runs, schedule)
@@ -561,7 +562,7 @@ def _policy_rounds(chain: Chain, pts: torch.Tensor, seed: int, max_redraws: int)
     g = torch.Generator().manual_seed(seed)
     wrist = draw_wrist_angles(m, g)
     q, found, which = _pick(chain, (yield pts, wrist))
-    redraws = torch.zeros(m, dtype=torch.long)
+    redraws = torch.zeros(m, dtype=torch.long, device=pts.device)
     runs, index = None, {}
     pos = 0  # rows of the stream drawn by the redraws so far
     for r in range(max_redraws):
@@ -747,7 +748,8 @@ def plan_poses_generic(chain: Chain, targets: torch.Tensor, *, seed: int = 0, re
     m = targets.shape[0]
     lim = chain.limits_tensor()
     g = torch.Generator().manual_seed(seed)
-    q0 = lim[:, 0] + (lim[:, 1] - lim[:, 0]) * torch.rand(restarts, m, chain.n_joints, generator=g, dtype=torch.float64)
+    q0 = lim[:, 0] + (lim[:, 1] - lim[:, 0]) * torch.rand(restarts, m, chain.n_joints, generator=g, dtype=torch.float64,
+                                                          device=g.device)
     q0 = 0.5 * (lim[:, 0] + lim[:, 1]) + 0.8 * (q0 - 0.5 * (lim[:, 0] + lim[:, 1]))  # start away from the limits
     flat = q0.reshape(-1, chain.n_joints)
     tgt = targets.expand(restarts, m, 3).reshape(-1, 3)
@@ -755,12 +757,12 @@ def plan_poses_generic(chain: Chain, targets: torch.Tensor, *, seed: int = 0, re
         q, res = solve_position_ik(chain, tgt, flat, joints=range(chain.n_joints), iters=iters, damping=1e-6)
     inside = ((q >= lim[:, 0]) & (q <= lim[:, 1])).all(-1)
     ok = ((res < 1e-9) & inside).reshape(restarts, m)
-    first = torch.where(ok.any(0), ok.to(torch.int8).argmax(0), torch.zeros(m, dtype=torch.long))
+    first = torch.where(ok.any(0), ok.to(torch.int8).argmax(0), torch.zeros(m, dtype=torch.long, device=ok.device))
     if not bool(ok.any(0).all()):
         bad, where = _unreached(targets, ~ok.any(0))
         raise UnreachableError(f"{len(bad)} of {m} points cannot be reached inside the joint limits from {restarts} "
                                f"starts: {where}")
-    return q.reshape(restarts, m, -1)[first, torch.arange(m)]
+    return q.reshape(restarts, m, -1)[first, torch.arange(m, device=q.device)]
 
 
 __all__.append("plan_poses_generic")

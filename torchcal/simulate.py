@@ -76,7 +76,7 @@ def noise_covariance(chain: Chain, q: torch.Tensor, joint_std: torch.Tensor, rep
     """Per-point covariance of an averaged measurement at the nominal model, m^2, ``(n, 3, 3)``."""
     Jq = joint_jacobian(chain, q)
     C = Jq @ torch.diag_embed(joint_std**2).expand(q.shape[0], -1, -1) @ Jq.transpose(-1, -2)
-    C = C + instrument_sigma(repeatability) ** 2 * torch.eye(3, dtype=q.dtype)
+    C = C + instrument_sigma(repeatability) ** 2 * torch.eye(3, dtype=q.dtype, device=q.device)
     return C / repeats
 
 
@@ -131,8 +131,8 @@ def simulate(model, q: torch.Tensor, truth: torch.Tensor, *, joint_std, repeatab
     K = m.setup.n_markers
     dq, noise = [], []
     for g in trial_generators(seed, T, "simulate"):  # drawn on the CPU, one generator per trial
-        dq.append(torch.randn(repeats, N, n, generator=g, dtype=q.dtype).to(q.device) * js)
-        noise.append(torch.randn(repeats, N, K, 3, generator=g, dtype=q.dtype).to(q.device) * sigma)
+        dq.append(torch.randn(repeats, N, n, generator=g, dtype=q.dtype, device=g.device).to(q.device) * js)
+        noise.append(torch.randn(repeats, N, K, 3, generator=g, dtype=q.dtype, device=g.device).to(q.device) * sigma)
     return measure(m, q, truth, torch.stack(dq), torch.stack(noise))
 
 
