@@ -5,7 +5,6 @@ inputs would land on ``meta`` and fail, or mix devices."""
 
 from pathlib import Path
 
-import pytest
 import torch
 
 import torchcal as tc
@@ -18,12 +17,16 @@ from torchcal.readers.mukca import read_mukca, select_placements
 REAL = Path(__file__).resolve().parents[1] / "data" / "real"
 
 
-@pytest.fixture()
-def meta_default():
-    """Run the body with ``torch.set_default_device("meta")``, restored after."""
+def _agree_on_the_meta_default(cases: dict) -> None:
+    """Each of ``cases`` (name -> a call returning a tensor) gives on CPU inputs, with the default device set to
+    ``meta``, what it gave with the default device left alone (restored after)."""
+    expected = {name: fn() for name, fn in cases.items()}
     torch.set_default_device("meta")
     try:
-        yield
+        for name, fn in cases.items():
+            got = fn()
+            assert got.device.type == "cpu", name
+            torch.testing.assert_close(got, expected[name], rtol=1e-12, atol=1e-15, msg=name)
     finally:
         torch.set_default_device(None)
 
@@ -47,29 +50,17 @@ def _cases(chain, ur10, tiago):
     return cases
 
 
-def test_identify_and_calibrate_follow_their_inputs_device(chain, ur10, tiago, meta_default):
-    torch.set_default_device(None)
-    cases = _cases(chain, ur10, tiago)
-    expected = {name: fn() for name, fn in cases.items()}
-    torch.set_default_device("meta")
-    for name, fn in cases.items():
-        got = fn()
-        assert got.device.type == "cpu", name
-        torch.testing.assert_close(got, expected[name], rtol=1e-12, atol=1e-15, msg=name)
+def test_identify_and_calibrate_follow_their_inputs_device(chain, ur10, tiago):
+    _agree_on_the_meta_default(_cases(chain, ur10, tiago))
 
 
-def test_fixed_point_calibration_follows_its_inputs_device(meta_default):
-    torch.set_default_device(None)
+def test_fixed_point_calibration_follows_its_inputs_device():
     panda = urdf_chain(REAL / "mukca" / "urdf" / "panda.urdf", "ball_link", base="panda_link0")
     data = select_placements(read_mukca(REAL / "mukca" / "data" / "panda_3"), ("frontcenter", "backleft", "backright"))
-    expected = calibrate(panda, data, "geometric").x
-    torch.set_default_device("meta")
-    got = calibrate(panda, data, "geometric").x
-    assert got.device.type == "cpu"
-    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-15)
+    _agree_on_the_meta_default({"calibrate, MUKCa fixed points": lambda: calibrate(panda, data, "geometric").x})
 
 
-def test_campaign_design_and_simulation_follow_their_inputs_device(chain, meta_default):
+def test_campaign_design_and_simulation_follow_their_inputs_device(chain):
     """A campaign (no input tensors: its plan and draws are made on the CPU), pose design and simulation on CPU
     inputs give with the meta default device what they give without."""
     from torchcal.campaign import CampaignConfig, run_campaign
@@ -77,7 +68,6 @@ def test_campaign_design_and_simulation_follow_their_inputs_device(chain, meta_d
     from torchcal.scenario import load_scenario
     from torchcal.simulate import simulate
 
-    torch.set_default_device(None)
     scenario = load_scenario()  # an object of its own: the tests' shared scenario keeps its caches untouched
     cand = random_joint_configurations(chain, 200, torch.Generator().manual_seed(0))
     test_q = random_joint_configurations(chain, 40, torch.Generator().manual_seed(1))
@@ -91,9 +81,4 @@ def test_campaign_design_and_simulation_follow_their_inputs_device(chain, meta_d
                                             device="cpu"),
         "simulate": lambda: simulate(chain, cand[:30], truth, joint_std=js, trials=3),
     }
-    expected = {name: fn() for name, fn in cases.items()}
-    torch.set_default_device("meta")
-    for name, fn in cases.items():
-        got = fn()
-        assert got.device.type == "cpu", name
-        torch.testing.assert_close(got, expected[name], rtol=1e-12, atol=1e-15, msg=name)
+    _agree_on_the_meta_default(cases)
