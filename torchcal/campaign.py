@@ -416,7 +416,7 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
     x_true = model.vector({**dict(zip(chain.error_names, scenario.true_error_vector(chain).tolist())),
                            **(truth if truth is not None else DEFAULT_NONGEOMETRIC)})
     params = puma560_params("position")
-    js = torch.tensor(scenario.joint_noise_std, dtype=torch.float64)
+    js = torch.tensor(scenario.joint_noise_std, dtype=torch.float64, device="cpu")
     sigma = instrument_sigma(scenario.repeatability)
     K, rows = len(NONGEOMETRIC_MODELS), []
     use_terms = torch.tensor([m in ("geometry+physical", "all") for m in NONGEOMETRIC_MODELS]).repeat(trials)
@@ -426,9 +426,9 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
         plan = plan_poses(chain, scenario.measurement_box(meas_region, meas_volume), n,
                           seed=derive_seed(seed, "plan", meas_region, meas_volume, n))
         gens = trial_generators(seed, trials, "nongeometric", n)  # trial t never depends on the trial count
-        dq = torch.stack([torch.randn(n, 6, generator=g, dtype=torch.float64) for g in gens]) * js
-        noise = torch.stack([torch.randn(n, 3, generator=g, dtype=torch.float64) for g in gens]) * sigma
-        dqe = torch.stack([torch.randn(ep.n, 6, generator=g, dtype=torch.float64) for g in gens]) * js
+        dq = torch.stack([torch.randn(n, 6, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * js
+        noise = torch.stack([torch.randn(n, 3, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * sigma
+        dqe = torch.stack([torch.randn(ep.n, 6, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * js
         meas = measure(model, plan.q, x_true.expand(trials, -1), dq[:, None], noise[:, None])  # (T, n, 3)
         t0 = time.perf_counter()
         fit = identify_with_terms(model, plan.q, meas.repeat_interleave(K, 0), params, use_terms=use_terms,

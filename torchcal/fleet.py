@@ -128,7 +128,7 @@ def calibrate_fleet(chain: Chain, data: Sequence[Measurements], model: str = "ge
     params = tuple(n for n in m.names if any(n in r.kept for r in reductions))
     free = torch.tensor([[n in r.kept for n in params] for r in reductions])
     B = len(data)
-    weights, centres, cv = torch.zeros(B, dtype=torch.float64), None, ()
+    weights, centres, cv = torch.zeros(B, dtype=torch.float64, device="cpu"), None, ()
     if prior and B > 1:
         alone = _fit(m, params, free, q_of, data, distance_weight, max_iter, noise_tol).errors
         centres = torch.stack([alone[[c for c in range(B) if c != b]].mean(0) for b in range(B)])
@@ -139,7 +139,8 @@ def calibrate_fleet(chain: Chain, data: Sequence[Measurements], model: str = "ge
             weights[b] = w
             tables.append(t)
         cv = tuple(tables)
-        pw = weights[:, None] * (shape[None] if shape is not None else torch.ones(1, len(params), dtype=torch.float64))
+        ones = torch.ones(1, len(params), dtype=torch.float64, device="cpu")
+        pw = weights[:, None] * (shape[None] if shape is not None else ones)
     else:
         pw = 0.0
     fit = _fit(m, params, free, q_of, data, distance_weight, max_iter, noise_tol, prior_weight=pw, centres=centres)
@@ -192,5 +193,5 @@ def _unit(m, model, params, free, fit, data, q, reduction, weight, distance_weig
     res = residual_report(m, q, x, FixedPoints.of(data, distance_weight=distance_weight, dtype=q.dtype))
     return Calibration(model=m, name=model, params=kept, x=x, sd=_parameter_sd(own, _dof(data, m.setup, len(kept))),
                        reduction=reduction, fit=own, regularization=weight, residuals=res,
-                       weights=torch.ones(len(data), dtype=q.dtype), data=data,
+                       weights=torch.ones(len(data), dtype=q.dtype, device=q.device), data=data,
                        warnings=tuple(fit_warnings(own, m, kept)))

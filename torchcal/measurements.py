@@ -159,7 +159,7 @@ class Measurements:
     def subset(self, index: Sequence[int] | torch.Tensor) -> Measurements:
         """The samples ``index`` (positions 0..N-1, in the given order), rows and source kept; tensors of
         ``meta`` with one row per sample (the IPA file's commanded poses, ``meta["goal"]``) are subset too."""
-        idx = torch.as_tensor(index, dtype=torch.long)
+        idx = torch.as_tensor(index, dtype=torch.long, device=self.q.device)
         if idx.ndim != 1 or (idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= len(self))):
             raise IndexError(f"subset: indices must lie in 0..{len(self) - 1}, got {idx.tolist()[:10]}")
 
@@ -174,7 +174,7 @@ class Measurements:
             pid = self.point_id[idx]
             used = sorted(set(pid.tolist()))
             new = {k: i for i, k in enumerate(used)}
-            fixed = dict(point_id=torch.tensor([new[k] for k in pid.tolist()], dtype=torch.long),
+            fixed = dict(point_id=torch.tensor([new[k] for k in pid.tolist()], dtype=torch.long, device=pid.device),
                          point_labels=tuple(self.point_labels[k] for k in used),
                          distances=tuple((new[i], new[j], d) for i, j, d in self.distances if i in new and j in new))
         return replace(self, q=self.q[idx], points=pick(self.points), poses=pick(self.poses),

@@ -44,7 +44,7 @@ def chain_to_urdf(chain: Chain, errors: torch.Tensor | None = None, *, robot_nam
     ... ``jointN`` (revolute or prismatic) and ``tool_fixed``.
     """
     dt = torch.float64
-    e = torch.zeros(chain.n_params, dtype=dt) if errors is None else errors.detach().to(dt).reshape(-1)
+    e = torch.zeros(chain.n_params, dtype=dt, device="cpu") if errors is None else errors.detach().to(dt).reshape(-1)
     if e.numel() != chain.n_params:
         raise ValueError(f"errors must have {chain.n_params} values, got {e.numel()}")
     name = robot_name or chain.name
@@ -52,7 +52,7 @@ def chain_to_urdf(chain: Chain, errors: torch.Tensor | None = None, *, robot_nam
     R, p = kernels.identity(torch.Size(), dt, None)
     parent, j = base_link, 0
     for el in chain.elementaries:
-        v = torch.tensor(el.nominal, dtype=dt)
+        v = torch.tensor(el.nominal, dtype=dt, device="cpu")
         if el.error is not None:
             v = v + e[chain.error_names.index(el.error)]
         if el.joint is None:

@@ -267,7 +267,7 @@ def euler_xyz_to_matrix(angles: torch.Tensor) -> torch.Tensor:
 
 def poses_from_xyz_euler(xyz: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
     """Homogeneous frames ``(N, 4, 4)`` from origins ``(N, 3)`` m and intrinsic XYZ angles ``(N, 3)`` rad."""
-    T = torch.zeros(xyz.shape[0], 4, 4, dtype=torch.float64)
+    T = torch.zeros(xyz.shape[0], 4, 4, dtype=torch.float64, device="cpu")
     T[:, :3, :3] = euler_xyz_to_matrix(angles)
     T[:, :3, 3] = xyz
     T[:, 3, 3] = 1.0
@@ -371,7 +371,7 @@ def _point_ids(df: pd.DataFrame, path) -> tuple[torch.Tensor, tuple[str, ...]]:
                              "point its tool point sat at")
     labels = tuple(dict.fromkeys(text))
     index = {t: k for k, t in enumerate(labels)}
-    return torch.tensor([index[t] for t in text], dtype=torch.long), labels
+    return torch.tensor([index[t] for t in text], dtype=torch.long, device="cpu"), labels
 
 
 def _read_distances(path, labels: Sequence[str]) -> tuple[tuple[tuple[int, int, float], ...], Path | None]:
@@ -423,7 +423,7 @@ def _write_fixed_points(meas: Measurements, path: Path) -> list[str]:
     used = set(meas.point_id.tolist())
     pairs = [(labels[i], labels[j], d) for i, j, d in meas.distances if i in used and j in used]
     write_table(distances_file(path), _DISTANCE_COLS,
-                torch.tensor([[d / _MM] for _, _, d in pairs], dtype=torch.float64).reshape(-1, 1),
+                torch.tensor([[d / _MM] for _, _, d in pairs], dtype=torch.float64, device="cpu").reshape(-1, 1),
                 text={_DISTANCE_COLS[0]: [a for a, _, _ in pairs], _DISTANCE_COLS[1]: [b for _, b, _ in pairs]})
     return [labels[k] for k in meas.point_id.tolist()]
 
@@ -449,7 +449,7 @@ def read_csv(path: str | Path, joint_names: Sequence[str] | None = None) -> Meas
     taken = set(meas_cols) | {_TEMPERATURE_COL, _ROW_COL}
     joints = _joint_columns(cols, taken, joint_names, path)
     q = numeric_columns(df, [c for _, c, _ in joints], path)
-    scale = torch.tensor([_MM if p else _DEG for _, _, p in joints], dtype=torch.float64)
+    scale = torch.tensor([_MM if p else _DEG for _, _, p in joints], dtype=torch.float64, device="cpu")
     q = q * scale
 
     messages: list[str] = []
@@ -513,11 +513,13 @@ def write_csv(meas: Measurements, path: str | Path, prismatic: Sequence[str] | N
     unknown = [p for p in prismatic if p not in meas.joint_names]
     if unknown:
         raise ValueError(f"write_csv: prismatic joint(s) {unknown} are not among the joints {list(meas.joint_names)}")
+    meas = meas.to(device="cpu")  # a file is written from the CPU
     N = len(meas)
     cols = [_ROW_COL]
-    blocks = [torch.tensor(meas.rows, dtype=torch.float64)[:, None]]
+    blocks = [torch.tensor(meas.rows, dtype=torch.float64, device="cpu")[:, None]]
     cols += [f"{n}_mm" if n in prismatic else f"{n}_deg" for n in meas.joint_names]
-    scale = torch.tensor([1 / _MM if n in prismatic else 1 / _DEG for n in meas.joint_names], dtype=torch.float64)
+    scale = torch.tensor([1 / _MM if n in prismatic else 1 / _DEG for n in meas.joint_names], dtype=torch.float64,
+                         device="cpu")
     blocks.append(meas.q.to(torch.float64) * scale)
     if meas.kind == "markers":
         K = meas.points.shape[1]

@@ -68,7 +68,7 @@ def read_tool_file(path: str | Path) -> torch.Tensor:
         raise ValueError(f"{path}: expected 16 numbers (a 4x4 matrix, mm): {e}") from e
     if len(values) != 16:
         raise ValueError(f"{path}: expected 16 numbers (a 4x4 matrix, mm), found {len(values)}")
-    tool = torch.linalg.inv(torch.tensor(values, dtype=torch.float64).reshape(4, 4))
+    tool = torch.linalg.inv(torch.tensor(values, dtype=torch.float64, device="cpu").reshape(4, 4))
     tool[:3, 3] *= _MM
     return tool
 
@@ -139,7 +139,7 @@ def _goal(meas: Measurements, N: int) -> torch.Tensor | None:
     goal = meas.meta.get("goal")
     if goal is None:
         return None
-    goal = torch.as_tensor(goal, dtype=torch.float64)
+    goal = torch.as_tensor(goal, dtype=torch.float64, device="cpu")
     if goal.shape != (N, 6):
         warnings.warn(f"write_ipa: meta['goal'] has shape {tuple(goal.shape)}, not ({N}, 6) (a subset?); "
                       "leaving the Goal columns out", stacklevel=3)
@@ -169,7 +169,7 @@ def write_ipa(meas: Measurements, path: str | Path) -> Path:
     pos_std = None if meas.point_std is None else meas.point_std[:, 0, :].to(torch.float64) / _MM
     rot_std = None if meas.rotation_std is None else meas.rotation_std.to(torch.float64) / _DEG
     goal = _goal(meas, N)
-    cols, blocks = ["Timestamp"], [torch.zeros(N, 1, dtype=torch.float64)]
+    cols, blocks = ["Timestamp"], [torch.zeros(N, 1, dtype=torch.float64, device="cpu")]
     if goal is not None:
         cols += list(GOAL_COLUMNS)
         blocks.append(goal)

@@ -203,11 +203,11 @@ def read_mukca(path: str | Path, *, distance: float | None = DISTANCE,
     skipped = [str(p) for p in _subfolders(root) if p not in folders] if unit else []
     names = tuple(joint_names) if joint_names is not None else tuple(f"q{j}" for j in range(1, n + 1))
     meta = {"prismatic": (), "unit": unit, "placements": tuple(f.resolve().name for f in folders),
-            "placement": torch.tensor(place, dtype=torch.long), "files": tuple(files),
-            "file_rows": torch.tensor(file_rows, dtype=torch.long).reshape(-1, 2), "distance": distance,
+            "placement": torch.tensor(place, dtype=torch.long, device="cpu"), "files": tuple(files),
+            "file_rows": torch.tensor(file_rows, dtype=torch.long, device="cpu").reshape(-1, 2), "distance": distance,
             "ignored_files": tuple(ignored), "skipped_folders": tuple(skipped)}
-    meas = Measurements(joint_names=names, q=torch.tensor(q, dtype=torch.float64), kind="fixed_point",
-                        point_id=torch.tensor(pid, dtype=torch.long), point_labels=tuple(labels),
+    meas = Measurements(joint_names=names, q=torch.tensor(q, dtype=torch.float64, device="cpu"), kind="fixed_point",
+                        point_id=torch.tensor(pid, dtype=torch.long, device="cpu"), point_labels=tuple(labels),
                         distances=tuple(distances), source=str(path), meta=meta)
     return finish(meas, root, messages, name=lambda i: "{}, row {}".format(*file_row(meas, i)))
 
@@ -233,7 +233,7 @@ def _placement_index(data: Measurements) -> tuple[tuple[str, ...], torch.Tensor]
                          "read_mukca data, or labels '<placement>/<point>'")
     of_point = [t.rpartition("/")[0] for t in data.point_labels]
     names = tuple(dict.fromkeys(of_point))
-    lookup = torch.tensor([names.index(p) for p in of_point], dtype=torch.long)
+    lookup = torch.tensor([names.index(p) for p in of_point], dtype=torch.long, device="cpu")
     return names, lookup[data.point_id]
 
 
@@ -256,7 +256,7 @@ def select_placements(data: Measurements, names: Sequence[str] | str, *, exclude
     unknown = [n for n in names if n not in known]
     if unknown:
         raise ValueError(f"{data.source or 'measurements'}: no placement(s) {unknown}; the data hold {list(known)}")
-    chosen = torch.tensor([known.index(n) for n in names], dtype=torch.long)
+    chosen = torch.tensor([known.index(n) for n in names], dtype=torch.long, device="cpu")
     keep = torch.isin(index, chosen) != exclude
     return data.subset(keep.nonzero()[:, 0])
 
