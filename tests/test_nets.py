@@ -1,8 +1,6 @@
 """torchcal.nets: the hand-written backpropagation against autograd, padding and batch independence,
 early stopping and raced restarts."""
 
-import math
-
 import pytest
 import torch
 
