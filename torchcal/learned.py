@@ -24,7 +24,9 @@ Selection (:func:`select`), on the training data only, ``folds``-fold cross-vali
 :func:`torchcal.calibrate.calibrate`'s regularisation CV): physical term sets are compared by the
 held-out mean position error of per-fold LM fits (all folds one batch, held-out samples weighted 0);
 then every network candidate (kind x hidden size x weight decay) is trained per fold on what the
-chosen physical model leaves. A candidate is kept only when its mean CV gain over the simpler model
+chosen physical model leaves -- all of one size at once, from :data:`RESTARTS` starts raced after
+:data:`RACE` steps (:func:`torchcal.nets.train_linearised`; a fold's CV error is that of its best start
+by training loss). A candidate is kept only when its mean CV gain over the simpler model
 exceeds ``z`` standard errors of the per-fold differences and ``min_rel_gain`` (0.5 %) of the
 simpler model's CV error; otherwise it is switched off and the
 selection says so.
