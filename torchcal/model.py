@@ -135,7 +135,12 @@ class CalibrationModel:
         return out
 
     def _kind_idx(self, kind: str) -> list[int]:
-        return [i for _, idx in self._term_columns[kind] for i in idx]
+        return self._kind_indices[kind]
+
+    @cached_property
+    def _kind_indices(self) -> dict[str, list[int]]:
+        """Per kind of term, the columns of its parameters in ``x`` (built once: read on every Jacobian)."""
+        return {kind: [i for _, idx in cols for i in idx] for kind, cols in self._term_columns.items()}
 
     def param_index(self, names: Sequence[str]) -> list[int]:
         names = check_names("params", names, self.names)
@@ -225,15 +230,19 @@ class CalibrationModel:
         inc = (E @ x[:, None, idx, None])[..., 0]  # (B, N, Pw)
         return e + (inc[:, :, None, :] if self.kind == "markers" else inc)
 
-    def actual_joints(self, q: torch.Tensor, x: torch.Tensor, context: dict | None = None) -> torch.Tensor:
+    def actual_joints(self, q: torch.Tensor, x: torch.Tensor, context: dict | None = None,
+                      basis: torch.Tensor | None = None) -> torch.Tensor:
         """Readings plus the joint terms' corrections, ``(B, N, n)``; ``x (B, P)``. Fixed (learned) joint terms
         add their ``joint_offset(q) -> (B, N, n)`` (:mod:`torchcal.learned`). ``context``: per-sample measured
-        scalars ``{name: (B, N)}`` for terms that need them."""
+        scalars ``{name: (B, N)}`` for terms that need them; ``basis``: :meth:`term_basis` of ``q`` when the
+        caller has it already."""
         joint_terms = self._term_columns["joints"]
         if not joint_terms:
             return q
         th = x[..., self._kind_idx("joints")]
-        qa = q + (self.term_basis(q, context) @ th[:, None, :, None])[..., 0] if th.shape[-1] else q
+        if th.shape[-1] and basis is None:
+            basis = self.term_basis(q, context)
+        qa = q + (basis @ th[:, None, :, None])[..., 0] if th.shape[-1] else q
         for t, _ in joint_terms:
             f = t.joint_offset(q)
             if f is not None:
@@ -350,7 +359,8 @@ class CalibrationModel:
         B, N = q.shape[:2]
         frame_idx, frame_pos, marker_pos, marker_idx = self._layout
         joint_idx, elem_idx = self._kind_idx("joints"), self._kind_idx("elementaries")
-        qa = self.actual_joints(q, x, context).detach()
+        Bt = self.term_basis(q, context) if joint_idx else None  # (B, N, n, P_joint): once, for qa and J
+        qa = self.actual_joints(q, x, context, Bt).detach()
         E = self.elementary_bases(q, context) if elem_idx else None  # (B, N, Pw, P_elem)
         es = self.sample_errors(x, q, context, E).detach()
         Pw = self.wrapped.n_params
@@ -394,8 +404,7 @@ class CalibrationModel:
             if wcols:
                 Jw_full[..., wcols] = Jsub
         pose = self.kind == "pose"
-        Jt = Jq @ (self.term_basis(q, context) if pose else self.term_basis(q, context)[:, :, None]) \
-            if with_joints else None
+        Jt = Jq @ (Bt if pose else Bt[:, :, None]) if with_joints else None
         Je = Jw_full @ (E if pose else E[:, :, None]) if with_elems else None
         blocks = []
         for c in cols:
