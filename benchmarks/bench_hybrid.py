@@ -37,7 +37,7 @@ from torchcal.calibrate import calibrate, joint_readings, measured_tensor, regis
 from torchcal.evaluate import evaluate  # noqa: E402
 from torchcal.identifiability import reduction_of  # noqa: E402
 from torchcal.identify import identify  # noqa: E402
-from torchcal.learned import (OUT_SCALE, RACE, _standardised, gravity_features, linearize,  # noqa: E402
+from torchcal.learned import (NET_GRID, OUT_SCALE, RACE, _standardised, gravity_features, linearize,  # noqa: E402
                               periodic_joints, physical_candidates)
 from torchcal.model import CalibrationModel  # noqa: E402
 from torchcal.nets import init_mlp, train_linearised  # noqa: E402
@@ -51,8 +51,7 @@ TIAGO = f"urdf:{ROOT / 'data/real/tiago_mocap/tiago_48_hey5.urdf'}"
 TIAGO_TRAIN = f"mocap:{ROOT / 'data/real/tiago_mocap/qualisys_2021-11-30_static_postures.csv'}"
 TIAGO_TEST = f"mocap:{ROOT / 'data/real/tiago_mocap/qualisys_2021-11-26_static_postures.csv'}"
 TARGET_S = 15.0
-GRID = {"kinds": ("joint", "cartesian"), "hidden": (4, 16), "weight_decay": (1e-5, 1e-4, 1e-3)}
-
+GRID = NET_GRID  # the selection's candidates
 
 def reference_train(X, A, r, w, hidden, wd, *, steps=400, seed=0, lr=2e-2):
     """Plain autograd + torch.optim.Adam, float64: the members of one (kind, size) in one graph."""
@@ -110,7 +109,7 @@ def kernel(restarts: int):
         W[k, t] = 0.0
     fit = identify(m, q.expand(folds, *q.shape).contiguous(), meas.expand((folds,) + meas.shape).contiguous(),
                    params, scaling="jac", sample_weights=W)
-    X, _, _ = _standardised(gravity_features(chain, q, trig_joints=periodic_joints(chain, q)), W)
+    X = _standardised(gravity_features(chain, q, trig_joints=periodic_joints(chain, q)), W)
     wds = torch.tensor(GRID["weight_decay"], dtype=q.dtype)
     Gw = len(wds)
     rows, ref_losses, new_losses = [], [], []

@@ -323,9 +323,9 @@ def _net_seed(seed: int, hidden: int, restart: int) -> int:
     return derive_seed("learned network", seed, hidden, restart)
 
 
-def _standardised(feats: torch.Tensor, W: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _standardised(feats: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
     """Features ``(N, F)`` standardised per fold on its training samples (``W (K, N)`` > 0) and clamped to
-    their range: ``X (K, N, F)``, and the per-fold mean and standard deviation ``(K, F)``."""
+    their range: ``X (K, N, F)``."""
     Wn = W / W.sum(-1, keepdim=True)
     mu = Wn @ feats
     sd = torch.stack([(((feats - mu[k]) ** 2) * Wn[k, :, None]).sum(0) for k in range(W.shape[0])]).sqrt()
@@ -334,7 +334,7 @@ def _standardised(feats: torch.Tensor, W: torch.Tensor) -> tuple[torch.Tensor, t
     big = torch.finfo(X.dtype).max
     lo = torch.where(W[..., None] > 0, X, torch.full_like(X, big)).amin(1, keepdim=True)
     hi = torch.where(W[..., None] > 0, X, torch.full_like(X, -big)).amax(1, keepdim=True)
-    return torch.maximum(torch.minimum(X, hi), lo), mu, sd
+    return torch.maximum(torch.minimum(X, hi), lo)
 
 
 def _net_candidates(chain, m, q, meas, errors, W, nets, *, seed, steps, restarts, race, base, bar):
@@ -346,7 +346,7 @@ def _net_candidates(chain, m, q, meas, errors, W, nets, *, seed, steps, restarts
     folds, N = W.shape
     if not nets["kinds"] or not nets["hidden"] or not nets["weight_decay"]:
         return [], None
-    X, _, _ = _standardised(gravity_features(chain, q, trig_joints=periodic_joints(chain, q)), W)
+    X = _standardised(gravity_features(chain, q, trig_joints=periodic_joints(chain, q)), W)
     lin = {}
     for kind in nets["kinds"]:
         r, A = linearize(m, q, errors, meas, kind)
@@ -357,26 +357,28 @@ def _net_candidates(chain, m, q, meas, errors, W, nets, *, seed, steps, restarts
     Tm = (W == 0).to(q.dtype)
     ntest = Tm.sum(-1)
     wds = tuple(float(v) for v in nets["weight_decay"])
+    # the members of one size: every kind x weight decay x fold x start (the start varies fastest); the same
+    # problems for every size, so their data are stacked and gathered once
+    members = [(kind, wd, k, s) for kind in nets["kinds"] for wd in wds for k in range(folds) for s in range(restarts)]
+    fold = torch.tensor([k for _, _, k, _ in members], device=q.device)
+    Xf = X[fold]
+    r_all = torch.stack([lin[kind][0][k] for kind, _, k, _ in members])  # (G, N, R)
+    A_all = torch.stack([torch.nn.functional.pad(lin[kind][1][k], (0, O - lin[kind][1].shape[-1]))
+                         for kind, _, k, _ in members])  # (G, N, R, O)
+    rows = train_rows[fold]
+    take = lambda t: t.gather(1, rows.reshape(rows.shape + (1,) * (t.ndim - 2)).expand(rows.shape + t.shape[2:]))
+    X_train, A_train, r_train = take(Xf), take(A_all), take(r_all)
+    problem = torch.tensor([i // restarts for i in range(len(members))], device=q.device)  # differing in start only
+    decay = q.new_tensor([wd for _, wd, _, _ in members])
     table, best = [], None
     for hidden in nets["hidden"]:
         log.info("hybrid selection: %d-unit networks, %d kinds x %d weight decays x %d folds x %d restarts in one "
                  "batch", hidden, len(nets["kinds"]), len(wds), folds, restarts)
-        members = [(kind, wd, k, s) for kind in nets["kinds"] for wd in wds for k in range(folds)
-                   for s in range(restarts)]
-        fold = torch.tensor([k for _, _, k, _ in members], device=q.device)
-        r_all = torch.stack([lin[kind][0][k] for kind, _, k, _ in members])  # (G, N, R)
-        A_all = torch.stack([torch.nn.functional.pad(lin[kind][1][k], (0, O - lin[kind][1].shape[-1]))
-                             for kind, _, k, _ in members])  # (G, N, R, O)
-        rows = train_rows[fold]
-        take = lambda t: t.gather(1, rows.reshape(rows.shape + (1,) * (t.ndim - 2)).expand(rows.shape + t.shape[2:]))
         net0 = init_mlp(X.shape[-1], hidden, O, [_net_seed(seed, hidden, s) for *_, s in members], device=q.device)
-        problem = torch.tensor([i // restarts for i in range(len(members))], device=q.device)  # differing in start only
-        decay = q.new_tensor([wd for _, wd, _, _ in members])
-        trained = train_linearised(take(X[fold]), take(A_all), take(r_all), q.new_ones(rows.shape), net0, decay,
-                                   steps=steps,
+        trained = train_linearised(X_train, A_train, r_train, q.new_ones(rows.shape), net0, decay, steps=steps,
                                    groups=problem, race=race if restarts > 1 else None)
         with torch.no_grad():
-            res = r_all + (A_all @ trained.net(X[fold])[..., None])[..., 0]
+            res = r_all + (A_all @ trained.net(Xf)[..., None])[..., 0]
         e = (m.position_error(res) * Tm[fold]).sum(-1) / ntest[fold]  # (G,) held-out mean, mm
         by = {(kind, wd, k): g for g, (kind, wd, k, _) in enumerate(members) if trained.survived[g]}
         for kind in nets["kinds"]:
@@ -441,8 +443,8 @@ def fit_hybrid(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, selecti
         r, A = linearize(m0, q, best_fit.errors[:1], meas, kind)
         A = A * OUT_SCALE[kind]
         if net is None:  # the first round: every restart, the one of lowest training loss kept
-            start_net = init_mlp(X.shape[-1], hidden, A.shape[-1], [_net_seed(seed, hidden, s) for s in range(restarts)],
-                                 device=q.device)
+            seeds = [_net_seed(seed, hidden, s) for s in range(restarts)]
+            start_net = init_mlp(X.shape[-1], hidden, A.shape[-1], seeds, device=q.device)
             G = restarts
         else:  # later rounds continue from the previous round's network
             start_net, G = net, 1
@@ -491,8 +493,8 @@ class ResidualMLP:
     def start(n_joints: int, batch: int, hidden: int = 32, depth: int = 2, out_scale: float = 1e-3, seed: int = 0,
               dtype=torch.float64, device=None) -> ResidualMLP:
         """``batch`` untrained networks, member ``b`` drawn from ``derive_seed(seed, b)``."""
-        return ResidualMLP(init_mlp(2 * n_joints, hidden, 3, [derive_seed("residual mlp", seed, b) for b in range(batch)],
-                                    depth=depth, dtype=dtype, device=device), out_scale)
+        seeds = [derive_seed("residual mlp", seed, b) for b in range(batch)]
+        return ResidualMLP(init_mlp(2 * n_joints, hidden, 3, seeds, depth=depth, dtype=dtype, device=device), out_scale)
 
     @staticmethod
     def features(q: torch.Tensor) -> torch.Tensor:

@@ -4,8 +4,10 @@ A learned error term is a small MLP, and choosing one by cross-validation trains
 sizes x weight decays x folds x restarts). They are independent problems of the same shape, so they are
 one batched model here: member ``g`` has weights ``W_i[g] (a_i, b_i)`` and biases ``b_i[g] (1, b_i)``,
 evaluated on its own features ``X[g] (N, F)`` by batched matrix products. Members of different hidden sizes
-share one stack: a member's unused units are zero weights that stay exactly zero (a zero unit gets a zero
-gradient, and Adam moves a parameter with zero gradient by zero), so padding changes no member's result.
+can share one stack (:func:`init_mlp`; the hybrid selection trains one stack per size instead, as a narrow
+member padded to a wide one costs the wide one's arithmetic): a member's unused units are zero weights that
+stay exactly zero (a zero unit gets a zero gradient, and Adam moves a parameter with zero gradient by zero),
+so padding changes no member's result.
 
 The objective is the one a learned correction meets in calibration, linearised in the network output ``o``:
 ``sum_n w_n |r_n + A_n o_n|^2 + wd sum |W|^2`` (:func:`train_linearised`): ``r (G, N, R)`` the residual
@@ -34,10 +36,6 @@ class StackedMLP:
     weights: tuple[torch.Tensor, ...]
     biases: tuple[torch.Tensor, ...]
 
-    @property
-    def members(self) -> int:
-        return self.weights[0].shape[0]
-
     def __call__(self, X: torch.Tensor) -> torch.Tensor:
         """Outputs ``(G, N, O)`` of features ``X (G, N, F)``."""
         return _forward(self.weights, self.biases, X.to(self.weights[0].dtype))
@@ -53,9 +51,6 @@ class StackedMLP:
 
     def select(self, index: torch.Tensor) -> StackedMLP:
         return StackedMLP(tuple(w[index] for w in self.weights), tuple(v[index] for v in self.biases))
-
-    def to(self, dtype: torch.dtype) -> StackedMLP:
-        return StackedMLP(tuple(w.to(dtype) for w in self.weights), tuple(v.to(dtype) for v in self.biases))
 
 
 def _forward(weights, biases, X):
