@@ -82,3 +82,20 @@ def test_campaign_design_and_simulation_follow_their_inputs_device(chain):
         "simulate": lambda: simulate(chain, cand[:30], truth, joint_std=js, trials=3),
     }
     _agree_on_the_meta_default(cases)
+
+
+def test_a_learned_term_moves_its_tensors():
+    """A learned term's .to moves every tensor it holds (the meta device stands in for an accelerator) and leaves
+    the original where it was."""
+    from torchcal.learned import LearnedJointTerm
+
+    chain = tc.puma560()
+    W = [torch.zeros(4, 3, dtype=torch.float64), torch.zeros(3, 3, dtype=torch.float64),
+         torch.zeros(3, 6, dtype=torch.float64)]
+    b = [torch.zeros(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)]
+    term = LearnedJointTerm(chain, W, b, torch.zeros(4, dtype=torch.float64), torch.ones(4, dtype=torch.float64), 1e-4,
+                            lo=torch.zeros(4, dtype=torch.float64), hi=torch.ones(4, dtype=torch.float64))
+    on = term.to(device="meta", dtype=torch.float32)
+    moved = on.weights + on.biases + (on.mean, on.std, on.lo, on.hi)
+    assert all(t.device.type == "meta" and t.dtype == torch.float32 for t in moved)
+    assert term.weights[0].device.type == "cpu" and term.weights[0].dtype == torch.float64

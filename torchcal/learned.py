@@ -38,6 +38,7 @@ one batch, bi-level with the LM.
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 from collections.abc import Sequence
@@ -131,6 +132,17 @@ class _Net(ErrorTerm):
     @property
     def hidden(self) -> int:
         return self.weights[0].shape[1]
+
+    def to(self, device=None, dtype=None) -> _Net:
+        """The same network with its tensors (weights, standardisation, range, support) on ``device`` / in
+        ``dtype``."""
+        move = lambda t: None if t is None else t.to(device=device, dtype=dtype)
+        out = copy.copy(self)
+        out.weights, out.biases = tuple(move(w) for w in self.weights), tuple(move(b) for b in self.biases)
+        out.mean, out.std, out.lo, out.hi, out.support = (move(t) for t in (self.mean, self.std, self.lo, self.hi,
+                                                                             self.support))
+        out._last = (None, None)
+        return out
 
     def trust(self, h: torch.Tensor) -> torch.Tensor:
         """``(...,)`` in (0, 1]: how far standardised features ``h (..., F)`` lie from the training samples."""

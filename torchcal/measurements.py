@@ -136,16 +136,16 @@ class Measurements:
         return self.points if self.points is not None else self.poses[:, None, :3, 3]
 
     def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> Measurements:
-        """The same measurements with every floating-point tensor (readings, points, poses, noise figures,
-        temperature, the nominal tool and the per-sample tensors of ``meta``) in ``dtype`` on ``device``
-        (None: as they are); e.g. ``data.to(torch.float32)`` for a float32 calibration."""
+        """The same measurements with every tensor on ``device`` and every floating-point one (readings, points,
+        poses, noise figures, temperature, the nominal tool and the per-sample tensors of ``meta``) in ``dtype``
+        (None: as they are; ``point_id`` stays long); e.g. ``data.to(torch.float32)`` for a float32 calibration."""
         def conv(t):
             if not isinstance(t, torch.Tensor):
                 return t
             return t.to(device=device, dtype=dtype if t.is_floating_point() and dtype is not None else t.dtype)
 
-        return replace(self, q=conv(self.q), points=conv(self.points), poses=conv(self.poses),
-                       point_std=conv(self.point_std), rotation_std=conv(self.rotation_std),
+        return replace(self, q=conv(self.q), point_id=conv(self.point_id), points=conv(self.points),
+                       poses=conv(self.poses), point_std=conv(self.point_std), rotation_std=conv(self.rotation_std),
                        temperature=conv(self.temperature), tool_nominal=conv(self.tool_nominal),
                        meta={k: conv(v) for k, v in self.meta.items()})
 
