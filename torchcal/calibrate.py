@@ -287,11 +287,11 @@ def measured_tensor(data: Measurements) -> torch.Tensor:
     return data.points[:, 0] if data.kind == "point" else data.points
 
 
-def _reweighted_fit(fit_once, report, robust, rounds, n, q, x0):
+def _reweighted_fit(fit_once, report, robust, rounds, q, x0):
     """``fit_once(weights (N,), errors0)`` once, or -- with a robust loss -- ``rounds`` times, each time with the
     weights of the residuals ``report(x) -> (N,)`` m of the fit before (iteratively reweighted least squares).
-    Returns ``(fit, weights, residuals at the solution)``; the weights follow the readings ``q``."""
-    weights, fit, res = torch.ones(n, dtype=q.dtype, device=q.device), None, None
+    Returns ``(fit, weights, residuals at the solution)``; one weight per reading of ``q (N, n)``."""
+    weights, fit, res = torch.ones(q.shape[0], dtype=q.dtype, device=q.device), None, None
     for _ in range(rounds if robust else 1):
         fit = fit_once(weights, x0 if fit is None else fit.errors[0])
         res = report(fit.errors[0])
@@ -301,10 +301,12 @@ def _reweighted_fit(fit_once, report, robust, rounds, n, q, x0):
     return fit, weights, res
 
 
-def _flag_outliers(res: torch.Tensor) -> torch.Tensor:
+def _outlier_rows(data: Measurements, res: torch.Tensor) -> tuple:
+    """The source rows of the samples whose residual ``res (N,)`` exceeds median + OUTLIER_MAD MAD-sigmas."""
     med = res.median()
     mad = (res - med).abs().median() * 1.4826
-    return res > med + OUTLIER_MAD * mad.clamp_min(1e-12)
+    flagged = res > med + OUTLIER_MAD * mad.clamp_min(1e-12)
+    return tuple(data.rows[i] for i in flagged.nonzero()[:, 0].tolist())
 
 
 def _robust_weights(res: torch.Tensor, loss: str) -> torch.Tensor:
@@ -465,7 +467,7 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     reduction = reduction_of(m) if model in ("geometric", "physical") else None
     params = model_parameters(m, model, reduction=reduction)
     if model in ("registration", "offsets") and (scalars or terms):  # the extra terms' parameters too
-        params = params + tuple(n for n in m.term_names if n not in params and not n.startswith("grav."))
+        params = params + m.term_names  # (build_model adds gravity to physical models only)
     meas = measured_tensor(data)
     x0 = m.vector(start, q.dtype, q.device)
     cv_table = ()
@@ -475,11 +477,10 @@ def calibrate(chain: Chain, data: Measurements, model: str = "geometric", *, reg
     fit, weights, res = _reweighted_fit(
         lambda w, e0: identify(m, q, meas, params, scaling="jac", prior_weight=regularization, sample_weights=w,
                                max_iter=max_iter, return_jac=True, context=ctx, noise_tol=noise_tol, errors0=e0),
-        lambda x: residual_report(m, q, x, meas, ctx), robust, robust_rounds, len(data), q, x0)
+        lambda x: residual_report(m, q, x, meas, ctx), robust, robust_rounds, q, x0)
     x = fit.errors[0]
     sd = _parameter_sd(fit, _dof(data, setup, len(params)))
-    flagged = _flag_outliers(res)
-    outliers = tuple(data.rows[i] for i in flagged.nonzero()[:, 0].tolist())
+    outliers = _outlier_rows(data, res)
     notes += fit_warnings(fit, m, params)
     if validation is not None:
         notes += _validation_warnings(m, x, res, validation)
@@ -509,9 +510,9 @@ def _calibrate_fixed_points(chain, data, q, model, tool, regularization, validat
     fit, weights, res = _reweighted_fit(  # reweighted: each point at its samples' weighted mean
         lambda w, e0: identify(m, q, fixed.with_weights(w), params, scaling="jac", prior_weight=regularization,
                                max_iter=max_iter, return_jac=True, noise_tol=noise_tol, errors0=e0),
-        lambda x: residual_report(m, q, x, fixed), robust, robust_rounds, len(data), q, None)
+        lambda x: residual_report(m, q, x, fixed), robust, robust_rounds, q, None)
     x = fit.errors[0]
-    outliers = tuple(data.rows[i] for i in _flag_outliers(res).nonzero()[:, 0].tolist())
+    outliers = _outlier_rows(data, res)
     notes = notes + fit_warnings(fit, m, params)
     if len(point_groups(data)) < 2:
         notes.append(f"{data.source or 'the data'}: one group of fixed points (one placement): nothing tells how "
@@ -586,10 +587,8 @@ def _calibrate_hybrid(chain, data, q, setup, regularization, validation, robust,
     m, fit = hf.model, hf.fit
     x = fit.errors[0]
     res = residual_report(m, q, x, meas)
-    dof = len(data) * setup.rows_per_sample - len(hf.params)
-    sd = _parameter_sd(fit, dof)
-    flagged = _flag_outliers(res)
-    outliers = tuple(data.rows[i] for i in flagged.nonzero()[:, 0].tolist())
+    sd = _parameter_sd(fit, _dof(data, setup, len(hf.params)))
+    outliers = _outlier_rows(data, res)
     return Calibration(model=m, name="hybrid", params=hf.params, x=x, sd=sd, reduction=hf.reduction, fit=fit,
                        regularization=float(reg), cv=cv_table, residuals=res, outliers=outliers,
                        weights=torch.ones(len(data), dtype=q.dtype, device=q.device), data=data, selection=sel)

@@ -71,7 +71,6 @@ log = logging.getLogger("torchcal")
 __all__ = ["CRITERIA", "CRITERION_FUNCTIONS", "register_criterion", "Design", "select_poses", "select_from_blocks", "design_blocks", "criterion_values",
            "draw_candidates", "position_rows", "RIDGE"]
 
-CRITERIA = ("d", "o1", "o4", "cond", "test")  # the built-in criteria (register_criterion adds more)
 RIDGE = 1e-9  # relative ridge of the information matrix (module docstring)
 _IMPROVE = 1e-10  # relative improvement an exchange must bring
 
@@ -191,6 +190,7 @@ def _cond(A, m, G):
 # criterion name -> f(A (..., P, P) information matrices (ridge included), m poses, G test matrix or None) ->
 # (...) values, larger is better; register_criterion adds one
 CRITERION_FUNCTIONS = {"d": _d_optimal, "o1": _o1, "o4": _o4, "cond": _cond, "test": _test}
+CRITERIA = tuple(CRITERION_FUNCTIONS)  # the built-in criteria (register_criterion adds more)
 
 
 def register_criterion(name: str, fn) -> None:
@@ -418,6 +418,7 @@ def select_poses(model, candidates_q, k: int, *, criterion: str = "d", params: S
         :class:`Design` (``seconds`` includes the Jacobians).
     """
     t0 = time.perf_counter()
+    check_choice("criterion", criterion, tuple(CRITERION_FUNCTIONS))  # before any Jacobian is built
     m = as_model(model)
     if isinstance(candidates_q, Measurements):
         candidates_q = joint_readings(m.chain, candidates_q)

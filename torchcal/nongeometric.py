@@ -264,7 +264,6 @@ class JointHarmonics(ErrorTerm):
         # by the identifiability analysis
         self._cols = [(j, n, sc) for j in self.joints for n in self.multiples
                       for sc in (("c",) if n == 0 and naming == "harm" else "sc")]
-        self.naming = naming
         self.names = tuple(f"harm.{names[j]}.{sc}{n}" if naming == "harm" else f"h{j + 1}{sc}{n}"
                            for j, n, sc in self._cols)
 
