@@ -52,11 +52,12 @@ def main(argv=None) -> int:
     compiled = median_time(lambda: compiled_kernel(q, e), repeats=args.repeats, warmup=1)
     y1, A1 = kernel(q, e)
     rel = float((A1 - A2).abs().max() / A1.abs().max())
+    rel_y = float((y1 - y2).abs().max() / y1.abs().max())
     print(f"TCP + Jacobian (27 columns) + J^T J, {B} problems x {N} poses ({machine()})")
     print(f"eager      {eager:.3f} s")
     print(f"compiled   {compiled:.3f} s   ratio {eager / compiled:.2f}x   (target of issue 23: >= 3x, compile included)")
     print(f"compile    {compile_s:.1f} s in this process (a warm inductor cache makes a second process faster)")
-    print(f"largest difference of J^T J, relative: {rel:.1e}")
+    print(f"largest difference, relative: J^T J {rel:.1e}, TCP {rel_y:.1e}")
     return 0
 
 

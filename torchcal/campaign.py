@@ -167,7 +167,7 @@ def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, 
     ``{region: (T, n_e, nj)}`` rad, and the true errors ``(T, n_params)`` SI (the scenario's, or
     drawn per trial)."""
     T, n, r, nj = len(seeds), plan.n, config.repeats, chain.n_joints
-    cpu = torch.device("cpu")  # drawn where the generators are, moved to the plan's device by the caller
+    cpu = torch.device("cpu")  # drawn where the generators are, then moved to the plan's device
     dq_meas = torch.empty(T, r, n, nj, dtype=torch.float64, device=cpu)
     noise = torch.empty(T, r, n, 3, dtype=torch.float64, device=cpu)
     dq_eval = {k: torch.empty(T, p.n, nj, dtype=torch.float64, device=cpu) for k, p in eval_plans.items()}
@@ -188,7 +188,8 @@ def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, 
             std = torch.where(kinds, draw["angle"], draw["length"])
             truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64, device=cpu) * std
             truth[t, unseen] = 0.0
-    return dq_meas, noise, dq_eval, truth
+    dev = plan.q.device
+    return dq_meas.to(dev), noise.to(dev), {k: v.to(dev) for k, v in dq_eval.items()}, truth.to(dev)
 
 
 def _evaluate(chain, eval_plans: dict, truth: torch.Tensor, dq_eval: dict, est: torch.Tensor):

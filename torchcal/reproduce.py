@@ -474,9 +474,9 @@ class DesignCondition:
             err = (actual[None] - pred).norm(dim=-1) * 1e3
             for j, (name, rep, _, val, sec) in enumerate(designs):
                 for t in range(T):
-                    base = {"study": "puma", "design": name, "design_model": "27" if len(params) == 27 else
-                            str(len(params)), "k": k, "rep": rep, "trial": t, "criterion_value": val,
-                            "select_s": sec, "fit_s": fit_s, "status": int(res.status[j * T + t])}
+                    base = {"study": "puma", "design": name, "design_model": str(len(params)), "k": k, "rep": rep,
+                            "trial": t, "criterion_value": val, "select_s": sec, "fit_s": fit_s,
+                            "status": int(res.status[j * T + t])}
                     rows.append({**base, "metric": "mean_mm", "value": float(err[j, t].mean())})
                     rows.append({**base, "metric": "max_mm", "value": float(err[j, t].max())})
         return pd.DataFrame(rows)

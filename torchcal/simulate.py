@@ -25,14 +25,20 @@ from .jacobian import joint_jacobian
 from .model import as_model
 from .util import derive_seed
 
-__all__ = ["measure", "move", "noise_covariance", "predicted_covariance", "predicted_errors", "instrument_sigma"]
+__all__ = ["measure", "move", "noise_covariance", "predicted_covariance", "predicted_errors", "instrument_sigma",
+           "instrument_variance"]
 
 
 def instrument_sigma(repeatability: float) -> float:
     """Per-axis standard deviation of the instrument's noise, m, from its repeatability ``R`` (m):
     ``sigma = R / sqrt(3)`` (eqs. 37-40: R is the RMS radius of the 3-D noise, ``E|n|^2 = 3 sigma^2``).
-    The one place this conversion is made."""
+    The one place this conversion is made (with :func:`instrument_variance`)."""
     return repeatability / math.sqrt(3.0)
+
+
+def instrument_variance(repeatability: float) -> float:
+    """``sigma^2 = R^2 / 3``, m^2, computed as such (``instrument_sigma(R) ** 2`` differs in the last bit)."""
+    return repeatability**2 / 3.0
 
 
 def measure(model, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor, instrument: torch.Tensor):
@@ -76,7 +82,7 @@ def noise_covariance(chain: Chain, q: torch.Tensor, joint_std: torch.Tensor, rep
     """Per-point covariance of an averaged measurement at the nominal model, m^2, ``(n, 3, 3)``."""
     Jq = joint_jacobian(chain, q)
     C = Jq @ torch.diag_embed(joint_std**2).expand(q.shape[0], -1, -1) @ Jq.transpose(-1, -2)
-    C = C + instrument_sigma(repeatability) ** 2 * torch.eye(3, dtype=q.dtype, device=q.device)
+    C = C + instrument_variance(repeatability) * torch.eye(3, dtype=q.dtype, device=q.device)
     return C / repeats
 
 
