@@ -40,7 +40,7 @@ from .identify import IdentificationResult, identify, residuals
 from .kinematics import Chain, forward_kinematics
 from .measurement_setup import MeasurementSetup, euler_xyz_of
 from .measurements import Measurements, joint_readings
-from .fixed_point_fit import choose_prior_weight, fixed_point_reduction, fixed_point_setup, point_groups
+from .fixed_point_fit import PRIOR_GRID, choose_prior_weight, fixed_point_reduction, fixed_point_setup, point_groups
 from .fixed_points import FixedPoints
 from .learned import fit_hybrid, physical_candidates, select
 from .model import CalibrationModel
@@ -54,7 +54,7 @@ __all__ = ["MODELS", "Calibration", "calibrate", "joint_readings", "model_parame
            "residual_report", "REGULARIZATION_GRID", "registered_setup", "reading_warnings", "fit_warnings"]
 
 MODELS = ("registration", "offsets", "geometric", "physical", "hybrid")
-REGULARIZATION_GRID = (0.0, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
+REGULARIZATION_GRID = PRIOR_GRID + (1e4,)  # instrument data: the fixed points' grid and one weight more
 OUTLIER_MAD = 5.0  # a sample is flagged when its residual exceeds median + 5 MAD-sigmas
 
 
