@@ -116,3 +116,20 @@ def test_real_data_files_are_read_once_per_file_version(tmp_path):
     os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     b = _read_cached(spec)
     assert b is not a and len(b) == len(a) - 1
+
+
+def test_a_folder_stamp_changes_when_a_file_inside_is_edited(tmp_path):
+    """The per-process caches key a mukca: unit folder by its files, not by the folder's own mtime."""
+    import os
+
+    from torchcal.reproduce import _file_stamp
+
+    (tmp_path / "front").mkdir()
+    f = tmp_path / "front" / "hole_1.csv"
+    f.write_text("a\n")
+    before = _file_stamp(f"mukca:{tmp_path}")
+    os.utime(tmp_path, ns=(1, 1))
+    f.write_text("ab\n")
+    os.utime(tmp_path, ns=(1, 1))  # the folder's own stamp as it was
+    assert _file_stamp(f"mukca:{tmp_path}") != before
+    assert _file_stamp(f"mukca:{tmp_path / 'missing'}") == ()

@@ -532,13 +532,15 @@ class DesignCondition:
 
 
 def _file_stamp(spec: str) -> tuple:
-    """``(size, mtime_ns)`` of the file a ``FORMAT:PATH`` spec names (``()`` when it cannot be read):
-    part of the per-process caches' keys, so an edited file is read again."""
+    """``(size, mtime_ns)`` of the file a ``FORMAT:PATH`` spec names -- of every file below it for a folder
+    (a ``mukca:`` unit), whose own mtime does not change when a file inside is edited -- (``()`` when it cannot
+    be read): part of the per-process caches' keys, so an edited file is read again."""
+    path = Path(spec.partition(":")[2])
     try:
-        st = os.stat(spec.partition(":")[2])
+        files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+        return tuple((str(f), os.stat(f).st_size, os.stat(f).st_mtime_ns) for f in files)
     except OSError:
         return ()
-    return (st.st_size, st.st_mtime_ns)
 
 
 @lru_cache(maxsize=32)
