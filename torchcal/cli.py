@@ -689,7 +689,7 @@ def _large_length_errors(chain, model, names, values) -> list[str]:
     nominal = {e.error: e.nominal for e in chain.elementaries if e.error is not None}
     out = []
     for n, v in zip(names, values):
-        if model.param_is_rotation[model.names.index(n)] or n.startswith(("instrument.", "tool.", "marker")):
+        if model.param_units[model.names.index(n)] != "m" or model.block_of(n).role != "geometry":
             continue
         L = abs(nominal.get(n, 0.0))
         if abs(v) > 0.05:
@@ -806,7 +806,7 @@ def _calibration_result(args, inp: _CalibrateInputs, cal, rep) -> dict:
         "rms_residual_mm": float(cal.fit.rms_residual[0]) * 1e3, "dof": cal.dof,
         "regularization": cal.regularization, "cross_validation": [{"weight": w, "mean_error_mm": e * 1e3} for w, e in cal.cv],
         "params": [{"name": n, "value": v, "sd": None if sd != sd else sd,
-                    "unit": m.param_units[m.names.index(n)]}
+                    "unit": m.param_units[m.names.index(n)], "block": m.block_of(n).label}
                    for n, v, sd in zip(cal.params, cal.fit.x[0].tolist(), cal.sd.tolist())],
         "errors": m.as_dict(cal.x),
         "frames": {"instrument_from_base": frames.get("instrument_from_base"), "tool": frames.get("tool")},

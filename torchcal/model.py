@@ -3,9 +3,10 @@
 ``CalibrationModel(chain, setup, terms)`` predicts what the instrument measures at joint readings
 ``q`` for a parameter vector ``x`` over :attr:`CalibrationModel.names`:
 
-1. the chain's geometric errors (``chain.error_names``), the instrument and tool frames'
-   errors (:class:`~torchcal.measurement_setup.MeasurementSetup`), marker points, and the
-   parameters of every error term, in that order;
+1. its parameter blocks (:attr:`CalibrationModel.blocks`, each a :class:`~torchcal.terms.ParameterBlock`):
+   the instrument frame's errors, the chain's geometric errors (``chain.error_names``), the tool frame's
+   errors (:class:`~torchcal.measurement_setup.MeasurementSetup`), marker points (:mod:`torchcal.blocks`),
+   and every error term's parameters, in that order;
 2. error terms (:class:`~torchcal.terms.ErrorTerm`) -- each linear in its parameters -- act where they
    say: joint terms (:mod:`torchcal.nongeometric`: compliance, gear harmonics, ...) turn the readings into
    the actual joint values, ``q_actual = q + sum_t B_t(q) theta_t`` with a *basis* ``B_t(q) (..., n_joints,
@@ -40,8 +41,9 @@ from .jacobian import joint_jacobian, orientation_error
 from . import _kernels as kernels
 from .kinematics import Chain
 from .fixed_points import FixedPoints
+from .blocks import ElementaryErrors, MarkerPoints, model_blocks
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup
-from .terms import ACTS_ON, ErrorTerm
+from .terms import ACTS_ON, ErrorTerm, ParameterBlock
 
 __all__ = ["CalibrationModel", "as_model"]
 
@@ -78,8 +80,11 @@ class CalibrationModel:
         return self.setup.wrap(self.chain)
 
     @cached_property
-    def _frame_names(self) -> tuple[str, ...]:
-        return tuple(n for n in self.wrapped.error_names if n not in MARKER_PLACEHOLDER)
+    def blocks(self) -> tuple[ParameterBlock, ...]:
+        """Every block of parameters (:mod:`torchcal.terms`), in the order of :attr:`names`: the instrument
+        frame, the geometry, the tool frame, the marker points (:mod:`torchcal.blocks`; each where it has
+        parameters), then the terms."""
+        return model_blocks(self.wrapped, self.setup) + self.terms
 
     @cached_property
     def term_names(self) -> tuple[str, ...]:
@@ -87,13 +92,18 @@ class CalibrationModel:
 
     @cached_property
     def names(self) -> tuple[str, ...]:
-        """Every parameter: geometric and frame errors, marker points, term parameters."""
-        return self._frame_names + self.setup.marker_names() + self.term_names
+        """Every parameter: the blocks' names, block by block."""
+        return tuple(n for b in self.blocks for n in b.names)
 
     @cached_property
     def setup_names(self) -> tuple[str, ...]:
         """The parameters of the measurement setup: the instrument and tool frames' errors, the marker points."""
-        return tuple(n for n in self.names if n.startswith(("instrument.", "tool.", "marker")))
+        return tuple(n for b in self.blocks if b.role == "setup" for n in b.names)
+
+    def block_of(self, name: str) -> ParameterBlock:
+        """The block that holds parameter ``name``."""
+        self.param_index([name])
+        return next(b for b in self.blocks if name in b.names)
 
     @cached_property
     def offset_names(self) -> tuple[str, ...]:
@@ -120,11 +130,8 @@ class CalibrationModel:
 
     @cached_property
     def param_units(self) -> tuple[str, ...]:
-        """Per parameter its SI unit: ``"m"``, ``"rad"``, or a term's ``unit`` (e.g. ``"1/K"``)."""
-        w = self.wrapped
-        rot = dict(zip(w.error_names, w.param_is_rotation))
-        units = {n: t.unit for t in self.terms for n in t.names}
-        return tuple(("rad" if rot[n] else "m") if n in rot else units.get(n, "m") for n in self.names)
+        """Per parameter its SI unit (its block's): ``"m"``, ``"rad"``, or a term's (e.g. ``"1/K"``)."""
+        return tuple(u for b in self.blocks for u in b.units)
 
     @cached_property
     def _term_columns(self) -> dict[str, list[tuple[ErrorTerm, list[int]]]]:
@@ -181,13 +188,19 @@ class CalibrationModel:
     # ---- the pieces of x ---------------------------------------------------------------------
     @cached_property
     def _layout(self):
+        """Where the structural blocks sit: ``frame_idx`` (columns of ``x``) set the wrapped chain's error columns
+        ``frame_pos``; ``marker_idx`` (columns of ``x``) are the marker points, which go in the placeholder's
+        columns ``marker_pos``."""
+        frame_idx, frame_pos, marker_idx, i = [], [], [], 0
+        for b in self.blocks:
+            if isinstance(b, ElementaryErrors):
+                frame_idx += range(i, i + len(b.names))
+                frame_pos += b.columns
+            elif isinstance(b, MarkerPoints):
+                marker_idx += range(i, i + len(b.names))
+            i += len(b.names)
         wn = self.wrapped.error_names
-        frame_idx = [self.names.index(n) for n in wn if n not in MARKER_PLACEHOLDER]  # x -> wrapped columns
-        frame_pos = [i for i, n in enumerate(wn) if n not in MARKER_PLACEHOLDER]
         marker_pos = [wn.index(n) for n in MARKER_PLACEHOLDER] if self.kind == "markers" else []
-        n0 = len(self._frame_names)
-        K = self.setup.n_markers
-        marker_idx = list(range(n0, n0 + 3 * K)) if self.setup.marker_names() else []
         return frame_idx, frame_pos, marker_pos, marker_idx
 
     def chain_errors(self, x: torch.Tensor) -> torch.Tensor:

@@ -1,25 +1,36 @@
-"""The interface of an error term: a block of parameters of a :class:`~torchcal.model.CalibrationModel`.
+"""The one interface of everything with parameters in a calibration model: :class:`ParameterBlock`.
 
-A calibration model is the chain's geometric errors, the instrument and tool frames' errors, and error
-terms. Every term is an :class:`ErrorTerm`: it names its parameters, says where it acts on the forward
-model and which per-sample measured scalars (``context``) it needs, and provides the one map of its kind,
-linear in its parameters ``theta (P,)`` so that the same batched solver identifies it with the geometry:
+A :class:`~torchcal.model.CalibrationModel` is an objective made of parameter blocks (Theseus's idea: an
+objective of cost functions over variables): the instrument frame's errors, the chain's geometric errors,
+the tool frame's errors, a marker body's points (:mod:`torchcal.blocks`), and error terms
+(:class:`ErrorTerm`). Every block
 
-* ``acts_on = "joints"``: a correction of the joint values, ``q_actual = q + basis(q, context) @ theta``,
-  ``basis (..., n_joints, P)`` (compliance, gear harmonics, a drift with temperature); a fixed, learned
-  correction may add ``joint_offset(q) (..., n_joints)`` (no parameters);
-* ``acts_on = "elementaries"``: a change of the chain's elementary values (link lengths, offsets) per
-  sample, ``e_n = e + elementary_basis(chain, q, context) @ theta``, ``(B, N, P_chain, P)`` over the
-  error parameters of ``chain`` (the chain the instrument sees) -- thermal growth of the links
-  (:mod:`torchcal.thermal`);
-* ``acts_on = "point"``: a fixed Cartesian offset of the measured point(s), ``cartesian_offset(q)
-  (..., 3)`` m in the robot base frame (a learned residual; no parameters).
+* names its parameters (``names``) and gives their SI units (``units``) and the nominal value of what each
+  corrects (``nominal``: a link length for its length error, 0 for a term's coefficient);
+* says where it enters the forward model (``acts_on``), and with which map, linear in its parameters
+  ``theta (P,)`` so that one batched solver identifies every block at once:
 
-The model builds the Jacobian columns of a term from the kernels' Jacobians: ``J_q @ basis`` for joint
-terms, ``J_e @ elementary_basis`` for elementary terms. A term that cannot be written in a URDF says so
-with ``exportable = False`` (the default: only the geometry is exported). Parameter units are ``unit``
-(rad by default -- a joint correction per unit of its regressor -- ``"1/K"`` for a thermal expansion
-coefficient).
+  - ``"elementaries"``: the chain's elementary values (link lengths, offsets, frame translations and
+    rotations). The structural blocks set them directly (``e[columns] = theta``); an elementary *term*
+    changes them per sample, ``e_n = e + elementary_basis(chain, q, context) @ theta``, ``(B, N, P_chain,
+    P)`` over the error parameters of ``chain`` (the chain the instrument sees): thermal growth of the
+    links (:mod:`torchcal.thermal`);
+  - ``"joints"``: a correction of the joint values, ``q_actual = q + basis(q, context) @ theta``,
+    ``basis (..., n_joints, P)`` (compliance, gear harmonics, a drift with temperature); a fixed, learned
+    correction may add ``joint_offset(q) (..., n_joints)`` (no parameters);
+  - ``"point"``: the measured point(s): a marker body's points in the tip frame, or a fixed Cartesian
+    offset ``cartesian_offset(q) (..., 3)`` m in the robot base frame (a learned residual; no parameters);
+
+* names the per-sample measured scalars it needs (``context_keys``, e.g. ``("temperature",)``): the model
+  refuses a prediction without them, and a simulation passes them in the same ``context``;
+* is *simulated* by the same map: :func:`torchcal.simulate.measure` predicts with the model at the block's
+  true values and the simulated context (a campaign's temperature profile, say), so a new block needs no
+  simulator of its own;
+* says whether a URDF can hold it (``exportable``: the geometry and the tool frame; a term cannot).
+
+The model builds the Jacobian columns of a block from the kernels' Jacobians: the elementary columns
+themselves for the structural blocks, ``J_q @ basis`` for joint terms, ``J_e @ elementary_basis`` for
+elementary terms.
 
 A new term is one new file: subclass :class:`ErrorTerm`, implement the map of its kind, and register a
 builder with :func:`register_term` so that ``calibrate(..., terms=("name",))`` and the command line's
@@ -32,20 +43,23 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["ErrorTerm", "ACTS_ON", "register_term", "term_builder", "TERM_BUILDERS"]
+__all__ = ["ParameterBlock", "ErrorTerm", "ACTS_ON", "register_term", "term_builder", "TERM_BUILDERS"]
 
 ACTS_ON = ("joints", "elementaries", "point")
 
 
-class ErrorTerm:
-    """Base of every error term (module docstring).
+class ParameterBlock:
+    """Base of every block of parameters of a calibration model (module docstring).
 
     Attributes:
-        names: the term's parameters (``()`` for a fixed, learned term).
-        acts_on: ``"joints" | "elementaries" | "point"``.
-        context_keys: the per-sample measured scalars the term needs (e.g. ``("temperature",)``).
-        unit: the unit of its parameters in reports (``"rad"``, ``"1/K"``, ...).
+        names: the block's parameters (``()`` for a fixed, learned term).
+        acts_on: ``"elementaries" | "joints" | "point"``.
+        context_keys: the per-sample measured scalars the block needs.
+        unit: the unit of every parameter in reports (``"rad"``, ``"m"``, ``"1/K"``, ...), unless
+            :attr:`units` says per parameter.
         exportable: whether a URDF can hold it.
+        role: ``"geometry"`` (the chain), ``"setup"`` (instrument and tool frames, marker points) or
+            ``"term"``.
     """
 
     names: tuple[str, ...] = ()
@@ -53,6 +67,25 @@ class ErrorTerm:
     context_keys: tuple[str, ...] = ()
     unit: str = "rad"
     exportable: bool = False
+    role: str = "term"
+
+    @property
+    def label(self) -> str:
+        """How reports name the block (RESULT.json's ``block``): its class name unless it says otherwise."""
+        return type(self).__name__
+
+    @property
+    def units(self) -> tuple[str, ...]:
+        """The SI unit of each parameter."""
+        return (self.unit,) * len(self.names)
+
+    def nominal(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        """``(P,)`` SI: the nominal value of what each parameter corrects (0 where it is a coefficient)."""
+        return torch.zeros(len(self.names), dtype=dtype, device=device)
+
+
+class ErrorTerm(ParameterBlock):
+    """Base of every error term: a block beyond the geometry and the setup, with the map of its kind."""
 
     def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """Joint terms: ``(..., n_joints, P)``, the joint correction per unit parameter at readings ``q (..., n)``."""
