@@ -17,7 +17,8 @@ def test_every_paper_analysis_has_an_experiment():
     names = {e.name for e in load_experiments(EXP_DIR)}
     assert names == {"identifiability_table", "fig06_regions", "fig07_volumes", "fig08_points", "fig09_repeats",
                      "fig10_repeatability", "fig11_eval_volumes", "fig12_14_optimized", "robot_ur10_points", "nongeometric",
-                     "real_ur10", "real_tiago", "design_puma", "design_ur10", "real_ur10_hybrid", "real_mukca"}
+                     "real_ur10", "real_tiago", "design_puma", "design_ur10", "real_ur10_hybrid", "real_mukca",
+                     "thermal_campaign"}
     with pytest.raises(ValueError, match="unknown experiment"):
         load_experiments(EXP_DIR, ["fig99"])
 

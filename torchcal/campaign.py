@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -41,7 +42,7 @@ from .simulate import (instrument_sigma, measure, move, noise_covariance, predic
                        trial_generators)
 
 __all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans", "RobotCampaignResult", "run_robot_campaign",
-           "NONGEOMETRIC_MODELS", "run_nongeometric_campaign"]
+           "NONGEOMETRIC_MODELS", "run_nongeometric_campaign", "Identification", "ModelTrials", "run_model_campaign"]
 
 METRICS = ("after_mean", "after_max", "after_rms", "before_mean", "before_max", "floor_mean", "floor_max")
 
@@ -394,6 +395,139 @@ def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: 
                                estimates=res.estimates[:, 0], truth=res.truth, status=status, wall_time_s=wall)
 
 
+@dataclass(frozen=True)
+class Identification:
+    """One identification model of :func:`run_model_campaign`: the parameters it identifies (every other
+    parameter of the campaign's model stays 0) and whether it also fits a per-trial learned Cartesian
+    residual (:func:`torchcal.learned.identify_with_terms`)."""
+
+    name: str
+    params: tuple[str, ...]
+    learned: bool = False
+
+
+@dataclass(frozen=True)
+class ModelTrials:
+    """Outcome of :func:`run_model_campaign` for ``T`` trials x ``K`` identifications.
+
+    Attributes:
+        names: the identification models. params: the identified columns (``fit.params``).
+        identified: ``(K, len(params))`` bool, which columns each model identifies.
+        measured: the simulated measurements ``(T, n, 3)`` m. actual: the actual robot at the evaluation
+            poses (moved with fresh joint errors) ``(T, n_e, 3)`` m.
+        after: calibrated errors at the evaluation poses ``(T, K, n_e)`` mm. fitted: fit residuals at the
+            measured poses ``(T, K, n)`` mm. floor: the true model's errors (joint noise only) ``(T, n_e)`` mm.
+            before: the nominal model's ``(T, n_e)`` mm.
+        fit: the :class:`~torchcal.learned.TermIdentification` of the ``T K`` problems (trial-major; its ``x``
+            over the model's names).
+        fit_s: its wall time, s.
+    """
+
+    names: tuple[str, ...]
+    params: tuple[str, ...]
+    identified: torch.Tensor
+    measured: torch.Tensor
+    actual: torch.Tensor
+    after: torch.Tensor
+    fitted: torch.Tensor
+    floor: torch.Tensor
+    before: torch.Tensor
+    fit: object
+    fit_s: float
+
+    @property
+    def status(self) -> torch.Tensor:
+        """``(T, K)`` solver status (> 0: converged)."""
+        return self.fit.solver.status.reshape(self.after.shape[:2])
+
+    def frame(self, model, **condition):
+        """Long format, one schema: ``trial, model, metric, value, unit, status, n_iter`` and the ``condition``
+        columns; the errors in mm (``after_mean``, ``after_max``, ``fit_residual_mean``, ``floor_mean``,
+        ``before_mean``) and, where an identification identifies them, the term parameters' estimates in their
+        SI unit (``model``: the campaign's :class:`~torchcal.model.CalibrationModel`)."""
+        import pandas as pd
+
+        T, K = self.after.shape[:2]
+        status, n_iter = self.status.tolist(), self.fit.solver.n_iter.reshape(T, K).tolist()
+        x = self.fit.x.reshape(T, K, -1)
+        terms = [(n, model.param_units[model.names.index(n)], model.names.index(n), self.params.index(n))
+                 for n in model.term_names]
+        rows = []
+        for t in range(T):
+            for k, name in enumerate(self.names):
+                common = {**condition, "trial": t, "model": name, "status": status[t][k], "n_iter": n_iter[t][k]}
+                for metric, v in (("after_mean", self.after[t, k].mean()), ("after_max", self.after[t, k].max()),
+                                  ("fit_residual_mean", self.fitted[t, k].mean()),
+                                  ("floor_mean", self.floor[t].mean()), ("before_mean", self.before[t].mean())):
+                    rows.append({**common, "metric": metric, "value": float(v), "unit": "mm"})
+                for n, unit, i, c in terms:
+                    if bool(self.identified[k, c]):
+                        rows.append({**common, "metric": n, "value": float(x[t, k, i]), "unit": unit})
+        return pd.DataFrame(rows)
+
+
+def _context_rows(context: dict | None, B: int) -> dict | None:
+    """A per-pose context ``{name: (n,)}`` for ``B`` problems, ``{name: (B, n)}``."""
+    return None if context is None else {k: v.expand(B, v.shape[-1]) for k, v in context.items()}
+
+
+def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: torch.Tensor,
+                       identifications: Sequence[Identification], *, trials: int, joint_std: torch.Tensor,
+                       repeatability: float, seed: int = 0, parts: tuple = ("model",), context: dict | None = None,
+                       eval_context: dict | None = None, weight_decay: float = 1e-3, mlp_steps: int = 300,
+                       mlp_seed: int = 0, max_iter: int = 50) -> ModelTrials:
+    """The campaign engine of a model with error terms: ``trials`` simulated calibrations of the actual robot
+    (``model`` at ``x_true``) at the planned readings ``q``, each identified by every identification model in
+    one batch and scored at ``q_eval`` with fresh joint errors.
+
+    One seed rule: trial ``t`` draws from its own generator (:func:`~torchcal.simulate.trial_generators` of
+    ``(seed, *parts, t)``), in this order, its joint errors ``(n, nj)`` rad, its instrument noise ``(n, 3)`` m
+    (``sigma = R / sqrt 3``) and its evaluation joint errors ``(n_e, nj)`` rad -- the same numbers whatever the
+    number of trials. One simulator: :func:`~torchcal.simulate.measure`, with the per-pose ``context`` (a
+    temperature profile, say) that the model's terms need; ``eval_context`` is that of the evaluation poses.
+
+    Args:
+        model: a point-measuring :class:`~torchcal.model.CalibrationModel` (its terms are the truth's).
+        x_true: its true parameters, SI, ``(P,)``. q: ``(n, nj)`` rad. q_eval: ``(n_e, nj)`` rad.
+        identifications: the models, each a subset of ``model.names`` (+ an optional learned residual).
+        joint_std: rad per joint ``(nj,)``. repeatability: R, m.
+        context, eval_context: ``{name: (n,)}`` and ``{name: (n_e,)}``.
+    """
+    T, K, n, nj = trials, len(identifications), q.shape[0], q.shape[-1]
+    term_names = model.term_names
+    params = tuple(dict.fromkeys(p for i in identifications for p in i.params if p not in term_names))
+    names = params + term_names
+    for i in identifications:
+        model.param_index(i.params)
+    sigma = instrument_sigma(repeatability)
+    js = joint_std.to("cpu")
+    gens = trial_generators(seed, T, *parts)  # trial t never depends on the trial count
+    dq = torch.stack([torch.randn(n, nj, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * js
+    noise = torch.stack([torch.randn(n, 3, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * sigma
+    dqe = torch.stack([torch.randn(q_eval.shape[0], nj, generator=g, dtype=torch.float64, device="cpu")
+                       for g in gens]) * js
+    dq, noise, dqe = dq.to(q.device), noise.to(q.device), dqe.to(q.device)
+    meas = measure(model, q, x_true.expand(T, -1), dq[:, None], noise[:, None], context)  # (T, n, 3)
+    chosen = torch.tensor([[p in i.params for p in names] for i in identifications], device=q.device)
+    mask = chosen[None].expand(T, K, len(names)).reshape(T * K, len(names))
+    use_res = torch.tensor([i.learned for i in identifications], device=q.device).repeat(T)
+    ctx = _context_rows(context, T * K)
+    t0 = time.perf_counter()
+    fit = identify_with_terms(model, q, meas.repeat_interleave(K, 0), params, mask=mask, use_residual=use_res,
+                              weight_decay=weight_decay, mlp_steps=mlp_steps, seed=mlp_seed, max_iter=max_iter,
+                              context=ctx)
+    fit_s = time.perf_counter() - t0
+    actual = model.predict(q_eval + dqe, x_true, eval_context)[:, :, 0]  # (T, n_e, 3)
+    pred = fit.predict(model, q_eval, _context_rows(eval_context, T * K)).reshape(T, K, q_eval.shape[0], 3)
+    after = (actual[:, None] - pred).norm(dim=-1) * 1e3
+    floor = (actual - model.predict(q_eval, x_true, eval_context)[:, 0]).norm(dim=-1) * 1e3
+    before = (actual - model.predict(q_eval, None, eval_context)[:, 0]).norm(dim=-1) * 1e3
+    fitted = (meas.repeat_interleave(K, 0) - fit.predict(model, q, ctx)).norm(dim=-1).reshape(T, K, n) * 1e3
+    return ModelTrials(names=tuple(i.name for i in identifications), params=names, identified=chosen,
+                       measured=meas, actual=actual,
+                       after=after, fitted=fitted, floor=floor, before=before, fit=fit, fit_s=fit_s)
+
+
 NONGEOMETRIC_MODELS = ("geometry", "geometry+physical", "geometry+learned", "all")
 
 
@@ -404,9 +538,9 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
     """Calibrations of a PUMA with geometric and non-geometric errors, scored on held-out evaluation
     poses with fresh joint noise, against the floor: four identification models in one batch
     (:data:`NONGEOMETRIC_MODELS`: geometry only, + the PUMA's physical terms, + a per-trial learned
-    MLP with a fixed weight decay, all) and, per trial, ``hybrid``: the generic physical terms and
-    learned residual of :mod:`torchcal.learned`, each kept only where 5-fold cross-validation on
-    that trial's measurements shows a gain. Each trial draws from its own generator.
+    MLP with a fixed weight decay, all; a configuration of :func:`run_model_campaign`) and, per trial,
+    ``hybrid``: the generic physical terms and learned residual of :mod:`torchcal.learned`, each kept only
+    where 5-fold cross-validation on that trial's measurements shows a gain.
 
     Returns a long-format DataFrame ``trial, n_points, model, metric, value_mm, fit_s``.
     """
@@ -417,39 +551,28 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
     x_true = model.vector({**dict(zip(chain.error_names, scenario.true_error_vector(chain).tolist())),
                            **(truth if truth is not None else DEFAULT_NONGEOMETRIC)})
     params = puma560_params("position")
+    physical = params + model.term_names
+    identifications = [Identification("geometry", params), Identification("geometry+physical", physical),
+                       Identification("geometry+learned", params, learned=True),
+                       Identification("all", physical, learned=True)]
     js = torch.tensor(scenario.joint_noise_std, dtype=torch.float64, device="cpu")
-    sigma = instrument_sigma(scenario.repeatability)
-    K, rows = len(NONGEOMETRIC_MODELS), []
-    use_terms = torch.tensor([m in ("geometry+physical", "all") for m in NONGEOMETRIC_MODELS]).repeat(trials)
-    use_res = torch.tensor([m in ("geometry+learned", "all") for m in NONGEOMETRIC_MODELS]).repeat(trials)
+    rows = []
     ep = plan_poses(chain, scenario.evaluation_box(eval_region), eval_points, seed=derive_seed(seed, "eval", eval_region))
     for n in n_points:
         plan = plan_poses(chain, scenario.measurement_box(meas_region, meas_volume), n,
                           seed=derive_seed(seed, "plan", meas_region, meas_volume, n))
-        gens = trial_generators(seed, trials, "nongeometric", n)  # trial t never depends on the trial count
-        dq = torch.stack([torch.randn(n, 6, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * js
-        noise = torch.stack([torch.randn(n, 3, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * sigma
-        dqe = torch.stack([torch.randn(ep.n, 6, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * js
-        meas = measure(model, plan.q, x_true.expand(trials, -1), dq[:, None], noise[:, None])  # (T, n, 3)
-        t0 = time.perf_counter()
-        fit = identify_with_terms(model, plan.q, meas.repeat_interleave(K, 0), params, use_terms=use_terms,
-                                  use_residual=use_res, weight_decay=weight_decay, mlp_steps=mlp_steps,
-                                  seed=derive_seed(seed, "mlp", n), max_iter=50)
-        fit_s = time.perf_counter() - t0
-        actual = model.predict(ep.q + dqe, x_true)[:, :, 0]  # (T, n_e, 3)
-        pred = fit.predict(model, ep.q).reshape(trials, K, ep.n, 3)
-        after = (actual[:, None] - pred).norm(dim=-1) * 1e3
-        floor = (actual - model.predict(ep.q, x_true)[:, 0]).norm(dim=-1) * 1e3
-        before = (actual - kernels.tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
-        fitted = (meas.repeat_interleave(K, 0) - fit.predict(model, plan.q)).norm(dim=-1).reshape(trials, K, n) * 1e3
-        status = fit.solver.status.reshape(trials, K)
+        res = run_model_campaign(model, x_true, plan.q, ep.q, identifications, trials=trials, joint_std=js,
+                                 repeatability=scenario.repeatability, seed=seed, parts=("nongeometric", n),
+                                 weight_decay=weight_decay, mlp_steps=mlp_steps, mlp_seed=derive_seed(seed, "mlp", n))
+        after, fitted, floor, before, meas, actual = res.after, res.fitted, res.floor, res.before, res.measured, res.actual
+        status = res.status
         for t in range(trials):
             for k, m in enumerate(NONGEOMETRIC_MODELS):
                 for metric, v in (("after_mean", after[t, k].mean()), ("after_max", after[t, k].max()),
                                   ("fit_residual_mean", fitted[t, k].mean()), ("floor_mean", floor[t].mean()),
                                   ("before_mean", before[t].mean())):
                     rows.append({"trial": t, "n_points": n, "model": m, "metric": metric, "value_mm": float(v),
-                                 "status": int(status[t, k]), "fit_s": fit_s})
+                                 "status": int(status[t, k]), "fit_s": res.fit_s})
             t1 = time.perf_counter()  # the selected hybrid of this trial
             setup = MeasurementSetup("point")
             sel = select(chain, setup, plan.q, meas[t], seed=derive_seed(seed, "hybrid", n, t), max_iter=50)

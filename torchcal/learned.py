@@ -546,11 +546,12 @@ class TermIdentification:
     params: tuple[str, ...]
     term_names: tuple[str, ...]
 
-    def predict(self, model, q: torch.Tensor) -> torch.Tensor:
-        """Calibrated point at readings ``q (N, n)`` (or ``(B, N, n)``), m, ``(B, N, 3)``."""
+    def predict(self, model, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
+        """Calibrated point at readings ``q (N, n)`` (or ``(B, N, n)``), m, ``(B, N, 3)``; ``context`` the
+        per-sample scalars of terms that need them."""
         B = self.x.shape[0]
         qb = q.expand(B, *q.shape[-2:]) if q.ndim == 2 else q
-        p = model.predict(qb, self.x)[:, :, 0]
+        p = model.predict(qb, self.x, context)[:, :, 0]
         if self.residual is not None:
             with torch.no_grad():
                 p = p + self.residual(qb)
@@ -560,7 +561,8 @@ class TermIdentification:
 def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: Sequence[str], *,
                         use_terms: torch.Tensor | None = None, use_residual: torch.Tensor | None = None,
                         rounds: int = 3, mlp_steps: int = 300, mlp_lr: float = 1e-2, weight_decay: float = 1e-3,
-                        hidden: int = 32, seed: int = 0, **solver_options) -> TermIdentification:
+                        hidden: int = 32, seed: int = 0, mask: torch.Tensor | None = None, context: dict | None = None,
+                        **solver_options) -> TermIdentification:
     """Geometric + term parameters of a :class:`~torchcal.model.CalibrationModel` by the batched LM
     (:func:`torchcal.identify.identify`), optionally with a batched learned Cartesian residual, for
     ``B`` problems -- one MLP per problem, as the Monte Carlo campaigns need.
@@ -572,6 +574,9 @@ def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: 
         use_residual: ``(B,)`` bool, which problems also fit the learned residual: ``rounds`` times the
             LM on what the network does not explain, then Adam on what the LM leaves.
         weight_decay: penalty on the network's squared weights (loss in mm^2).
+        mask: ``(B, len(params) + n_term_params)`` bool, which parameters each problem identifies, in place
+            of ``use_terms`` (every geometric column, the terms' where ``use_terms``).
+        context: the per-sample measured scalars of terms that need them, ``{name: (N,) or (B, N)}``.
     """
     B, N = measured.shape[:2]
     qb = q.expand(B, N, q.shape[-1]) if q.ndim == 2 else q
@@ -579,17 +584,18 @@ def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: 
     Pg, Pt = len(params), len(model.term_names)
     use_t = torch.ones(B, dtype=torch.bool, device=measured.device) if use_terms is None else use_terms
     use_r = torch.zeros(B, dtype=torch.bool, device=measured.device) if use_residual is None else use_residual
-    mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool, device=measured.device), use_t[:, None].expand(B, Pt)], -1)
+    if mask is None:
+        mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool, device=measured.device), use_t[:, None].expand(B, Pt)], -1)
     mlp = ResidualMLP.start(qb.shape[-1], B, hidden=hidden, seed=seed, dtype=measured.dtype,
                             device=measured.device) if bool(use_r.any()) else None
     offset = torch.zeros_like(measured)  # what the learned residual explains
     res = None
     for _ in range(rounds if mlp is not None else 1):
         res = identify(model, qb, measured - offset, names, mask=mask, scaling="jac",
-                       errors0=None if res is None else res.errors, **solver_options)
+                       errors0=None if res is None else res.errors, context=context, **solver_options)
         if mlp is None:
             break
-        target = (measured - model.predict(qb, res.errors)[:, :, 0]).detach()
+        target = (measured - model.predict(qb, res.errors, context)[:, :, 0]).detach()
         mlp = mlp.fit(qb, target, use_r, steps=mlp_steps, lr=mlp_lr, weight_decay=weight_decay)
         with torch.no_grad():
             offset = torch.where(use_r[:, None, None], mlp(qb), torch.zeros_like(measured))

@@ -13,11 +13,12 @@ __all__ = ["accuracy_figure", "held_out_figure"]
 
 def accuracy_figure(frame, x: str, *, hue: str | None = None, col: str | None = None, metric: str = "after_mean",
                     floor: bool = True, title: str = "", xlabel: str | None = None, logy: bool = False,
-                    cond: bool = False, order=None):
+                    cond: bool = False, order=None, value: str = "value_mm"):
     """Mean and 90 % interval of ``metric`` over trials against ``x``, with the floor as a dashed line.
 
     Args:
-        frame: a campaign frame (columns ``metric``, ``value_mm`` and the ones named here).
+        frame: a campaign frame (columns ``metric``, ``value`` -- ``value_mm``, or ``value`` in the one schema of
+            ``metric, value, unit`` -- and the ones named here).
         x, hue, col: columns for the x axis, colour and panels. metric: which metric to draw.
         floor: also draw ``floor_mean`` (joint noise only) in grey.
         cond: add the median scaled condition number on a second axis.
@@ -29,13 +30,13 @@ def accuracy_figure(frame, x: str, *, hue: str | None = None, col: str | None = 
     for ax, c in zip(axes[0], cols):
         dd = d if c is None else d[d[col] == c]
         categorical = dd[x].dtype == object
-        kw = dict(data=dd, x=x, y="value_mm", hue=hue, ax=ax, errorbar=("pi", 90), marker="o")
+        kw = dict(data=dd, x=x, y=value, hue=hue, ax=ax, errorbar=("pi", 90), marker="o")
         if order is not None:
             kw["hue_order"] = order
         sns.lineplot(**kw, sort=not categorical)
         if floor:
             f = frame[(frame.metric == "floor_mean")] if c is None else frame[(frame.metric == "floor_mean") & (frame[col] == c)]
-            sns.lineplot(data=f, x=x, y="value_mm", ax=ax, color="0.5", linestyle="--", errorbar=None,
+            sns.lineplot(data=f, x=x, y=value, ax=ax, color="0.5", linestyle="--", errorbar=None,
                          label="floor (joint noise)", sort=not categorical)
         if cond:
             ax2 = ax.twinx()

@@ -26,6 +26,7 @@ import hashlib
 import importlib.util
 import inspect
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -41,7 +42,8 @@ from . import _kernels as kernels
 from . import __version__
 from .builders import dh_chain, load_robot
 from .calibrate import build_model, calibrate, register
-from .campaign import campaign_plans, run_campaign, run_nongeometric_campaign, run_robot_campaign
+from .campaign import (Identification, campaign_plans, run_campaign, run_model_campaign, run_nongeometric_campaign,
+                       run_robot_campaign)
 from .design import design_blocks, draw_candidates, position_rows, select_from_blocks
 from .disk_cache import platform_key
 from .errors import check_choice
@@ -49,14 +51,17 @@ from .evaluate import evaluate
 from .fleet import calibrate_fleet
 from .identifiability import identifiability, identifiable_parameters
 from .identify import identify
+from .kinematics import random_configurations
 from .measurement_setup import MeasurementSetup
 from .measurements import joint_readings
+from .model import CalibrationModel
 from .plan import plan_poses
 from .readers import read_measurements
 from .readers.mukca import placements, select_placements
 from .robots import puma560_params
 from .scenario import CampaignConfig, load_scenario
 from .simulate import move, simulate
+from .thermal import ThermalGrowth
 from .util import derive_seed
 
 __all__ = ["Mode", "DesignCondition", "FixedPointCondition", "RealCalibrationCondition", "repository_root", "CampaignCondition", "RobotCampaignCondition", "NonGeometricCondition",
@@ -170,6 +175,58 @@ class NonGeometricCondition:
         for k, v in self.labels.items():
             df[k] = v
         return df, None
+
+
+@dataclass(frozen=True)
+class ThermalCondition:
+    """A robot warming up while it is measured (a configuration of :func:`torchcal.campaign.run_model_campaign`):
+    the actual robot's links grow with the temperature (:class:`~torchcal.thermal.ThermalGrowth`, ``alpha`` 1/K),
+    the measured poses follow a warm-up ``T_i = T_0 + dT (1 - exp(-3 i / (n - 1)))`` deg C, the evaluation poses
+    sit at temperatures spread evenly over ``[T_0, T_0 + dT]``; the identification models are the identifiable
+    geometric set without and with the thermal term. The robot is a DH table (plain data); its geometric errors
+    are drawn once per condition from ``N(0, 0.5 mm / 0.05 deg)``."""
+
+    labels: dict
+    dh_rows: tuple
+    tool: tuple = (0.0, 0.0, 0.0)
+    delta_t: float = 5.0
+    alpha: float = 23e-6
+    n_points: int = 60
+    eval_points: int = 64
+    trials: int = 10
+    repeatability: float = 5e-5
+    joint_noise_deg: float = 0.002
+    t0: float = 20.0
+    seed: int = 0
+
+    def to_dict(self):
+        return {"kind": "thermal", **{k: getattr(self, k) for k in
+                                      ("labels", "dh_rows", "tool", "delta_t", "alpha", "n_points", "eval_points",
+                                       "trials", "repeatability", "joint_noise_deg", "t0", "seed")}}
+
+    def run(self):
+        chain = dh_chain([list(r) for r in self.dh_rows], tool=self.tool, name=self.labels.get("robot", "dh"))
+        model = CalibrationModel(chain, MeasurementSetup("point"), (ThermalGrowth(chain, reference=self.t0),))
+        g = torch.Generator().manual_seed(derive_seed(self.seed, "thermal truth"))
+        std = torch.where(torch.tensor(chain.param_is_rotation), math.radians(0.05), 5e-4)
+        geometry = torch.randn(chain.n_params, generator=g, dtype=torch.float64) * std
+        x_true = model.vector({**dict(zip(chain.error_names, geometry.tolist())), "thermal.alpha": self.alpha})
+        q = random_configurations(chain, self.n_points, torch.Generator().manual_seed(derive_seed(self.seed, "plan")))
+        q_eval = random_configurations(chain, self.eval_points,
+                                       torch.Generator().manual_seed(derive_seed(self.seed, "eval")))
+        i = torch.arange(self.n_points, dtype=torch.float64)
+        warm_up = self.t0 + self.delta_t * (1 - torch.exp(-3 * i / max(self.n_points - 1, 1)))
+        spread = torch.linspace(self.t0, self.t0 + self.delta_t, self.eval_points, dtype=torch.float64)
+        geometric = identifiable_parameters(chain, "position").kept
+        res = run_model_campaign(
+            model, x_true, q, q_eval, (Identification("geometric", geometric),
+                                       Identification("geometric+thermal", geometric + ("thermal.alpha",))),
+            trials=self.trials, joint_std=torch.full((chain.n_joints,), math.radians(self.joint_noise_deg),
+                                                     dtype=torch.float64),
+            repeatability=self.repeatability, seed=self.seed, parts=("thermal", self.delta_t),
+            context={"temperature": warm_up}, eval_context={"temperature": spread})
+        return res.frame(model, **self.labels, delta_t_K=self.delta_t, alpha_true_per_K=self.alpha,
+                         n_points=self.n_points), None
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,8 @@ def instrument_variance(repeatability: float) -> float:
     return repeatability**2 / 3.0
 
 
-def measure(model, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor, instrument: torch.Tensor):
+def measure(model, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor, instrument: torch.Tensor,
+            context: dict | None = None):
     """The one simulator of a measurement: what the instrument reports of the actual robot at the planned
     readings, with the given draws, averaged over the repeats (:func:`simulate` draws them; a campaign
     draws its own in its own order and calls this).
@@ -53,6 +54,8 @@ def measure(model, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor
         joint_dq: joint-encoder errors, rad, ``(T, repeats, n, n_joints)``.
         instrument: instrument noise, m, ``(T, repeats, n, 3)`` (``(T, repeats, n, K, 3)`` for a marker
             body; on the probe origin for a pose setup).
+        context: the per-sample measured scalars the model's terms need (a temperature profile, deg C),
+            ``{name: (n,) or (T, n)}``; the same at every repeat.
 
     Returns:
         ``(T, n, 3)`` points, ``(T, n, K, 3)`` marker bodies, ``(T, n, 4, 4)`` poses (averaging frames is
@@ -62,7 +65,10 @@ def measure(model, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor
         p = kernels.tcp(model, q + joint_dq, e_true[:, None, None, :]) + instrument
         return p.mean(1)
     T, r = joint_dq.shape[:2]
-    y = model.predict((q + joint_dq).reshape(T * r, *joint_dq.shape[2:]), e_true.repeat_interleave(r, 0))
+    if context is not None:
+        context = {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).expand(T, q.shape[0]).repeat_interleave(r, 0)
+                   for k, v in context.items()}
+    y = model.predict((q + joint_dq).reshape(T * r, *joint_dq.shape[2:]), e_true.repeat_interleave(r, 0), context)
     y = y.reshape((T, r) + y.shape[1:])
     if model.kind == "pose":
         y = y.clone()
@@ -112,7 +118,7 @@ def trial_generators(seed: int, trials: int, *parts) -> list[torch.Generator]:
 
 
 def simulate(model, q: torch.Tensor, truth: torch.Tensor, *, joint_std, repeatability: float = 5e-5,
-             repeats: int = 1, seed: int = 0, trials: int | None = None) -> torch.Tensor:
+             repeats: int = 1, seed: int = 0, trials: int | None = None, context: dict | None = None) -> torch.Tensor:
     """Simulated measurements of the actual robot: ``T`` trials at the planned readings ``q``.
 
     Each trial has its own generator (:func:`trial_generators`): joint-encoder errors
@@ -124,6 +130,7 @@ def simulate(model, q: torch.Tensor, truth: torch.Tensor, *, joint_std, repeatab
         q: planned joint readings, rad, ``(N, n_joints)``.
         truth: the true parameters, SI, ``(n_params,)`` or ``(T, n_params)``.
         joint_std: rad per joint ``(n_joints,)`` (or one float). repeatability: R, m.
+        context: per-sample measured scalars of the model's terms, ``{name: (N,) or (T, N)}`` (:func:`measure`).
 
     Returns:
         ``(T, N, 3)`` points (chains and point setups), ``(T, N, K, 3)`` marker bodies; pose setups
@@ -139,7 +146,7 @@ def simulate(model, q: torch.Tensor, truth: torch.Tensor, *, joint_std, repeatab
     for g in trial_generators(seed, T, "simulate"):  # drawn on the CPU, one generator per trial
         dq.append(torch.randn(repeats, N, n, generator=g, dtype=q.dtype, device=g.device).to(q.device) * js)
         noise.append(torch.randn(repeats, N, K, 3, generator=g, dtype=q.dtype, device=g.device).to(q.device) * sigma)
-    return measure(m, q, truth, torch.stack(dq), torch.stack(noise))
+    return measure(m, q, truth, torch.stack(dq), torch.stack(noise), context)
 
 
 __all__ += ["simulate", "trial_generators"]
