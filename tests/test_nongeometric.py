@@ -9,8 +9,8 @@ import torchcal as tc
 from torchcal.identifiability import random_joint_configurations
 from torchcal.learned import ResidualMLP, identify_with_terms
 from torchcal.nets import StackedMLP
-from torchcal.nongeometric import (DEFAULT_NONGEOMETRIC, GearHarmonics, JointCompliance, gravity_torques,
-                                   puma560_terms, PUMA560_MASSES)
+from torchcal.nongeometric import (DEFAULT_NONGEOMETRIC, GearHarmonics, GravityCompliance, JointCompliance,
+                                   gravity_torques, puma560_terms, PUMA560_MASSES)
 
 PARAMS = tc.puma560_params("position")
 
@@ -28,6 +28,22 @@ def test_gravity_torque_of_the_stretched_arm_is_the_hand_sum(chain):
     expect = -9.81 * (sum(masses[L] * ys[L] for L in range(2, 7)) + 1.0 * ys[6])
     assert float(tau[1]) == pytest.approx(expect, rel=1e-12)
     assert float(tau[0]) == 0.0  # joint 1 is vertical: gravity never loads it
+
+
+def test_the_pumas_compliance_is_a_preset_of_the_generic_gravity_term(chain):
+    """JointCompliance is GravityCompliance with the PUMA's masses: its joint-2 column at the stretched arm is the
+    hand sum of the test above, one parameter per joint named k<j+1>; a gravity along +y loads joint 1 instead."""
+    term = JointCompliance(chain)
+    assert isinstance(term, GravityCompliance) and term.names == ("k2", "k3", "k5")
+    q = torch.zeros(1, 6, dtype=torch.float64)
+    ys = {1: 0.0, 2: 0.4318, 3: 0.45212, 4: 0.45212, 5: 0.45212, 6: 0.50212}
+    masses = dict(zip(range(1, 7), PUMA560_MASSES))
+    expect = -9.81 * (sum(masses[L] * ys[L] for L in range(2, 7)) + 1.0 * ys[6])
+    B = term.basis(q)[0]  # (6 joints, 3 parameters)
+    assert float(B[1, 0]) == pytest.approx(expect, rel=1e-12)
+    assert float(B[1, 1:].abs().max()) == 0.0 and float(B[[0, 3, 5]].abs().max()) == 0.0
+    sideways = GravityCompliance(chain, joints=(0,), gravity=(0.0, 1.0, 0.0), masses=PUMA560_MASSES, payload=1.0)
+    assert sideways.names == ("grav.q1",) and float(sideways.basis(q)[0, 0, 0].abs()) > 1.0
 
 
 def test_noise_free_recovery_of_compliance_and_harmonics(chain, true_errors):

@@ -8,8 +8,8 @@ same batched solver identifies geometric and physical parameters together (the J
 term is ``d p / d q @ basis(q)``). Learned terms (networks fitted on what the physical model leaves)
 are in :mod:`torchcal.learned`.
 
-Joint compliance: ``dq_j = k_j tau_j(q)`` with ``tau_j`` the gravity torque about joint j of a
-point-mass link model (a mass at the end of every link, at the nominal geometry) and ``k_j`` in
+Joint compliance (:func:`JointCompliance`, a preset of the generic :class:`GravityCompliance` with known
+masses): ``dq_j = k_j tau_j(q)`` with ``tau_j`` the gravity torque about joint j of a point-mass link model (a mass at the end of every link, at the nominal geometry) and ``k_j`` in
 rad/(N m). The PUMA-560 masses below are the usual literature values (Armstrong, Khatib & Burdick
 1986: 17.4 kg upper arm, 4.8 kg forearm, 0.82 / 0.34 / 0.09 kg wrist links) plus 1 kg at the tool,
 placed at the ends of the links (their frames' origins): crude, documented, enough to give the
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import torch
 
@@ -38,14 +37,17 @@ __all__ = ["PUMA560_MASSES", "PUMA560_PAYLOAD", "JointCompliance", "GearHarmonic
 
 PUMA560_MASSES = (0.0, 17.4, 4.8, 0.82, 0.34, 0.09)  # kg at the end of links 1..6 (after the base link)
 PUMA560_PAYLOAD = 1.0  # kg at the tool point
-GRAVITY = (0.0, 0.0, -9.81)
+STANDARD_GRAVITY = 9.81  # m/s^2
+GRAVITY = (0.0, 0.0, -STANDARD_GRAVITY)
 
 
-def gravity_torques(chain: Chain, q: torch.Tensor, masses: Sequence[float], payload: float = 0.0) -> torch.Tensor:
+def gravity_torques(chain: Chain, q: torch.Tensor, masses: Sequence[float], payload: float = 0.0,
+                    gravity: Sequence[float] = GRAVITY) -> torch.Tensor:
     """Gravity torque about every joint axis, N m, ``(..., n_joints)``.
 
     ``masses[i]`` is a point mass at the end of link ``i + 1`` of the chain (link 0 is the base),
-    ``payload`` one at the TCP; a mass loads the joints of its own and earlier links.
+    ``payload`` one at the TCP; a mass loads the joints of its own and earlier links. ``gravity``: m/s^2 in the
+    base frame.
     """
     Rs, ps, (_, p_end) = kernels.elementary_frames(chain, q, None)
     ends, where, k = [], {}, 0
@@ -57,7 +59,7 @@ def gravity_torques(chain: Chain, q: torch.Tensor, masses: Sequence[float], payl
         ends.append(ps[k] if k < len(ps) else p_end)
     loads = [(L, m, ends[L]) for L, m in zip(range(1, len(chain.links)), masses) if m] + \
         ([(len(chain.links), payload, p_end)] if payload else [])
-    g = torch.tensor(GRAVITY, dtype=q.dtype, device=q.device)
+    g = torch.tensor(tuple(gravity), dtype=q.dtype, device=q.device)
     tau = []
     for j in range(chain.n_joints):
         Lj, kj = where[j]
@@ -69,31 +71,6 @@ def gravity_torques(chain: Chain, q: torch.Tensor, masses: Sequence[float], payl
                 t = t + (torch.linalg.cross(c - ps[kj], (m * g).expand_as(c)) * axis).sum(-1)
         tau.append(t)
     return torch.stack(tau, -1)
-
-
-@dataclass(frozen=True)
-class JointCompliance(ErrorTerm):
-    """``dq_j = k_j tau_j(q)`` for ``joints`` (0-based); parameters ``k<j+1>`` in rad/(N m)."""
-
-    chain: Chain
-    joints: tuple[int, ...] = (1, 2, 4)
-    masses: tuple[float, ...] = PUMA560_MASSES
-    payload: float = PUMA560_PAYLOAD
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return tuple(f"k{j + 1}" for j in self.joints)
-
-    def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
-        """``(..., n_joints, P)``: column p is the correction per unit compliance of joint p."""
-        tau = gravity_torques(self.chain, q, self.masses, self.payload)
-        B = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype, device=q.device)
-        for i, j in enumerate(self.joints):
-            B[..., j, i] = tau[..., j]
-        return B
-
-    def correction(self, q, theta):
-        return (self.basis(q) @ theta.unsqueeze(-1))[..., 0]
 
 
 # The scenario's default non-geometric truth: compliance of joints 2, 3, 5 and once/twice-per-turn
@@ -170,13 +147,21 @@ class GravityCompliance(ErrorTerm):
             along gravity carry no gravity torque).
         gravity: unit direction of gravity in the base frame (default ``-z``), m/s^2 folded into k.
         points: ``"joints+tip"`` (default) or ``"tip"`` (a unit weight at the end point only).
+        masses: known point masses, kg, at the ends of links 1, 2, ... (and ``payload`` at the end point): then
+            one compliance per joint, ``dq_j = k_j tau_j(q)`` with ``tau_j`` their gravity torque
+            (:func:`gravity_torques`, ``g = 9.81 m/s^2`` along ``gravity``), parameters ``grav.<joint>``
+            (``naming="puma"``: ``k<j+1>``) in rad/(N m) -- the PUMA's :func:`JointCompliance` is this preset.
     """
 
     def __init__(self, chain: Chain, joints: Sequence[int] | None = None, gravity=(0.0, 0.0, -1.0),
-                 points: str = "joints+tip", joint_names: Sequence[str] | None = None):
+                 points: str = "joints+tip", joint_names: Sequence[str] | None = None,
+                 masses: Sequence[float] | None = None, payload: float = 0.0, naming: str = "grav"):
         check_choice("points", points, ("joints+tip", "tip"))
+        check_choice("naming", naming, ("grav", "puma"))
         self.chain = chain
         self.gravity = tuple(float(v) for v in gravity)
+        self.masses = None if masses is None else tuple(float(m) for m in masses)
+        self.payload = float(payload)
         els = chain.elementaries
         self._joint_el = {e.joint: k for k, e in enumerate(els) if e.joint is not None}
         names = list(joint_names or chain.meta.get("joints") or [f"q{j + 1}" for j in range(chain.n_joints)])
@@ -188,6 +173,10 @@ class GravityCompliance(ErrorTerm):
                       float(torch.linalg.cross(Rs[self._joint_el[j]][0, :, els[self._joint_el[j]].axis], g).norm()) > 1e-6]
         self.joints = tuple(joints)
         self.points = points
+        if self.masses is not None:  # one known load per joint
+            self._pairs = [(j, "masses") for j in self.joints]
+            self.names = tuple(f"k{j + 1}" if naming == "puma" else f"grav.{names[j]}" for j in self.joints)
+            return
         self._pairs = []
         for j in self.joints:
             later = [] if points == "tip" else [c for c in range(j + 1, chain.n_joints)]
@@ -214,7 +203,7 @@ class GravityCompliance(ErrorTerm):
     def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """``(..., n_joints, P)``: joint deflection per unit parameter, rad (memoised by the value of
         ``q (..., n)``: the solver asks again at the same readings every iteration)."""
-        defined_by = (self.chain, tuple(float(v) for v in self.gravity))  # a changed term computes afresh
+        defined_by = (self.chain, self.gravity, self.masses, self.payload)  # a changed term computes afresh
         memo = self.__dict__.get("_memo")
         if memo is None or memo.owner != defined_by:
             memo = self.__dict__["_memo"] = _BasisMemo(owner=defined_by)
@@ -222,6 +211,13 @@ class GravityCompliance(ErrorTerm):
 
     def _basis(self, q: torch.Tensor) -> torch.Tensor:
         """:meth:`basis`, computed."""
+        if self.masses is not None:
+            tau = gravity_torques(self.chain, q, self.masses, self.payload,
+                                  tuple(STANDARD_GRAVITY * v for v in self.gravity))
+            B = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype, device=q.device)
+            for i, j in enumerate(self.joints):
+                B[..., j, i] = tau[..., j]
+            return B
         Rs, ps, (_, p_end) = kernels.elementary_frames(self.chain, q, None)
         g = torch.tensor(self.gravity, dtype=q.dtype, device=q.device)
         els = self.chain.elementaries
@@ -234,7 +230,8 @@ class GravityCompliance(ErrorTerm):
         return out
 
     def __repr__(self) -> str:
-        return f"GravityCompliance(joints={self.joints}, points={self.points!r}, {len(self.names)} parameters)"
+        loads = f"masses={self.masses}" if self.masses is not None else f"points={self.points!r}"
+        return f"GravityCompliance(joints={self.joints}, {loads}, {len(self.names)} parameters)"
 
 
 __all__ += ["GravityCompliance"]
@@ -274,13 +271,20 @@ class JointHarmonics(ErrorTerm):
             out[..., j, i] = torch.sin(n * q[..., j]) if sc == "s" else torch.cos(n * q[..., j])
         return out
 
-    def correction(self, q, theta):
-        return (self.basis(q) @ theta.unsqueeze(-1))[..., 0]
-
     def __repr__(self) -> str:
         return f"JointHarmonics(joints={self.joints}, multiples={self.multiples}, {len(self.names)} parameters)"
 
 
+
+
+def JointCompliance(chain: Chain, joints: Sequence[int] = (1, 2, 4), masses: Sequence[float] = PUMA560_MASSES,
+                    payload: float = PUMA560_PAYLOAD) -> GravityCompliance:
+    """The PUMA-560's joint compliance, a preset of :class:`GravityCompliance` with known masses: ``dq_j = k_j
+    tau_j(q)`` for ``joints`` (0-based; default 2, 3, 5), ``tau_j`` the gravity torque of :data:`PUMA560_MASSES`
+    at the ends of the links and :data:`PUMA560_PAYLOAD` at the tool; parameters ``k<j+1>`` in rad/(N m) (the
+    names of :data:`DEFAULT_NONGEOMETRIC`)."""
+    return GravityCompliance(chain, joints=joints, gravity=(0.0, 0.0, -1.0), masses=masses, payload=payload,
+                             naming="puma")
 
 
 def GearHarmonics(chain: Chain, joints: Sequence[int] = (0, 1, 2), multiples: Sequence[int] = (1, 2)) -> JointHarmonics:
