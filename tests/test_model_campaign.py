@@ -92,3 +92,28 @@ def test_results_come_in_the_one_long_schema_with_units(setup):
     # the thermal coefficient appears only for the model that identifies it
     assert set(frame[frame.metric == "thermal.alpha"].model) == {"thermal"}
     assert len(frame[frame.metric == "thermal.alpha"]) == 2
+
+
+def test_identifications_measure_their_own_poses_with_common_draws(setup):
+    """Two identifications of the same poses get the same measurements and estimates; another pose set of the
+    same size gets the same draws at other poses (common random numbers); unequal sizes are refused."""
+    chain, model, x_true, q, q_eval, temps, eval_temps, idents = setup
+    geometric = idents[0].params
+    a, b = tuple(range(0, 30)), tuple(range(10, 40))
+    res = run_model_campaign(model, x_true, q, q_eval, [Identification("a", geometric + ("thermal.alpha",), poses=a),
+                                                        Identification("a again", geometric + ("thermal.alpha",),
+                                                                       poses=a),
+                                                        Identification("b", geometric + ("thermal.alpha",), poses=b)],
+                             trials=2, joint_std=torch.zeros(6, dtype=torch.float64), repeatability=5e-5,
+                             context=temps, eval_context=eval_temps, seed=4, parts=("poses",))
+    assert torch.equal(res.measured[:, 0], res.measured[:, 1])
+    assert torch.equal(res.fit.x.reshape(2, 3, -1)[:, 0], res.fit.x.reshape(2, 3, -1)[:, 1])
+    noise_a = res.measured[:, 0] - model.predict(q[list(a)], x_true, {"temperature": temps["temperature"][list(a)]})[:, 0]
+    noise_b = res.measured[:, 2] - model.predict(q[list(b)], x_true, {"temperature": temps["temperature"][list(b)]})[:, 0]
+    assert torch.allclose(noise_a, noise_b, rtol=0, atol=1e-15)  # the same instrument draws, at other poses
+    assert float(noise_a.norm(dim=-1).mean()) > 1e-5  # and they are noise (R = 0.05 mm)
+    with pytest.raises(ValueError, match="as many poses"):
+        run_model_campaign(model, x_true, q, q_eval, [Identification("a", geometric, poses=a),
+                                                      Identification("short", geometric, poses=a[:5])],
+                           trials=1, joint_std=torch.zeros(6, dtype=torch.float64), repeatability=5e-5,
+                           context=temps, eval_context=eval_temps)

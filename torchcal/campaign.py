@@ -404,6 +404,7 @@ class Identification:
     name: str
     params: tuple[str, ...]
     learned: bool = False
+    poses: tuple[int, ...] | None = None  # which of the campaign's poses it measures (None: all)
 
 
 @dataclass(frozen=True)
@@ -413,7 +414,7 @@ class ModelTrials:
     Attributes:
         names: the identification models. params: the identified columns (``fit.params``).
         identified: ``(K, len(params))`` bool, which columns each model identifies.
-        measured: the simulated measurements ``(T, n, 3)`` m. actual: the actual robot at the evaluation
+        measured: the simulated measurements ``(T, K, n, 3)`` m (each model's poses). actual: the actual robot at the evaluation
             poses (moved with fresh joint errors) ``(T, n_e, 3)`` m.
         after: calibrated errors at the evaluation poses ``(T, K, n_e)`` mm. fitted: fit residuals at the
             measured poses ``(T, K, n)`` mm. floor: the true model's errors (joint noise only) ``(T, n_e)`` mm.
@@ -471,6 +472,34 @@ def _context_rows(context: dict | None, B: int) -> dict | None:
     return None if context is None else {k: v.expand(B, v.shape[-1]) for k, v in context.items()}
 
 
+def _draw(gens: list, n: int, n_eval: int, joint_std: torch.Tensor, sigma: float, device):
+    """The one seed rule's draws: from trial t's generator, in this order, joint errors ``(n, nj)`` rad,
+    instrument noise ``(n, 3)`` m and evaluation joint errors ``(n_eval, nj)`` rad; stacked ``(T, ...)``."""
+    js, nj = joint_std.to("cpu"), joint_std.shape[-1]
+    dq = torch.stack([torch.randn(n, nj, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * js
+    noise = torch.stack([torch.randn(n, 3, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * sigma
+    dqe = torch.stack([torch.randn(n_eval, nj, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * js
+    return dq.to(device), noise.to(device), dqe.to(device)
+
+
+def _measure_each(model, x_true, q, identifications, dq, noise, context):
+    """Every identification's simulated measurements: the readings ``(T K, n, nj)`` (or the shared ``(n, nj)``),
+    the measurements ``(T, K, n, 3)`` m and the context rows ``{name: (T K, n)}``. Models measure their own poses
+    with the same draws (common random numbers); when all measure all poses, one simulation serves them."""
+    T, K = dq.shape[0], len(identifications)
+    if all(i.poses is None for i in identifications):
+        meas = measure(model, q, x_true.expand(T, -1), dq[:, None], noise[:, None], context)  # (T, n, 3)
+        return q, meas[:, None].expand(T, K, *meas.shape[1:]), _context_rows(context, T * K)
+    idx = [list(range(q.shape[0])) if i.poses is None else list(i.poses) for i in identifications]
+    ctx = [None if context is None else {k: v[j] for k, v in context.items()} for j in idx]
+    meas = torch.stack([measure(model, q[j], x_true.expand(T, -1), dq[:, None], noise[:, None], c)
+                        for j, c in zip(idx, ctx)], 1)  # (T, K, n, 3)
+    qk = torch.stack([q[j] for j in idx])
+    rows = None if context is None else {k: torch.stack([c[k] for c in ctx])[None].expand(T, K, -1).reshape(T * K, -1)
+                                         for k in context}
+    return qk[None].expand(T, *qk.shape).reshape(T * K, *qk.shape[1:]), meas, rows
+
+
 def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: torch.Tensor,
                        identifications: Sequence[Identification], *, trials: int, joint_std: torch.Tensor,
                        repeatability: float, seed: int = 0, parts: tuple = ("model",), context: dict | None = None,
@@ -493,36 +522,33 @@ def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: tor
         joint_std: rad per joint ``(nj,)``. repeatability: R, m.
         context, eval_context: ``{name: (n,)}`` and ``{name: (n_e,)}``.
     """
-    T, K, n, nj = trials, len(identifications), q.shape[0], q.shape[-1]
+    T, K = trials, len(identifications)
+    sizes = {q.shape[0] if i.poses is None else len(i.poses) for i in identifications}
+    if len(sizes) != 1:
+        raise ValueError(f"run_model_campaign: every identification must measure as many poses, got {sorted(sizes)}")
+    n = sizes.pop()
     term_names = model.term_names
     params = tuple(dict.fromkeys(p for i in identifications for p in i.params if p not in term_names))
     names = params + term_names
     for i in identifications:
         model.param_index(i.params)
-    sigma = instrument_sigma(repeatability)
-    js = joint_std.to("cpu")
     gens = trial_generators(seed, T, *parts)  # trial t never depends on the trial count
-    dq = torch.stack([torch.randn(n, nj, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * js
-    noise = torch.stack([torch.randn(n, 3, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * sigma
-    dqe = torch.stack([torch.randn(q_eval.shape[0], nj, generator=g, dtype=torch.float64, device="cpu")
-                       for g in gens]) * js
-    dq, noise, dqe = dq.to(q.device), noise.to(q.device), dqe.to(q.device)
-    meas = measure(model, q, x_true.expand(T, -1), dq[:, None], noise[:, None], context)  # (T, n, 3)
+    dq, noise, dqe = _draw(gens, n, q_eval.shape[0], joint_std, instrument_sigma(repeatability), q.device)
+    qb, meas, ctx = _measure_each(model, x_true, q, identifications, dq, noise, context)
+    meas_b = meas.reshape(T * K, n, 3)
     chosen = torch.tensor([[p in i.params for p in names] for i in identifications], device=q.device)
     mask = chosen[None].expand(T, K, len(names)).reshape(T * K, len(names))
     use_res = torch.tensor([i.learned for i in identifications], device=q.device).repeat(T)
-    ctx = _context_rows(context, T * K)
     t0 = time.perf_counter()
-    fit = identify_with_terms(model, q, meas.repeat_interleave(K, 0), params, mask=mask, use_residual=use_res,
-                              weight_decay=weight_decay, mlp_steps=mlp_steps, seed=mlp_seed, max_iter=max_iter,
-                              context=ctx)
+    fit = identify_with_terms(model, qb, meas_b, params, mask=mask, use_residual=use_res, weight_decay=weight_decay,
+                              mlp_steps=mlp_steps, seed=mlp_seed, max_iter=max_iter, context=ctx)
     fit_s = time.perf_counter() - t0
     actual = model.predict(q_eval + dqe, x_true, eval_context)[:, :, 0]  # (T, n_e, 3)
     pred = fit.predict(model, q_eval, _context_rows(eval_context, T * K)).reshape(T, K, q_eval.shape[0], 3)
     after = (actual[:, None] - pred).norm(dim=-1) * 1e3
     floor = (actual - model.predict(q_eval, x_true, eval_context)[:, 0]).norm(dim=-1) * 1e3
     before = (actual - model.predict(q_eval, None, eval_context)[:, 0]).norm(dim=-1) * 1e3
-    fitted = (meas.repeat_interleave(K, 0) - fit.predict(model, q, ctx)).norm(dim=-1).reshape(T, K, n) * 1e3
+    fitted = (meas_b - fit.predict(model, qb, ctx)).norm(dim=-1).reshape(T, K, n) * 1e3
     return ModelTrials(names=tuple(i.name for i in identifications), params=names, identified=chosen,
                        measured=meas, actual=actual,
                        after=after, fitted=fitted, floor=floor, before=before, fit=fit, fit_s=fit_s)
@@ -564,7 +590,8 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
         res = run_model_campaign(model, x_true, plan.q, ep.q, identifications, trials=trials, joint_std=js,
                                  repeatability=scenario.repeatability, seed=seed, parts=("nongeometric", n),
                                  weight_decay=weight_decay, mlp_steps=mlp_steps, mlp_seed=derive_seed(seed, "mlp", n))
-        after, fitted, floor, before, meas, actual = res.after, res.fitted, res.floor, res.before, res.measured, res.actual
+        after, fitted, floor, before, actual = res.after, res.fitted, res.floor, res.before, res.actual
+        meas = res.measured[:, 0]  # every model measured the same poses
         status = res.status
         for t in range(trials):
             for k, m in enumerate(NONGEOMETRIC_MODELS):

@@ -38,7 +38,6 @@ from pathlib import Path
 
 import torch
 
-from . import _kernels as kernels
 from . import __version__
 from .builders import dh_chain, load_robot
 from .calibrate import build_model, calibrate, register
@@ -50,17 +49,15 @@ from .errors import check_choice
 from .evaluate import evaluate
 from .fleet import calibrate_fleet
 from .identifiability import identifiability, identifiable_parameters
-from .identify import identify
 from .kinematics import random_configurations
 from .measurement_setup import MeasurementSetup
 from .measurements import joint_readings
-from .model import CalibrationModel
+from .model import CalibrationModel, as_model
 from .plan import plan_poses
 from .readers import read_measurements
 from .readers.mukca import placements, select_placements
 from .robots import puma560_params
 from .scenario import CampaignConfig, load_scenario
-from .simulate import move, simulate
 from .thermal import ThermalGrowth
 from .util import derive_seed
 
@@ -442,10 +439,10 @@ class DesignCondition:
 
     ``study="puma"``: the standard simulated PUMA: ``n_candidates`` poses uniform inside the
     ``region`` box (reached by the pose policy), ``eval_points`` held-out poses on the ``eval_region``
-    box; every design (each criterion, and ``n_random`` random subsets) is measured ``trials``
-    times (:func:`~torchcal.simulate.simulate`, the scenario's joint noise, R = ``repeatability``;
-    the same noise seeds for every design) and identified in one batch (27-parameter identifiable
-    set, ``scaling="jac"``). ``"test"`` designs for the held-out poses.
+    box; every design (each criterion, and ``n_random`` random subsets) is an identification of one
+    :func:`~torchcal.campaign.run_model_campaign` per K: measured ``trials`` times (the scenario's joint
+    noise, R = ``repeatability``; the same draws for every design) and identified in one batch
+    (27-parameter identifiable set, ``scaling="jac"``). ``"test"`` designs for the held-out poses.
 
     ``study="real"``: candidates = the joint readings of a seeded random half of ``data`` (the
     repository's file), designed on the nominal model only (instrument frame = identity, the file's
@@ -502,10 +499,7 @@ class DesignCondition:
         params = identifiable_parameters(chain).kept
         Js, _, scale = design_blocks(chain, cand, params)
         Tb = design_blocks(chain, qe, params, scale=scale)[0]
-        T = self.trials
-        dqe = torch.stack([torch.randn(qe.shape[0], 6, generator=torch.Generator().manual_seed(
-            derive_seed(self.seed, "design", "eval-noise", t)), dtype=torch.float64) * js for t in range(T)])
-        actual = move(chain, qe, truth.expand(T, -1), dqe)  # (T, ne, 3)
+        model = as_model(chain)  # the chain's end point, measured in its base frame
         rows = []
         for k in self.ks:
             designs = []  # (name, rep, indices, value, seconds)
@@ -517,25 +511,20 @@ class DesignCondition:
             for r in range(self.n_random):
                 designs.append(("random", r, torch.randperm(cand.shape[0], generator=g)[:k].tolist(), float("nan"),
                                 0.0))
-            qb = torch.stack([cand[idx] for _, _, idx, _, _ in designs])  # (D, k, 6)
-            meas = torch.stack([simulate(chain, cand[idx], truth, joint_std=js, repeatability=self.repeatability,
-                                         seed=derive_seed(self.seed, "design", "meas", k), trials=T)
-                                for _, _, idx, _, _ in designs])  # (D, T, k, 3)
-            D = len(designs)
-            t0 = time.perf_counter()
-            res = identify(chain, qb.repeat_interleave(T, 0), meas.reshape(D * T, k, 3), params, scaling="jac",
-                           max_iter=50)
-            fit_s = time.perf_counter() - t0
-            est = res.errors.reshape(D, T, -1)
-            pred = kernels.tcp(chain, qe, est[:, :, None, :])  # (D, T, ne, 3)
-            err = (actual[None] - pred).norm(dim=-1) * 1e3
+            # every design measured with the same draws per trial (common random numbers), identified in one batch
+            res = run_model_campaign(model, truth, cand, qe,
+                                     [Identification(f"{name}:{rep}", params, poses=tuple(idx))
+                                      for name, rep, idx, _, _ in designs],
+                                     trials=self.trials, joint_std=js, repeatability=self.repeatability,
+                                     seed=self.seed, parts=("design", k))
+            status = res.status.tolist()
             for j, (name, rep, _, val, sec) in enumerate(designs):
-                for t in range(T):
+                for t in range(self.trials):
                     base = {"study": "puma", "design": name, "design_model": str(len(params)), "k": k, "rep": rep,
-                            "trial": t, "criterion_value": val, "select_s": sec, "fit_s": fit_s,
-                            "status": int(res.status[j * T + t])}
-                    rows.append({**base, "metric": "mean_mm", "value": float(err[j, t].mean())})
-                    rows.append({**base, "metric": "max_mm", "value": float(err[j, t].max())})
+                            "trial": t, "criterion_value": val, "select_s": sec, "fit_s": res.fit_s,
+                            "status": status[t][j]}
+                    rows.append({**base, "metric": "mean_mm", "value": float(res.after[t, j].mean())})
+                    rows.append({**base, "metric": "max_mm", "value": float(res.after[t, j].max())})
         return pd.DataFrame(rows)
 
     # -- real data ---------------------------------------------------------------------------
