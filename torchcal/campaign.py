@@ -107,12 +107,11 @@ def summarize(frame):
 
 
 def _scale(scenario: Scenario, chain, params):
-    key = ("scale", chain.name, tuple(params))
-    cache = scenario._cache
-    if key not in cache:
+    def compute():
         with one_thread():  # thousands of poses, but per-pose arithmetic: the same numbers, no thread stalls
-            cache[key] = extreme_scaling(chain, params, n_poses=scenario.scaling_poses, seed=0)
-    return cache[key]
+            return extreme_scaling(chain, params, n_poses=scenario.scaling_poses, seed=0)
+
+    return scenario.memo(("scale", chain.name, tuple(params)), compute)
 
 
 def campaign_plans(scenario: Scenario, config: CampaignConfig, chain=None):
@@ -135,17 +134,18 @@ def campaign_plans(scenario: Scenario, config: CampaignConfig, chain=None):
 def _cached_plans(scenario: Scenario, chain, wanted: list) -> list:
     """Plans of ``(box or None, name, m, seed)`` from the scenario's cache, the missing box plans
     planned together (:func:`torchcal.plan.plan_many`), the random ones drawn."""
-    cache = scenario._cache
     keys = [("plan", chain.name, box, name, m, seed) for box, name, m, seed in wanted]
-    boxes = [(k, (box, m, seed)) for k, (box, _, m, seed) in zip(keys, wanted) if box is not None and k not in cache]
+    boxes = [(k, (box, m, seed)) for k, (box, _, m, seed) in zip(keys, wanted)
+             if box is not None and not scenario.remembers(k)]
     boxes = list(dict(boxes).items())  # a region asked twice is planned once
     for k, plan in zip([k for k, _ in boxes], plan_many(chain, [r for _, r in boxes], layers=scenario.layers)):
-        cache[k] = plan
-    for k, (box, _, m, seed) in zip(keys, wanted):
-        if box is None and k not in cache:
-            q = random_configurations(chain, m, torch.Generator().manual_seed(seed))
-            cache[k] = Plan(points=kernels.tcp(chain, q, None), q=q, box=None, seed=seed)
-    return [cache[k] for k in keys]
+        scenario.memo(k, lambda plan=plan: plan)
+
+    def random_plan(m, seed):
+        q = random_configurations(chain, m, torch.Generator().manual_seed(seed))
+        return Plan(points=kernels.tcp(chain, q, None), q=q, box=None, seed=seed)
+
+    return [scenario.memo(k, lambda m=m, seed=seed: random_plan(m, seed)) for k, (_, _, m, seed) in zip(keys, wanted)]
 
 
 def campaign_parameters(scenario: Scenario, config: CampaignConfig, chain=None) -> tuple[str, ...]:
@@ -154,10 +154,14 @@ def campaign_parameters(scenario: Scenario, config: CampaignConfig, chain=None) 
     chain = chain if chain is not None else scenario.chain(config.target)
     if scenario.is_puma:
         return puma560_params("flange" if config.target == "flange" else "position")
-    key = ("identifiable", chain.name)
-    if key not in scenario._cache:
-        scenario._cache[key] = identifiable_parameters(chain, "position")
-    return scenario._cache[key].kept
+    return _reduction(scenario, chain).kept
+
+
+def _reduction(scenario: Scenario, chain):
+    """The position-data reduction of the scenario's chain (:func:`~torchcal.identifiability.identifiable_parameters`),
+    once per scenario."""
+    return scenario.memo(("identifiable", chain.name, chain.error_names),
+                         lambda: identifiable_parameters(chain, "position"))
 
 
 def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, eval_plans: dict, seeds: list,
@@ -176,9 +180,9 @@ def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, 
     kinds = torch.tensor(chain.param_is_rotation, device=cpu)
     joint_std = joint_std.to(cpu)
     draw = config.true_error_std if config.true_errors == "random" else scenario.true_error_std
-    # position data cannot see the tool orientation: its true errors stay zero
-    unseen = [i for i, nm in enumerate(chain.error_names) if nm in ("dgt", "dbt", "dat", "tool.yaw", "tool.pitch",
-                                                                     "tool.roll")]
+    # what position data cannot see (a tool's orientation): its true errors stay zero
+    unobserved = set(_reduction(scenario, chain).unobserved)
+    unseen = [i for i, nm in enumerate(chain.error_names) if nm in unobserved]
     for t, sd in enumerate(seeds):
         g = torch.Generator().manual_seed(sd)
         dq_meas[t] = torch.randn(r, n, nj, generator=g, dtype=torch.float64, device=cpu) * joint_std
@@ -391,7 +395,7 @@ def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: 
         wall += res.wall_time_s
     frame = pd.concat(frames, ignore_index=True)
     status = torch.tensor(frame.drop_duplicates(["n_points", "trial"]).status.tolist()[-trials:])
-    return RobotCampaignResult(frame=frame, params=res.params, reduction=sc._cache[("identifiable", chain.name)],
+    return RobotCampaignResult(frame=frame, params=res.params, reduction=_reduction(sc, chain),
                                estimates=res.estimates[:, 0], truth=res.truth, status=status, wall_time_s=wall)
 
 

@@ -96,6 +96,17 @@ class Scenario:
                 raise ValueError(f"Scenario.true_error_std needs {{'length': m, 'angle': rad}} >= 0, got "
                                  f"{dict(self.true_error_std)}")
 
+    def memo(self, key: tuple, compute):
+        """``compute()``, once per scenario object and ``key``: what campaigns derive from the scenario alone
+        (plans, column scales, reductions) is worked out once for all the configurations run on it."""
+        if key not in self._cache:
+            self._cache[key] = compute()
+        return self._cache[key]
+
+    def remembers(self, key: tuple) -> bool:
+        """Whether :meth:`memo` holds ``key`` (to compute many missing entries in one batch)."""
+        return key in self._cache
+
     @property
     def is_puma(self) -> bool:
         return dict(self.robot).get("kind") == "puma560"
