@@ -10,6 +10,10 @@ use its public names; nothing outside imports another module's ``_private`` name
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import torch
 
 
@@ -675,3 +679,107 @@ def twist_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool 
         Jq = _restore(J_all[..., [jpos[j] for j in range(chain.n_joints)]] * sign, shape, perm, 2)
         return out, J, Jq
     return out, J
+
+
+# ---- the nominal walk of planning: frames before given elementaries, skipping exact zeros ----------------
+def jacobian_layout(chain: Chain):
+    """Per elementary whether it moves the frame (joints and non-zero fixed values), and the
+    elementary index of every joint."""
+    els = chain.elementaries
+    moves = tuple(e.joint is not None or e.nominal != 0.0 for e in els)
+    index = {e.joint: k for k, e in reversed(list(enumerate(els))) if e.joint is not None}
+    return moves, index
+
+
+@dataclass(frozen=True)
+class WalkStep:
+    """One frame-moving elementary of the nominal walk: ``axis`` (0, 1, 2) and, for a rotation, the
+    two columns it mixes ``(i, j)``; a joint's index and sign, or the fixed value's ``(cos, sin)``
+    (rotation) or value (translation) as 0-dim tensors, computed once."""
+
+    rotation: bool
+    axis: int
+    mix: tuple[int, int]
+    joint: int | None
+    direction: int
+    nominal: torch.Tensor
+    fixed: tuple | torch.Tensor | None
+
+
+@functools.lru_cache(maxsize=64)
+def walk_steps(chain: Chain, dtype: torch.dtype, device: torch.device) -> tuple:
+    """Per elementary of ``chain`` its :class:`WalkStep`, or None where it leaves the frame unchanged
+    (a fixed value of exactly zero); cached per chain (by value), dtype and device."""
+    moves, _ = jacobian_layout(chain)
+    nominal, _ = chain.nominal_tensors(dtype, device)
+    steps = []
+    for k, e in enumerate(chain.elementaries):
+        if not moves[k]:
+            steps.append(None)
+            continue
+        fixed = None
+        if e.joint is None:
+            fixed = (torch.cos(nominal[k]), torch.sin(nominal[k])) if e.is_rotation else nominal[k]
+        steps.append(WalkStep(e.is_rotation, e.axis, ((e.axis + 1) % 3, (e.axis + 2) % 3), e.joint, e.direction,
+                           nominal[k], fixed))
+    return tuple(steps)
+
+
+def frames_before(chain: Chain, q: torch.Tensor, ks, end: bool = True):
+    """Frames ``(columns, p)`` *before* the elementaries ``ks`` on the nominal chain (the rotation as
+    its three columns, each ``(..., 3)``, and the origin ``(..., 3)``), and the end frame (None when
+    ``end`` is False: the walk stops after the last of ``ks``).
+
+    The frames of :func:`elementary_frames` (the same operations in the same
+    order), skipping the fixed elementaries of value exactly zero: a rotation by 0 or a
+    translation by 0 leaves a frame unchanged, so the result is the same to the bit (up to the
+    sign of exact zeros) at about half the cost. Every column comes from the same products and
+    sums as :func:`rotate` and :func:`apply` form (IEEE
+    products and sums are exact-rounded, so the same bits), but the columns are kept apart (no
+    stacking), a fixed value's cosine and sine are taken once per chain, and the frames before the
+    first joint stay unbatched.
+    """
+    steps = walk_steps(chain, q.dtype, q.device)
+    batch = q.shape[:-1]
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    cols, p = [eye[:, 0], eye[:, 1], eye[:, 2]], torch.zeros(3, dtype=q.dtype, device=q.device)
+    want = set(ks)
+    stop = len(steps) if end else max(want)
+    shape = batch + (3,)
+    saved = {}
+    for k in range(stop):
+        if k in want:
+            saved[k] = ([c.expand(shape) for c in cols], p.expand(shape))
+        st = steps[k]
+        if st is None:
+            continue
+        if st.joint is not None:
+            v = st.nominal + (q[..., st.joint] if st.direction == 1 else -q[..., st.joint])
+        if st.rotation:
+            c, s = st.fixed if st.joint is None else (torch.cos(v)[..., None], torch.sin(v)[..., None])
+            i, j = st.mix
+            ci, cj = cols[i], cols[j]
+            cols = list(cols)
+            cols[i], cols[j] = c * ci + s * cj, c * cj - s * ci
+        else:
+            p = p + cols[st.axis] * (st.fixed if st.joint is None else v[..., None])
+    frame = ([c.expand(shape) for c in cols], p.expand(shape))
+    if stop in want:
+        saved[stop] = frame
+    return saved, (frame if end else None)
+
+
+def nominal_position_jacobian(chain: Chain, q: torch.Tensor, joints: Sequence[int]):
+    """TCP position and its Jacobian w.r.t. the given joints on the nominal chain, ``(..., 3)``,
+    ``(..., 3, len(joints))`` (frames from :func:`frames_before`): the Jacobian planning's IK steers by."""
+    _, index = jacobian_layout(chain)
+    els = chain.elementaries
+    ks = [index[j] for j in joints]
+    saved, (_, p) = frames_before(chain, q, ks)
+    cols = []
+    for k in ks:
+        e = els[k]
+        Rk, pk = saved[k]
+        axis = Rk[e.axis] * e.direction
+        cols.append(torch.linalg.cross(axis, p - pk) if e.is_rotation else axis)
+    return p, torch.stack(cols, -1)

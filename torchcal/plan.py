@@ -17,7 +17,6 @@ and coordinates; it is never dropped or replaced.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -124,109 +123,6 @@ def draw_wrist_angles(n: int, generator: torch.Generator | None = None, dtype=to
     return torch.deg2rad(torch.stack([q4, q5, q6], -1))
 
 
-def _jacobian_layout(chain: Chain):
-    """Per elementary whether it moves the frame (joints and non-zero fixed values), and the
-    elementary index of every joint."""
-    els = chain.elementaries
-    moves = tuple(e.joint is not None or e.nominal != 0.0 for e in els)
-    index = {e.joint: k for k, e in reversed(list(enumerate(els))) if e.joint is not None}
-    return moves, index
-
-
-@dataclass(frozen=True)
-class _Step:
-    """One frame-moving elementary of the nominal walk: ``axis`` (0, 1, 2) and, for a rotation, the
-    two columns it mixes ``(i, j)``; a joint's index and sign, or the fixed value's ``(cos, sin)``
-    (rotation) or value (translation) as 0-dim tensors, computed once."""
-
-    rotation: bool
-    axis: int
-    mix: tuple[int, int]
-    joint: int | None
-    direction: int
-    nominal: torch.Tensor
-    fixed: tuple | torch.Tensor | None
-
-
-@functools.lru_cache(maxsize=64)
-def _walk_steps(chain: Chain, dtype: torch.dtype, device: torch.device) -> tuple:
-    """Per elementary of ``chain`` its :class:`_Step`, or None where it leaves the frame unchanged
-    (a fixed value of exactly zero); cached per chain (by value), dtype and device."""
-    moves, _ = _jacobian_layout(chain)
-    nominal, _ = chain.nominal_tensors(dtype, device)
-    steps = []
-    for k, e in enumerate(chain.elementaries):
-        if not moves[k]:
-            steps.append(None)
-            continue
-        fixed = None
-        if e.joint is None:
-            fixed = (torch.cos(nominal[k]), torch.sin(nominal[k])) if e.is_rotation else nominal[k]
-        steps.append(_Step(e.is_rotation, e.axis, ((e.axis + 1) % 3, (e.axis + 2) % 3), e.joint, e.direction,
-                           nominal[k], fixed))
-    return tuple(steps)
-
-
-def _frames_before(chain: Chain, q: torch.Tensor, ks, end: bool = True):
-    """Frames ``(columns, p)`` *before* the elementaries ``ks`` on the nominal chain (the rotation as
-    its three columns, each ``(..., 3)``, and the origin ``(..., 3)``), and the end frame (None when
-    ``end`` is False: the walk stops after the last of ``ks``).
-
-    The frames of :func:`torchcal._kernels.elementary_frames` (the same operations in the same
-    order), skipping the fixed elementaries of value exactly zero: a rotation by 0 or a
-    translation by 0 leaves a frame unchanged, so the result is the same to the bit (up to the
-    sign of exact zeros) at about half the cost. Every column comes from the same products and
-    sums as :func:`torchcal._kernels.rotate` and :func:`torchcal._kernels.apply` form (IEEE
-    products and sums are exact-rounded, so the same bits), but the columns are kept apart (no
-    stacking), a fixed value's cosine and sine are taken once per chain, and the frames before the
-    first joint stay unbatched.
-    """
-    steps = _walk_steps(chain, q.dtype, q.device)
-    batch = q.shape[:-1]
-    eye = torch.eye(3, dtype=q.dtype, device=q.device)
-    cols, p = [eye[:, 0], eye[:, 1], eye[:, 2]], torch.zeros(3, dtype=q.dtype, device=q.device)
-    want = set(ks)
-    stop = len(steps) if end else max(want)
-    shape = batch + (3,)
-    saved = {}
-    for k in range(stop):
-        if k in want:
-            saved[k] = ([c.expand(shape) for c in cols], p.expand(shape))
-        st = steps[k]
-        if st is None:
-            continue
-        if st.joint is not None:
-            v = st.nominal + (q[..., st.joint] if st.direction == 1 else -q[..., st.joint])
-        if st.rotation:
-            c, s = st.fixed if st.joint is None else (torch.cos(v)[..., None], torch.sin(v)[..., None])
-            i, j = st.mix
-            ci, cj = cols[i], cols[j]
-            cols = list(cols)
-            cols[i], cols[j] = c * ci + s * cj, c * cj - s * ci
-        else:
-            p = p + cols[st.axis] * (st.fixed if st.joint is None else v[..., None])
-    frame = ([c.expand(shape) for c in cols], p.expand(shape))
-    if stop in want:
-        saved[stop] = frame
-    return saved, (frame if end else None)
-
-
-def _joint_jacobian(chain: Chain, q: torch.Tensor, joints: Sequence[int]):
-    """TCP position and its Jacobian w.r.t. the given joints on the nominal chain, ``(..., 3)``,
-    ``(..., 3, len(joints))`` (frames from :func:`_frames_before`)."""
-    _, index = _jacobian_layout(chain)
-    els = chain.elementaries
-    ks = [index[j] for j in joints]
-    saved, (_, p) = _frames_before(chain, q, ks)
-    cols = []
-    for k in ks:
-        e = els[k]
-        Rk, pk = saved[k]
-        axis = Rk[e.axis] * e.direction
-        cols.append(torch.linalg.cross(axis, p - pk) if e.is_rotation else axis)
-    return p, torch.stack(cols, -1)
-
-
 def solve_position_ik(chain: Chain, targets: torch.Tensor, q_init: torch.Tensor, joints: Sequence[int] = (0, 1, 2),
                       *, errors: torch.Tensor | None = None, iters: int = 50, tol: float = 1e-12, damping: float = 1e-9):
     """Damped Newton on ``joints`` so that the TCP reaches ``targets``; other joints stay at ``q_init``.
@@ -257,7 +153,7 @@ def _damped_newton(chain: Chain, targets: torch.Tensor, q_init: torch.Tensor, js
     eye = damping * torch.eye(len(js), dtype=q.dtype, device=q.device)
     qs, rn = ([q.clone()] if keep else []), []
     for _ in range(iters):
-        p, J = _joint_jacobian(chain, q, js)
+        p, J = kernels.nominal_position_jacobian(chain, q, js)
         if errors is not None:
             p = kernels.tcp(chain, q, errors)
         r = targets - p
@@ -280,7 +176,7 @@ def _arm_checks(chain: Chain, q: torch.Tensor, targets: torch.Tensor):
     for link in chain.links:
         k += len(link.elementaries)
         ends.append(k)
-    saved, _ = _frames_before(chain, q, [ends[1], ends[2], ends[4]], end=False)
+    saved, _ = kernels.frames_before(chain, q, [ends[1], ends[2], ends[4]], end=False)
     shoulder, elbow, wrist = (saved[ends[i]][1] for i in (1, 2, 4))
     q1 = q[:, 0] + chain.elementaries[[e.joint for e in chain.elementaries].index(0)].nominal
     fwd = torch.stack([torch.cos(q1), torch.sin(q1), torch.zeros_like(q1)], -1)  # x1 direction: the arm's reach
