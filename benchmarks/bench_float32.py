@@ -30,7 +30,7 @@ def main(argv=None) -> int:
         cfg = tc.CampaignConfig(meas_region="S2", trials=args.trials, models=("27",), dtype=dt)
         runs[dt] = tc.run_campaign(sc, cfg)
         times[dt] = median_time(lambda: tc.run_campaign(sc, cfg), args.repeats, warmup=0)
-    a, b = (runs[d].frame.set_index(["trial", "model", "eval_region", "metric"]).value_mm for d in ("float64", "float32"))
+    a, b = (runs[d].frame.set_index(["trial", "model", "eval_region", "metric"]).value for d in ("float64", "float32"))
     d = (a - b).abs()
     after = d[d.index.get_level_values("metric").str.startswith("after")]
     rows = [(dt, args.trials, f"{times[dt]:.2f}", f"{times['float64'] / times[dt]:.2f}x") for dt in ("float64", "float32")]

@@ -19,7 +19,7 @@ def conditions(mode):
 def claims(frame):
     ev = standard_scenario().evaluation_volumes
     order = sorted(ev, key=ev.get)
-    d = frame[frame.metric == "after_mean"].groupby("eval_region").value_mm.mean()
+    d = frame[frame.metric == "after_mean"].groupby("eval_region").value.mean()
     accs = [float(d[r]) for r in order]
     return [Claim("smaller evaluation volume, better accuracy", "accuracy improves as the evaluation volume shrinks",
                   ", ".join(f"{r} (x{ev[r]:g}): {a:.3f}" for r, a in zip(order, accs)) + " mm",

@@ -26,7 +26,7 @@ MODELS = NONGEOMETRIC_MODELS + ("hybrid",)
 def _pays(frame, model, n_points, base="geometry"):
     """(gain mm, its standard error): the paired per-trial held-out gain of ``model`` over ``base``."""
     d = frame[(frame.metric == "after_mean") & (frame.n_points == n_points)].pivot_table(
-        index="trial", columns="model", values="value_mm")
+        index="trial", columns="model", values="value")
     diff = d[base] - d[model]
     return float(diff.mean()), float(diff.std(ddof=1) / len(diff) ** 0.5) if len(diff) > 1 else float("inf")
 

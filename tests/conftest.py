@@ -116,7 +116,7 @@ def fitted_rtol(n_points, n_params, ftol: float = FTOL):
 def frames_agree(a, b, fitted=("after_mean", "after_max", "after_rms")):
     """Two long-format campaign frames of the same trials: every column but the fitted ones the same to
     the bit (trials, seeds, models, sizes, and the before / floor metrics, which depend on the draws
-    alone), the fitted metrics (``value_mm`` of ``fitted``) to :func:`fitted_rtol`, every problem
+    alone), the fitted metrics (``value`` of ``fitted``) to :func:`fitted_rtol`, every problem
     converged in both; ``n_iter``, ``status`` (beyond success) and ``cond_scaled`` are not compared
     (decided or computed at rounding level)."""
     import pandas as pd
@@ -124,10 +124,10 @@ def frames_agree(a, b, fitted=("after_mean", "after_max", "after_rms")):
     a, b = a.reset_index(drop=True), b.reset_index(drop=True)
     assert len(a) == len(b) > 0
     assert (a.status > 0).all() and (b.status > 0).all()
-    keep = [c for c in a.columns if c not in ("value_mm", "n_iter", "status", "cond_scaled")]
+    keep = [c for c in a.columns if c not in ("value", "n_iter", "status", "cond_scaled")]
     pd.testing.assert_frame_equal(a[keep], b[keep], check_exact=True)
     fit = a.metric.isin(fitted).to_numpy()
-    va, vb = a.value_mm.to_numpy(), b.value_mm.to_numpy()
+    va, vb = a.value.to_numpy(), b.value.to_numpy()
     assert (va[~fit] == vb[~fit]).all(), "a metric that depends on the draws alone differs"
     rtol = fitted_rtol(a.n_points.to_numpy()[fit], a.n_params.to_numpy()[fit])
     d = abs(va[fit] - vb[fit]) / abs(vb[fit])

@@ -22,7 +22,7 @@ def scenario():
 def test_noise_free_campaign_reproduces_the_true_robot(scenario):
     cfg = CampaignConfig(trials=2, models=("27",), joint_noise_std=(0.0,) * 6, repeatability=0.0, eval_regions=("E2",))
     res = run_campaign(scenario, cfg)
-    after = res.frame[res.frame.metric == "after_max"].value_mm
+    after = res.frame[res.frame.metric == "after_max"].value
     assert float(after.max()) < 1e-6
     assert (res.frame.status > 0).all()
 
@@ -44,7 +44,7 @@ def test_joint_noise_floor_matches_the_noise_model(scenario):
     expect_ms = float(torch.diagonal(C, dim1=1, dim2=2).sum(-1).mean()) * 1e6  # mm^2
     # mean square over trials x points; its standard error from Var|x|^2 = 2 tr(C^2)
     se = math.sqrt(float((2 * (C @ C).diagonal(dim1=1, dim2=2).sum(-1)).mean()) * 1e12 / (300 * ep.n))
-    floor = res.frame[(res.frame.metric == "floor_mean")].value_mm
+    floor = res.frame[(res.frame.metric == "floor_mean")].value
     # the per-trial RMS is what the model predicts; recompute it from the tensors for the mean square
     from torchcal.simulate import move
 
@@ -74,7 +74,7 @@ def test_initial_error_on_E2_is_about_15mm(scenario):
     # the scenario scaled its errors to 15.1 mm on one draw of E2's wrist angles; over draws the
     # mean is 16.2 +- 0.6 mm (eq. 25 'z') and 15.5 +- 0.7 mm ('y'): 15.1 +- 2.5 mm is > 3.5 sigma
     res = run_campaign(scenario, CampaignConfig(trials=5, models=("27",), eval_regions=("E2",)))
-    before = float(res.frame[res.frame.metric == "before_mean"].value_mm.mean())
+    before = float(res.frame[res.frame.metric == "before_mean"].value.mean())
     assert abs(before - 15.1) < 2.5
 
 

@@ -75,7 +75,7 @@ def test_campaign_design_and_simulation_follow_their_inputs_device(chain):
     js = torch.full((6,), 1e-4, dtype=torch.float64)
     config = CampaignConfig(trials=2, n_points=32)
     cases = {
-        "campaign": lambda: torch.tensor(run_campaign(scenario, config).frame.value_mm.to_numpy(), device="cpu"),
+        "campaign": lambda: torch.tensor(run_campaign(scenario, config).frame.value.to_numpy(), device="cpu"),
         "design d": lambda: torch.tensor(select_poses(chain, cand, 16, criterion="d").indices, device="cpu"),
         "design test": lambda: torch.tensor(select_poses(chain, cand, 16, criterion="test", test_q=test_q).indices,
                                             device="cpu"),

@@ -384,7 +384,7 @@ def test_float32_campaign_draws_the_same_and_calibrates_to_what_float32_holds():
     sc = tc.load_scenario()
     runs = {dt: tc.run_campaign(sc, tc.CampaignConfig(meas_region="S2", trials=20, models=("27",), dtype=dt))
             for dt in ("float64", "float32")}
-    a, b = (runs[d].frame.set_index(["trial", "model", "eval_region", "metric"]).value_mm for d in runs)
+    a, b = (runs[d].frame.set_index(["trial", "model", "eval_region", "metric"]).value for d in runs)
     drawn = a.index.get_level_values("metric").str.startswith(("before", "floor"))
     assert (a[drawn] == b[drawn]).all()
     cond = float(runs["float64"].frame.cond_scaled.max())

@@ -35,7 +35,7 @@ def test_outputs_cache_and_report(tmp_path, capsys):
     report = (tmp_path / "REPORT.md").read_text()
     assert "| claim | paper | torchcal | verdict | why |" in report and "p_z3" in report
     table = pd.read_csv(tmp_path / "fig11_eval_volumes" / "results.csv")
-    assert {"trial", "model", "eval_region", "metric", "value_mm", "cond_scaled", "status"} <= set(table.columns)
+    assert {"trial", "model", "eval_region", "metric", "value", "cond_scaled", "status"} <= set(table.columns)
     assert set(table.eval_region) == {"EV1", "EV2", "EV3", "EV4"}
     capsys.readouterr()
     exps = load_experiments(EXP_DIR, ["fig11_eval_volumes"])

@@ -33,7 +33,7 @@ class Fake:
 
     def run(self):
         df = pd.DataFrame({{"trial": range(self.n), "metric": "after_mean",
-                           "value_mm": [0.1 * (i + 1) for i in range(self.n)]}})
+                           "value": [0.1 * (i + 1) for i in range(self.n)]}})
         for k, v in self.labels.items():
             df[k] = v
         df["wall_time_s"] = time.perf_counter()
@@ -46,7 +46,7 @@ def conditions(mode):
 
 
 def claims(frame):
-    return [Claim("{name} mean", "paper", "{name}=%.4f" % frame.value_mm.mean(), True)]
+    return [Claim("{name} mean", "paper", "{name}=%.4f" % frame.value.mean(), True)]
 
 
 EXPERIMENT = Experiment("{name}", "Title {name}", conditions, claims=claims)
@@ -84,7 +84,7 @@ def test_only_keeps_the_other_experiments_with_their_own_mode(exp_dir, tmp_path,
     # beta's claim must come from what its folder holds: edit its results.csv
     f = out / "beta" / "results.csv"
     t = pd.read_csv(f)
-    t["value_mm"] = 7.0
+    t["value"] = 7.0
     t.to_csv(f, index=False)
     assert _cli(exp_dir, out, "--only", "alpha", "--trials", "3") == 0
     capsys.readouterr()

@@ -55,7 +55,8 @@ class CampaignResult:
         config: the configuration run.
         frame: long format, one row per trial x model x evaluation region x metric, columns
             ``trial, seed, model, n_params, meas_region, meas_volume, eval_region, n_points,
-            repeats, R_mm, metric, value_mm, cond_scaled, status, n_iter``.
+            repeats, R_mm, cond_scaled, status, n_iter, metric, value, unit`` (the one long schema of every
+            campaign; the errors in mm).
         estimates: identified parameters, SI, ``(T, K, P)`` over :attr:`params` (fixed ones 0).
         params: the union of the models' parameter names (columns of ``estimates``).
         model_params: ``{spec: names}`` (the pruned model resolved).
@@ -92,7 +93,7 @@ def summarize(frame):
     import pandas as pd
 
     keys = ["model", "n_params", "n_points", "eval_region"]
-    wide = frame.pivot_table(index=keys + ["trial"], columns="metric", values="value_mm")
+    wide = frame.pivot_table(index=keys + ["trial"], columns="metric", values="value")
     wide = wide.join(frame.drop_duplicates(keys + ["trial"]).set_index(keys + ["trial"])[["cond_scaled", "status"]])
     rows = []
     for (model, n_params, n_points, region), g in wide.groupby(level=keys, sort=False):
@@ -300,7 +301,7 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
                           "eval_region": region, "n_points": n, "repeats": config.repeats, "R_mm": R * 1e3,
                           "cond_scaled": cd[t][k], "status": st[t][k], "n_iter": ni[t][k]}
                 for m in METRICS:
-                    rows.append({**common, "metric": m, "value_mm": vals[m][t][k]})
+                    rows.append({**common, "metric": m, "value": vals[m][t][k], "unit": "mm"})
     wall = time.perf_counter() - t0
     frame = pd.DataFrame(rows)
     prediction = _prediction(chain, config, plan, eval_plans, base, masks, J_plan, est, truth, joint_std, R, evals,
@@ -354,7 +355,7 @@ def _prediction(chain, config, plan, eval_plans, base, masks, J, est, truth, joi
 @dataclass(frozen=True)
 class RobotCampaignResult:
     """Outcome of :func:`run_robot_campaign`: long-format ``frame`` (``trial, n_points, metric,
-    value_mm``), the identified parameters ``params`` and the reduction that chose them."""
+    value, unit``), the identified parameters ``params`` and the reduction that chose them."""
 
     frame: object
     params: tuple[str, ...]
@@ -572,7 +573,7 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
     ``hybrid``: the generic physical terms and learned residual of :mod:`torchcal.learned`, each kept only
     where 5-fold cross-validation on that trial's measurements shows a gain.
 
-    Returns a long-format DataFrame ``trial, n_points, model, metric, value_mm, fit_s``.
+    Returns a long-format DataFrame ``trial, n_points, model, status, fit_s, metric, value, unit`` (errors in mm).
     """
     import pandas as pd
 
@@ -602,7 +603,7 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
                 for metric, v in (("after_mean", after[t, k].mean()), ("after_max", after[t, k].max()),
                                   ("fit_residual_mean", fitted[t, k].mean()), ("floor_mean", floor[t].mean()),
                                   ("before_mean", before[t].mean())):
-                    rows.append({"trial": t, "n_points": n, "model": m, "metric": metric, "value_mm": float(v),
+                    rows.append({"trial": t, "n_points": n, "model": m, "metric": metric, "value": float(v), "unit": "mm",
                                  "status": int(status[t, k]), "fit_s": res.fit_s})
             t1 = time.perf_counter()  # the selected hybrid of this trial
             setup = MeasurementSetup("point")
@@ -614,6 +615,6 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
             kept = "+".join([sel["physical"]] + (["learned"] if sel.get("learned") else []))
             for metric, v in (("after_mean", err.mean()), ("after_max", err.max()), ("fit_residual_mean", fit_err.mean()),
                               ("floor_mean", floor[t].mean()), ("before_mean", before[t].mean())):
-                rows.append({"trial": t, "n_points": n, "model": "hybrid", "metric": metric, "value_mm": float(v),
+                rows.append({"trial": t, "n_points": n, "model": "hybrid", "metric": metric, "value": float(v), "unit": "mm",
                              "status": int(hf.fit.status[0]), "fit_s": time.perf_counter() - t1, "kept": kept})
     return pd.DataFrame(rows)

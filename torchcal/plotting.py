@@ -13,12 +13,12 @@ __all__ = ["accuracy_figure", "held_out_figure"]
 
 def accuracy_figure(frame, x: str, *, hue: str | None = None, col: str | None = None, metric: str = "after_mean",
                     floor: bool = True, title: str = "", xlabel: str | None = None, logy: bool = False,
-                    cond: bool = False, order=None, value: str = "value_mm"):
+                    cond: bool = False, order=None, value: str = "value"):
     """Mean and 90 % interval of ``metric`` over trials against ``x``, with the floor as a dashed line.
 
     Args:
-        frame: a campaign frame (columns ``metric``, ``value`` -- ``value_mm``, or ``value`` in the one schema of
-            ``metric, value, unit`` -- and the ones named here).
+        frame: a campaign frame (the one schema ``metric, value, unit``, errors in mm, and the columns named
+            here); ``value`` names another value column.
         x, hue, col: columns for the x axis, colour and panels. metric: which metric to draw.
         floor: also draw ``floor_mean`` (joint noise only) in grey.
         cond: add the median scaled condition number on a second axis.

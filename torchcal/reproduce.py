@@ -805,8 +805,8 @@ def mean_value(frame, metric: str = "position_mean_mm", **where) -> float:
 
 
 def mean_of(frame, metric: str = "after_mean", **where) -> float:
-    """Mean of ``value_mm`` over the rows with ``metric`` and the given column values."""
-    return float(_rows_where(frame, metric, where).value_mm.mean())
+    """Mean of ``value`` (mm) over the rows with ``metric`` and the given column values."""
+    return float(_rows_where(frame, metric, where).value.mean())
 
 
 def _stream(conditions, n_jobs, backend, scheduler):
