@@ -56,13 +56,13 @@ def test_run_campaign_restores_the_thread_count_and_its_numbers_do_not_depend_on
     from torchcal.scenario import CampaignConfig
 
     cfg = CampaignConfig(trials=3, eval_regions=("E2",))
-    seen, identify = [], campaign_module.identify
+    seen, identify = [], campaign_module.identify_with_terms
 
     def spy(*args, **kwargs):  # the thread count the campaign's solve runs on
         seen.append(torch.get_num_threads())
         return identify(*args, **kwargs)
 
-    monkeypatch.setattr(campaign_module, "identify", spy)
+    monkeypatch.setattr(campaign_module, "identify_with_terms", spy)
     n = torch.get_num_threads()
     torch.set_num_threads(3)  # more than one thread whatever the machine or OMP_NUM_THREADS: a real check
     try:

@@ -14,7 +14,11 @@ For a :class:`~torchcal.scenario.CampaignConfig` on a :class:`~torchcal.scenario
    nominal model, the *floor* the true parameters (joint noise only);
 5. compare the first-order prediction (parameter SDs, RMS error) with the Monte Carlo spread.
 
-Results are long-format pandas DataFrames (mm in the columns that say so).
+Every campaign of this module runs on the same steps: one seed rule (:func:`_draw`), one simulator
+(:func:`torchcal.simulate.measure`), one batched identification (:func:`_identify_trials`) and one scoring
+(:func:`_score`); :func:`run_model_campaign` exposes them for any model with error terms (the non-geometric
+study, the pose-design study and the thermal study are configurations of it). Results are long-format pandas
+DataFrames in one schema: the condition columns, then ``metric, value, unit``.
 """
 
 from __future__ import annotations
@@ -27,10 +31,10 @@ from dataclasses import dataclass
 import torch
 
 from .identifiability import extreme_scaling, identifiable_parameters, prune, sample_jacobian
-from .identify import identify
 from .kinematics import random_configurations
 from .learned import fit_hybrid, identify_with_terms, select
 from .measurement_setup import MeasurementSetup
+from .model import as_model
 from .nongeometric import DEFAULT_NONGEOMETRIC, puma560_terms
 from . import _kernels as kernels
 from .plan import Plan, plan_many, plan_poses
@@ -38,7 +42,7 @@ from .progress import progress_bar
 from .robots import puma560_params
 from .scenario import PRUNING_SPECS, RANDOM, CampaignConfig, Scenario, parse_model
 from .util import derive_seed, one_thread
-from .simulate import (instrument_sigma, measure, move, noise_covariance, predicted_covariance, predicted_errors,
+from .simulate import (instrument_sigma, measure, noise_covariance, predicted_covariance, predicted_errors,
                        trial_generators)
 
 __all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans", "RobotCampaignResult", "run_robot_campaign",
@@ -165,6 +169,26 @@ def _reduction(scenario: Scenario, chain):
                          lambda: identifiable_parameters(chain, "position"))
 
 
+def _draw(gens: list, n: int, eval_sizes: Sequence[int], joint_std: torch.Tensor, sigma: float, repeats: int = 1):
+    """The one seed rule of every campaign: trial ``t`` draws from its own generator ``gens[t]`` (seeded from the
+    configuration and ``t``, so its numbers never depend on the batch), in this order, its joint errors at the
+    measurements ``(repeats, n, nj)`` rad, its instrument noise ``(repeats, n, 3)`` m (``sigma`` per axis) and,
+    per evaluation set, its joint errors there ``(n_e, nj)`` rad; returned stacked over trials, on the CPU where
+    the generators are. A campaign that draws its true errors per trial goes on with the same generators."""
+    cpu = torch.device("cpu")
+    T, nj = len(gens), joint_std.shape[-1]
+    js = joint_std.to(cpu)
+    dq = torch.empty(T, repeats, n, nj, dtype=torch.float64, device=cpu)
+    noise = torch.empty(T, repeats, n, 3, dtype=torch.float64, device=cpu)
+    dq_eval = [torch.empty(T, m, nj, dtype=torch.float64, device=cpu) for m in eval_sizes]
+    for t, g in enumerate(gens):
+        dq[t] = torch.randn(repeats, n, nj, generator=g, dtype=torch.float64, device=cpu) * js
+        noise[t] = torch.randn(repeats, n, 3, generator=g, dtype=torch.float64, device=cpu) * sigma
+        for d, m in zip(dq_eval, eval_sizes):
+            d[t] = torch.randn(m, nj, generator=g, dtype=torch.float64, device=cpu) * js
+    return dq, noise, dq_eval
+
+
 def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, eval_plans: dict, seeds: list,
                  joint_std: torch.Tensor, sigma: float):
     """The random numbers of every trial, each from its own generator seeded with ``seeds[t]`` (its
@@ -172,45 +196,33 @@ def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, 
     instrument noise ``(T, r, n, 3)`` m (``sigma`` per axis), joint errors at the evaluation poses
     ``{region: (T, n_e, nj)}`` rad, and the true errors ``(T, n_params)`` SI (the scenario's, or
     drawn per trial)."""
-    T, n, r, nj = len(seeds), plan.n, config.repeats, chain.n_joints
     cpu = torch.device("cpu")  # drawn where the generators are, then moved to the plan's device
-    dq_meas = torch.empty(T, r, n, nj, dtype=torch.float64, device=cpu)
-    noise = torch.empty(T, r, n, 3, dtype=torch.float64, device=cpu)
-    dq_eval = {k: torch.empty(T, p.n, nj, dtype=torch.float64, device=cpu) for k, p in eval_plans.items()}
-    truth = scenario.true_error_vector(chain).to(cpu).expand(T, -1).clone()
+    gens = [torch.Generator().manual_seed(sd) for sd in seeds]
+    dq_meas, noise, evals = _draw(gens, plan.n, [p.n for p in eval_plans.values()], joint_std, sigma, config.repeats)
+    truth = scenario.true_error_vector(chain).to(cpu).expand(len(seeds), -1).clone()
     kinds = torch.tensor(chain.param_is_rotation, device=cpu)
-    joint_std = joint_std.to(cpu)
     draw = config.true_error_std if config.true_errors == "random" else scenario.true_error_std
     # what position data cannot see (a tool's orientation): its true errors stay zero
     unobserved = set(_reduction(scenario, chain).unobserved)
     unseen = [i for i, nm in enumerate(chain.error_names) if nm in unobserved]
-    for t, sd in enumerate(seeds):
-        g = torch.Generator().manual_seed(sd)
-        dq_meas[t] = torch.randn(r, n, nj, generator=g, dtype=torch.float64, device=cpu) * joint_std
-        noise[t] = torch.randn(r, n, 3, generator=g, dtype=torch.float64, device=cpu) * sigma
-        for k in eval_plans:
-            dq_eval[k][t] = torch.randn(eval_plans[k].n, nj, generator=g, dtype=torch.float64, device=cpu) * joint_std
-        if draw is not None:
-            std = torch.where(kinds, draw["angle"], draw["length"])
-            truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64, device=cpu) * std
-            truth[t, unseen] = 0.0
+    for t, g in enumerate(gens if draw is not None else ()):  # after the noise, from the same generator
+        std = torch.where(kinds, draw["angle"], draw["length"])
+        truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64, device=cpu) * std
+        truth[t, unseen] = 0.0
     dev = plan.q.device
-    return dq_meas.to(dev), noise.to(dev), {k: v.to(dev) for k, v in dq_eval.items()}, truth.to(dev)
+    return dq_meas.to(dev), noise.to(dev), {k: v.to(dev) for k, v in zip(eval_plans, evals)}, truth.to(dev)
 
 
-def _evaluate(chain, eval_plans: dict, truth: torch.Tensor, dq_eval: dict, est: torch.Tensor):
-    """Errors at the evaluation poses, mm: per region the calibrated errors ``(T, K, n_e)`` (the
-    actual robot, moved with its joint errors, against the prediction of ``est (T, K, n_params)``)
+def _evaluate(model, eval_plans: dict, truth: torch.Tensor, dq_eval: dict, est: torch.Tensor):
+    """Errors at the evaluation poses, mm (:func:`_score`): per region the calibrated errors ``(T, K, n_e)``
+    (the actual robot, moved with its joint errors, against the prediction of ``est (T, K, n_params)``)
     and the :data:`METRICS` as nested lists ``[t][k]`` (before: the nominal model; floor: the true
     parameters, joint noise only)."""
     T, K = est.shape[:2]
     evals, metrics = {}, {}
     for region, ep in eval_plans.items():
-        actual = move(chain, ep.q, truth, dq_eval[region])  # (T, n_e, 3)
-        pred = kernels.tcp(chain, ep.q, est[:, :, None, :])  # (T, K, n_e, 3)
-        after = (actual[:, None] - pred).norm(dim=-1) * 1e3
-        before = (actual - kernels.tcp(chain, ep.q, None)).norm(dim=-1) * 1e3
-        floor = (actual - kernels.tcp(chain, ep.q, truth[:, None, :])).norm(dim=-1) * 1e3
+        pred = model.predict(ep.q, est.reshape(T * K, -1))[:, :, 0].reshape(T, K, ep.n, 3)
+        _, after, floor, before = _score(model, truth, ep.q, dq_eval[region], pred)
         evals[region] = after
         vals = {
             "after_mean": after.mean(-1), "after_max": after.amax(-1), "after_rms": after.pow(2).mean(-1).sqrt(),
@@ -258,7 +270,7 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
         bad = [s for s, n in model_params.items() if any(p not in base for p in n)]
         if bad:
             raise ValueError(f"models {bad} use tool parameters, which flange data cannot identify; use 24")
-    K, T, P = len(config.models), config.trials, len(base)
+    K, T = len(config.models), config.trials
     masks = torch.tensor([[p in model_params[s] for p in base] for s in config.models], device=plan.q.device)
     cond_plan = {}
     for k, s in enumerate(config.models):
@@ -274,20 +286,20 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
     n = plan.n
     dq_meas, noise, dq_eval, truth = _draw_trials(scenario, config, chain, plan, eval_plans, seeds, joint_std,
                                                   instrument_sigma(R))
-    measured = measure(chain, plan.q, truth, dq_meas, noise)  # (T, n, 3)
     bar = progress_bar(max_iter, f"campaign {config.meas_region}{config.meas_volume or ''} x{T * K}", progress)
     cb = (lambda it, x, cost, active: bar.update(1)) if bar is not None else None
-    meas_b = measured[:, None].expand(T, K, n, 3).reshape(T * K, n, 3)
-    mask_b = masks[None].expand(T, K, P).reshape(T * K, P)
     dt = getattr(torch, config.dtype)
     # MINPACK's default tolerances (1e-10) lie below float32's rounding: there they are its eps x 10
     tol = {} if dt == torch.float64 else {k: 10 * torch.finfo(dt).eps for k in ("ftol", "xtol", "gtol")}
-    res = identify(chain, plan.q.to(dt), meas_b.to(dt), base, mask=mask_b, scale=scale_all, max_iter=max_iter,
-                   callback=cb, **tol)
+    model = as_model(chain)  # the chain's end point, in its base frame
+    core = _identify_trials(model, truth, plan.q, [Identification(s, tuple(model_params[s])) for s in config.models],
+                            dq_meas, noise, columns=base, dtype=dt, scale=scale_all, max_iter=max_iter, callback=cb,
+                            **tol)
     if bar is not None:
         bar.close()
+    res = core.fit.result
     est = res.errors.reshape(T, K, -1).to(torch.float64)
-    evals, metrics = _evaluate(chain, eval_plans, truth, dq_eval, est)
+    evals, metrics = _evaluate(model, eval_plans, truth, dq_eval, est)
 
     rows = []
     status = res.status.reshape(T, K)
@@ -477,32 +489,74 @@ def _context_rows(context: dict | None, B: int) -> dict | None:
     return None if context is None else {k: v.expand(B, v.shape[-1]) for k, v in context.items()}
 
 
-def _draw(gens: list, n: int, n_eval: int, joint_std: torch.Tensor, sigma: float, device):
-    """The one seed rule's draws: from trial t's generator, in this order, joint errors ``(n, nj)`` rad,
-    instrument noise ``(n, 3)`` m and evaluation joint errors ``(n_eval, nj)`` rad; stacked ``(T, ...)``."""
-    js, nj = joint_std.to("cpu"), joint_std.shape[-1]
-    dq = torch.stack([torch.randn(n, nj, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * js
-    noise = torch.stack([torch.randn(n, 3, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * sigma
-    dqe = torch.stack([torch.randn(n_eval, nj, generator=g, dtype=torch.float64, device="cpu") for g in gens]) * js
-    return dq.to(device), noise.to(device), dqe.to(device)
-
-
 def _measure_each(model, x_true, q, identifications, dq, noise, context):
     """Every identification's simulated measurements: the readings ``(T K, n, nj)`` (or the shared ``(n, nj)``),
     the measurements ``(T, K, n, 3)`` m and the context rows ``{name: (T K, n)}``. Models measure their own poses
     with the same draws (common random numbers); when all measure all poses, one simulation serves them."""
     T, K = dq.shape[0], len(identifications)
     if all(i.poses is None for i in identifications):
-        meas = measure(model, q, x_true.expand(T, -1), dq[:, None], noise[:, None], context)  # (T, n, 3)
+        meas = measure(model, q, x_true.expand(T, -1), dq, noise, context)  # (T, n, 3)
         return q, meas[:, None].expand(T, K, *meas.shape[1:]), _context_rows(context, T * K)
     idx = [list(range(q.shape[0])) if i.poses is None else list(i.poses) for i in identifications]
     ctx = [None if context is None else {k: v[j] for k, v in context.items()} for j in idx]
-    meas = torch.stack([measure(model, q[j], x_true.expand(T, -1), dq[:, None], noise[:, None], c)
+    meas = torch.stack([measure(model, q[j], x_true.expand(T, -1), dq, noise, c)
                         for j, c in zip(idx, ctx)], 1)  # (T, K, n, 3)
     qk = torch.stack([q[j] for j in idx])
     rows = None if context is None else {k: torch.stack([c[k] for c in ctx])[None].expand(T, K, -1).reshape(T * K, -1)
                                          for k in context}
     return qk[None].expand(T, *qk.shape).reshape(T * K, *qk.shape[1:]), meas, rows
+
+
+@dataclass(frozen=True)
+class _Identified:
+    """What :func:`_identify_trials` gives: the identified columns ``names`` and which each model identifies
+    ``(K, len(names))``, the readings and measurements of the ``T K`` problems (``q`` ``(T K, n, nj)`` or shared
+    ``(n, nj)``, ``measured (T, K, n, 3)`` m), their context rows, the fit and its wall time."""
+
+    names: tuple[str, ...]
+    identified: torch.Tensor
+    q: torch.Tensor
+    measured: torch.Tensor
+    context: dict | None
+    fit: object
+    fit_s: float
+
+
+def _identify_trials(model, truth: torch.Tensor, q: torch.Tensor, identifications: Sequence[Identification],
+                     dq: torch.Tensor, noise: torch.Tensor, *, context: dict | None = None,
+                     columns: Sequence[str] | None = None, dtype=torch.float64, **fit_options) -> _Identified:
+    """The core of every campaign: the actual robot (``model`` at ``truth (T, P)``) measured with the drawn errors
+    (:func:`_draw`) by the one simulator, then every trial identified by every model in one batch
+    (:func:`~torchcal.learned.identify_with_terms`: the models as masks over ``columns``, default the union of
+    their parameters; a learned residual where a model asks for one), in ``dtype``."""
+    T, K = truth.shape[0], len(identifications)
+    for i in identifications:
+        model.param_index(i.params)
+    term_names = model.term_names
+    params = tuple(columns) if columns is not None else tuple(
+        dict.fromkeys(p for i in identifications for p in i.params if p not in term_names))
+    names = params + term_names
+    qb, meas, ctx = _measure_each(model, truth, q, identifications, dq, noise, context)
+    chosen = torch.tensor([[p in i.params for p in names] for i in identifications], device=q.device)
+    mask = chosen[None].expand(T, K, len(names)).reshape(T * K, len(names))
+    use_res = torch.tensor([i.learned for i in identifications], device=q.device).repeat(T)
+    t0 = time.perf_counter()
+    fit = identify_with_terms(model, qb.to(dtype), meas.reshape(T * K, *meas.shape[2:]).to(dtype), params, mask=mask,
+                              use_residual=use_res, context=ctx, **fit_options)
+    return _Identified(names, chosen, qb, meas, ctx, fit, time.perf_counter() - t0)
+
+
+def _score(model, truth: torch.Tensor, q_eval: torch.Tensor, dq_eval: torch.Tensor, pred: torch.Tensor,
+           context: dict | None = None):
+    """The evaluation of every campaign, mm: the actual robot (``truth``, ``(P,)`` or ``(T, P)``) moved to the
+    evaluation readings with fresh joint errors ``dq_eval (T, n_e, nj)``, against the calibrated predictions
+    ``pred (T, K, n_e, 3)`` (``after (T, K, n_e)``), the true model at the readings (``floor (T, n_e)``: joint
+    noise only) and the nominal model (``before``); also ``actual (T, n_e, 3)`` m."""
+    actual = model.predict(q_eval + dq_eval, truth, context)[:, :, 0]
+    after = (actual[:, None] - pred).norm(dim=-1) * 1e3
+    floor = (actual - model.predict(q_eval, truth, context)[..., 0, :]).norm(dim=-1) * 1e3
+    before = (actual - model.predict(q_eval, None, context)[..., 0, :]).norm(dim=-1) * 1e3
+    return actual, after, floor, before
 
 
 def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: torch.Tensor,
@@ -512,13 +566,15 @@ def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: tor
                        mlp_seed: int = 0, max_iter: int = 50) -> ModelTrials:
     """The campaign engine of a model with error terms: ``trials`` simulated calibrations of the actual robot
     (``model`` at ``x_true``) at the planned readings ``q``, each identified by every identification model in
-    one batch and scored at ``q_eval`` with fresh joint errors.
+    one batch and scored at ``q_eval`` with fresh joint errors (:func:`run_campaign` runs the paper's
+    configurations on the same draws, simulator, identification and scoring).
 
-    One seed rule: trial ``t`` draws from its own generator (:func:`~torchcal.simulate.trial_generators` of
-    ``(seed, *parts, t)``), in this order, its joint errors ``(n, nj)`` rad, its instrument noise ``(n, 3)`` m
-    (``sigma = R / sqrt 3``) and its evaluation joint errors ``(n_e, nj)`` rad -- the same numbers whatever the
-    number of trials. One simulator: :func:`~torchcal.simulate.measure`, with the per-pose ``context`` (a
-    temperature profile, say) that the model's terms need; ``eval_context`` is that of the evaluation poses.
+    One seed rule (:func:`_draw`): trial ``t`` draws from its own generator
+    (:func:`~torchcal.simulate.trial_generators` of ``(seed, *parts, t)``), in this order, its joint errors
+    ``(n, nj)`` rad, its instrument noise ``(n, 3)`` m (``sigma = R / sqrt 3``) and its evaluation joint errors
+    ``(n_e, nj)`` rad -- the same numbers whatever the number of trials. One simulator:
+    :func:`~torchcal.simulate.measure`, with the per-pose ``context`` (a temperature profile, say) that the
+    model's terms need; ``eval_context`` is that of the evaluation poses.
 
     Args:
         model: a point-measuring :class:`~torchcal.model.CalibrationModel` (its terms are the truth's).
@@ -532,31 +588,18 @@ def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: tor
     if len(sizes) != 1:
         raise ValueError(f"run_model_campaign: every identification must measure as many poses, got {sorted(sizes)}")
     n = sizes.pop()
-    term_names = model.term_names
-    params = tuple(dict.fromkeys(p for i in identifications for p in i.params if p not in term_names))
-    names = params + term_names
-    for i in identifications:
-        model.param_index(i.params)
     gens = trial_generators(seed, T, *parts)  # trial t never depends on the trial count
-    dq, noise, dqe = _draw(gens, n, q_eval.shape[0], joint_std, instrument_sigma(repeatability), q.device)
-    qb, meas, ctx = _measure_each(model, x_true, q, identifications, dq, noise, context)
-    meas_b = meas.reshape(T * K, n, 3)
-    chosen = torch.tensor([[p in i.params for p in names] for i in identifications], device=q.device)
-    mask = chosen[None].expand(T, K, len(names)).reshape(T * K, len(names))
-    use_res = torch.tensor([i.learned for i in identifications], device=q.device).repeat(T)
-    t0 = time.perf_counter()
-    fit = identify_with_terms(model, qb, meas_b, params, mask=mask, use_residual=use_res, weight_decay=weight_decay,
-                              mlp_steps=mlp_steps, seed=mlp_seed, max_iter=max_iter, context=ctx)
-    fit_s = time.perf_counter() - t0
-    actual = model.predict(q_eval + dqe, x_true, eval_context)[:, :, 0]  # (T, n_e, 3)
-    pred = fit.predict(model, q_eval, _context_rows(eval_context, T * K)).reshape(T, K, q_eval.shape[0], 3)
-    after = (actual[:, None] - pred).norm(dim=-1) * 1e3
-    floor = (actual - model.predict(q_eval, x_true, eval_context)[:, 0]).norm(dim=-1) * 1e3
-    before = (actual - model.predict(q_eval, None, eval_context)[:, 0]).norm(dim=-1) * 1e3
-    fitted = (meas_b - fit.predict(model, qb, ctx)).norm(dim=-1).reshape(T, K, n) * 1e3
-    return ModelTrials(names=tuple(i.name for i in identifications), params=names, identified=chosen,
-                       measured=meas, actual=actual,
-                       after=after, fitted=fitted, floor=floor, before=before, fit=fit, fit_s=fit_s)
+    dq, noise, (dqe,) = _draw(gens, n, [q_eval.shape[0]], joint_std, instrument_sigma(repeatability))
+    dq, noise, dqe = dq.to(q.device), noise.to(q.device), dqe.to(q.device)
+    core = _identify_trials(model, x_true.expand(T, -1), q, identifications, dq, noise, context=context,
+                            weight_decay=weight_decay, mlp_steps=mlp_steps, seed=mlp_seed, max_iter=max_iter)
+    pred = core.fit.predict(model, q_eval, _context_rows(eval_context, T * K)).reshape(T, K, q_eval.shape[0], 3)
+    actual, after, floor, before = _score(model, x_true, q_eval, dqe, pred, eval_context)
+    meas_b = core.measured.reshape(T * K, n, 3)
+    fitted = (meas_b - core.fit.predict(model, core.q, core.context)).norm(dim=-1).reshape(T, K, n) * 1e3
+    return ModelTrials(names=tuple(i.name for i in identifications), params=core.names, identified=core.identified,
+                       measured=core.measured, actual=actual, after=after, fitted=fitted, floor=floor, before=before,
+                       fit=core.fit, fit_s=core.fit_s)
 
 
 NONGEOMETRIC_MODELS = ("geometry", "geometry+physical", "geometry+learned", "all")

@@ -538,13 +538,15 @@ class ResidualMLP:
 class TermIdentification:
     """Outcome of :func:`identify_with_terms`: every parameter of the model ``x (B, n_params)`` SI
     (geometric errors and term parameters), the fitted residual module (or None), the last LM's
-    :class:`~torchcal.solve.SolverResult`, and the identified names."""
+    :class:`~torchcal.solve.SolverResult` (and its whole :class:`~torchcal.identify.IdentificationResult`),
+    and the identified names."""
 
     x: torch.Tensor
     residual: ResidualMLP | None
     solver: object
     params: tuple[str, ...]
     term_names: tuple[str, ...]
+    result: object = None  # the last LM's IdentificationResult (status, cond_scaled, ...)
 
     def predict(self, model, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """Calibrated point at readings ``q (N, n)`` (or ``(B, N, n)``), m, ``(B, N, 3)``; ``context`` the
@@ -589,9 +591,12 @@ def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: 
     mlp = ResidualMLP.start(qb.shape[-1], B, hidden=hidden, seed=seed, dtype=measured.dtype,
                             device=measured.device) if bool(use_r.any()) else None
     offset = torch.zeros_like(measured)  # what the learned residual explains
+    # without a residual the LM gets the readings as given: shared (N, n) readings are linearised once at the
+    # start for all problems (a paper campaign); a residual's rounds pass them per problem
+    q_lm = q if mlp is None else qb
     res = None
     for _ in range(rounds if mlp is not None else 1):
-        res = identify(model, qb, measured - offset, names, mask=mask, scaling="jac",
+        res = identify(model, q_lm, measured - offset, names, mask=mask, scaling="jac",
                        errors0=None if res is None else res.errors, context=context, **solver_options)
         if mlp is None:
             break
@@ -600,4 +605,4 @@ def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: 
         with torch.no_grad():
             offset = torch.where(use_r[:, None, None], mlp(qb), torch.zeros_like(measured))
     return TermIdentification(x=res.errors, residual=mlp, solver=res.solver, params=names,
-                              term_names=model.term_names)
+                              term_names=model.term_names, result=res)

@@ -61,9 +61,7 @@ def measure(model, q: torch.Tensor, e_true: torch.Tensor, joint_dq: torch.Tensor
         ``(T, n, 3)`` points, ``(T, n, K, 3)`` marker bodies, ``(T, n, 4, 4)`` poses (averaging frames is
         first-order: use one repeat for poses).
     """
-    if isinstance(model, Chain):
-        p = kernels.tcp(model, q + joint_dq, e_true[:, None, None, :]) + instrument
-        return p.mean(1)
+    model = as_model(model)
     T, r = joint_dq.shape[:2]
     if context is not None:
         context = {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).expand(T, q.shape[0]).repeat_interleave(r, 0)
