@@ -17,7 +17,8 @@ def conditions(mode):
 
 
 def claims(frame):
-    by = frame[frame.metric == "after_mean"].groupby("edge_factor").agg(acc=("value", "mean"), cond=("cond_scaled", "median"))
+    by = frame[frame.metric == "after_mean"].groupby("edge_factor").agg(acc=("value", "mean"),
+                                                                        cond=("cond_scaled", "median"))
     accs = by.acc.tolist()
     return [Claim("small measurement volumes hurt", "accuracy degrades and cond grows as the volume shrinks",
                   ", ".join(f"edge x{f:g}: {a:.3f} mm (cond {c:.0f})" for f, a, c in zip(by.index, by.acc, by.cond)),

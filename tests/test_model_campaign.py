@@ -72,7 +72,8 @@ def test_the_thermal_term_is_simulated_with_the_temperatures_given(setup):
     chain, model, x_true, q, _, temps, _, _ = setup
     zeros = torch.zeros(1, 1, q.shape[0], 6, dtype=torch.float64), torch.zeros(1, 1, q.shape[0], 3, dtype=torch.float64)
     warm = measure(model, q, x_true[None], *zeros, temps)
-    cold = measure(model, q, x_true[None], *zeros, {"temperature": torch.full((q.shape[0],), 20.0, dtype=torch.float64)})
+    reference = {"temperature": torch.full((q.shape[0],), 20.0, dtype=torch.float64)}
+    cold = measure(model, q, x_true[None], *zeros, reference)
     # at the reference temperature the term is zero: the chain alone with the true geometry
     plain = CalibrationModel(chain, MeasurementSetup("point"))
     geometry_only = plain.predict(q, x_true[: plain.n_params])[:, 0]
@@ -108,8 +109,10 @@ def test_identifications_measure_their_own_poses_with_common_draws(setup):
                              context=temps, eval_context=eval_temps, seed=4, parts=("poses",))
     assert torch.equal(res.measured[:, 0], res.measured[:, 1])
     assert torch.equal(res.fit.x.reshape(2, 3, -1)[:, 0], res.fit.x.reshape(2, 3, -1)[:, 1])
-    noise_a = res.measured[:, 0] - model.predict(q[list(a)], x_true, {"temperature": temps["temperature"][list(a)]})[:, 0]
-    noise_b = res.measured[:, 2] - model.predict(q[list(b)], x_true, {"temperature": temps["temperature"][list(b)]})[:, 0]
+    def exact(poses):
+        return model.predict(q[list(poses)], x_true, {"temperature": temps["temperature"][list(poses)]})[:, 0]
+
+    noise_a, noise_b = res.measured[:, 0] - exact(a), res.measured[:, 2] - exact(b)
     assert torch.allclose(noise_a, noise_b, rtol=0, atol=1e-15)  # the same instrument draws, at other poses
     assert float(noise_a.norm(dim=-1).mean()) > 1e-5  # and they are noise (R = 0.05 mm)
     with pytest.raises(ValueError, match="as many poses"):

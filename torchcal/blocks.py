@@ -92,7 +92,8 @@ def model_blocks(wrapped: Chain, setup: MeasurementSetup) -> tuple[ParameterBloc
     groups: dict[str, list[str]] = {"instrument": [], "geometry": [], "tool": []}
     for link in wrapped.links:
         label = link.name if link.name in _SETUP_LINKS else "geometry"
-        groups[label] += [e.error for e in link.elementaries if e.error is not None and e.error not in MARKER_PLACEHOLDER]
+        groups[label] += [e.error for e in link.elementaries
+                          if e.error is not None and e.error not in MARKER_PLACEHOLDER]
     blocks: list[ParameterBlock] = [ElementaryErrors(k, wrapped, tuple(v)) for k, v in groups.items() if v]
     if setup.marker_names():
         blocks.append(MarkerPoints(setup))

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .identifiability import extreme_scaling, identifiable_parameters, prune, sample_jacobian
+from .identifiability import condition_numbers, extreme_scaling, identifiable_parameters, prune, sample_jacobian
 from .kinematics import random_configurations
 from .learned import fit_hybrid, identify_with_terms, select
 from .measurement_setup import MeasurementSetup
@@ -272,10 +272,8 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
             raise ValueError(f"models {bad} use tool parameters, which flange data cannot identify; use 24")
     K, T = len(config.models), config.trials
     masks = torch.tensor([[p in model_params[s] for p in base] for s in config.models], device=plan.q.device)
-    cond_plan = {}
-    for k, s in enumerate(config.models):
-        sv = torch.linalg.svdvals((J_plan * scale_all)[:, masks[k]])
-        cond_plan[s] = float(sv[0] / sv[-1])
+    cond_plan = {s: float(condition_numbers((J_plan * scale_all)[:, masks[k]])[0])
+                 for k, s in enumerate(config.models)}
 
     t0 = time.perf_counter()
     joint_std = torch.tensor(config.joint_noise_std or scenario.joint_noise_std, dtype=torch.float64,
@@ -431,8 +429,8 @@ class ModelTrials:
     Attributes:
         names: the identification models. params: the identified columns (``fit.params``).
         identified: ``(K, len(params))`` bool, which columns each model identifies.
-        measured: the simulated measurements ``(T, K, n, 3)`` m (each model's poses). actual: the actual robot at the evaluation
-            poses (moved with fresh joint errors) ``(T, n_e, 3)`` m.
+        measured: the simulated measurements ``(T, K, n, 3)`` m (each model's poses). actual: the actual robot
+            at the evaluation poses (moved with fresh joint errors) ``(T, n_e, 3)`` m.
         after: calibrated errors at the evaluation poses ``(T, K, n_e)`` mm. fitted: fit residuals at the
             measured poses ``(T, K, n)`` mm. floor: the true model's errors (joint noise only) ``(T, n_e)`` mm.
             before: the nominal model's ``(T, n_e)`` mm.
@@ -646,8 +644,8 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
                 for metric, v in (("after_mean", after[t, k].mean()), ("after_max", after[t, k].max()),
                                   ("fit_residual_mean", fitted[t, k].mean()), ("floor_mean", floor[t].mean()),
                                   ("before_mean", before[t].mean())):
-                    rows.append({"trial": t, "n_points": n, "model": m, "metric": metric, "value": float(v), "unit": "mm",
-                                 "status": int(status[t, k]), "fit_s": res.fit_s})
+                    rows.append({"trial": t, "n_points": n, "model": m, "status": int(status[t, k]), "fit_s": res.fit_s,
+                                 "metric": metric, "value": float(v), "unit": "mm"})
             t1 = time.perf_counter()  # the selected hybrid of this trial
             setup = MeasurementSetup("point")
             sel = select(chain, setup, plan.q, meas[t], seed=derive_seed(seed, "hybrid", n, t), max_iter=50)
@@ -658,6 +656,7 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
             kept = "+".join([sel["physical"]] + (["learned"] if sel.get("learned") else []))
             for metric, v in (("after_mean", err.mean()), ("after_max", err.max()), ("fit_residual_mean", fit_err.mean()),
                               ("floor_mean", floor[t].mean()), ("before_mean", before[t].mean())):
-                rows.append({"trial": t, "n_points": n, "model": "hybrid", "metric": metric, "value": float(v), "unit": "mm",
-                             "status": int(hf.fit.status[0]), "fit_s": time.perf_counter() - t1, "kept": kept})
+                rows.append({"trial": t, "n_points": n, "model": "hybrid", "status": int(hf.fit.status[0]),
+                             "fit_s": time.perf_counter() - t1, "kept": kept, "metric": metric, "value": float(v),
+                             "unit": "mm"})
     return pd.DataFrame(rows)

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .errors import IdentifiabilityError, check_choice, check_names
-from .kinematics import Chain, random_configurations
+from .kinematics import random_configurations
 from .model import CalibrationModel, as_model
 from .solve import condition_number, numerical_rank, rank_rtol
 
@@ -366,9 +366,7 @@ def analyze(Js: torch.Tensor, params: Sequence[str], *, n_poses: int, J_unscaled
     deps = _groups(_null_projector(V, rank), params) if rank < len(params) else []
     cond_u = None
     if J_unscaled is not None:
-        su = torch.linalg.svdvals(J_unscaled)
-        ru = int((su > su[0] * rt).sum())
-        cond_u = float(su[0] / su[ru - 1])
+        cond_u = float(condition_numbers(J_unscaled, rt)[0])
     steps, kept = prune(Js, params, threshold=threshold, rtol=rtol)
     return Identifiability(
         params=tuple(params), n_equations=Js.shape[0], n_poses=n_poses, singular_values=tuple(s.tolist()),
