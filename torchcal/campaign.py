@@ -405,7 +405,7 @@ def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: 
         frames.append(res.frame)
         wall += res.wall_time_s
     frame = pd.concat(frames, ignore_index=True)
-    status = torch.tensor(frame.drop_duplicates(["n_points", "trial"]).status.tolist()[-trials:])
+    status = torch.tensor(frame.drop_duplicates(["n_points", "trial"]).status.tolist()[-trials:], device="cpu")
     return RobotCampaignResult(frame=frame, params=res.params, reduction=_reduction(sc, chain),
                                estimates=res.estimates[:, 0], truth=res.truth, status=status, wall_time_s=wall)
 

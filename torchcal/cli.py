@@ -85,7 +85,7 @@ class _PoseChecks:
             return
         import torch
 
-        lim = torch.rad2deg(torch.tensor(limits, dtype=torch.float64))
+        lim = torch.rad2deg(torch.tensor(limits, dtype=torch.float64, device="cpu"))
         bad = self.chain.outside_limits(torch.deg2rad(q_deg))  # only limits the robot file states
         n = int(bad.sum())
         if n and self.first_outside is None:
@@ -153,7 +153,7 @@ def _joint_table(path: str, chain, warnings: list) -> torch.Tensor:
     checks = _PoseChecks(path, [cols[j] for j in deg])
     checks.update(q[:, deg])
     checks.report(warnings)
-    scale = torch.tensor([1e-3 if pri else math.pi / 180 for pri in prismatic], dtype=q.dtype)
+    scale = torch.tensor([1e-3 if pri else math.pi / 180 for pri in prismatic], dtype=q.dtype, device=q.device)
     q = q * scale
     warnings += reading_warnings(chain, q, types.SimpleNamespace(source=path, rows=tuple(range(1, len(q) + 1))))
     return q
@@ -644,7 +644,7 @@ def _read_data(option: str, spec: str, warnings: list | None = None):
             warnings_module.warn_explicit(w.message, w.category, w.filename, w.lineno)
     fields = {"joint readings": data.q, "points": data.points, "poses": data.poses, "point_std": data.point_std,
               "rotation_std": data.rotation_std, "temperature": data.temperature}
-    bad = torch.zeros(len(data), dtype=torch.bool)
+    bad = torch.zeros(len(data), dtype=torch.bool, device="cpu")
     where = []
     for name, t in fields.items():
         if t is None:
@@ -779,7 +779,7 @@ def _calibrate_inputs(args) -> _CalibrateInputs:
         _check_evaluation(chain, data, ev, flag == "register", spec, warnings)
         evals.append((ev, flag == "register"))
     qp = _joint_table(args.predict, chain, warnings) if args.predict else None
-    tool = None if marker is None else torch.tensor([marker], dtype=torch.float64)
+    tool = None if marker is None else torch.tensor([marker], dtype=torch.float64, device="cpu")
     return _CalibrateInputs(chain, data, validation, evals, qp, tool, reg, warnings, not checked)
 
 
@@ -1127,8 +1127,8 @@ def _selected_bytes(fmt, data, idx, warnings: list) -> bytes:
               f"{fmt} writer (numbers re-serialised, columns the format does not read left out)", warnings)
         meta = dict(sub.meta)
         goal = meta.get("goal")
-        if goal is not None and torch.as_tensor(goal).shape[0] == len(data):
-            meta["goal"] = torch.as_tensor(goal)[torch.as_tensor(idx)]
+        if goal is not None and len(goal) == len(data):
+            meta["goal"] = torch.as_tensor(goal, device="cpu")[torch.as_tensor(idx, device="cpu")]
         out = Path(tmp) / "out" / src.name
         out.parent.mkdir()
         readers.write_measurements(replace(sub, meta=meta, tool_nominal=None), f"{fmt}:{out}")
@@ -1188,7 +1188,7 @@ def _design_joint_checks(chain, data, q, warnings: list) -> None:
         checks.report(warnings)
     bad = chain.outside_limits(q)
     if bool(bad.any()):
-        lim = torch.tensor(chain.joint_limits, dtype=torch.float64)
+        lim = torch.tensor(chain.joint_limits, dtype=torch.float64, device="cpu")
         i, j = (int(v) for v in bad.nonzero()[0])
         col, unit, f = spec[j]
         n = int(bad.sum())
@@ -1259,7 +1259,7 @@ def _cmd_design(args) -> int:
         _design_joint_checks(chain, data, q, warnings)
         import torch
 
-        tool0 = None if marker is None else torch.tensor([marker], dtype=torch.float64)
+        tool0 = None if marker is None else torch.tensor([marker], dtype=torch.float64, device="cpu")
         model = build_model(chain, register(chain, data, q, tool0=tool0), args.model)
     if args.select > q.shape[0]:
         raise ValueError(f"--select {args.select}: more than the {q.shape[0]} candidates of --candidates "

@@ -74,7 +74,7 @@ class FleetCalibration:
         m = self.units[0].model
         x = self.values()
         sd = torch.stack([torch.tensor([u.sd[u.params.index(n)] if n in u.params else float("nan")
-                                        for n in self.params], dtype=x.dtype) for u in self.units])
+                                        for n in self.params], dtype=x.dtype, device=x.device) for u in self.units])
         mean, spread = x.nanmean(0), _nanstd(x)
         rows = []
         for j, n in enumerate(self.params):
@@ -126,7 +126,7 @@ def calibrate_fleet(chain: Chain, data: Sequence[Measurements], model: str = "ge
     reductions = [fixed_point_reduction(m, model, q_of(d), FixedPoints.of(d, distance_weight=distance_weight))
                   for d in data]
     params = tuple(n for n in m.names if any(n in r.kept for r in reductions))
-    free = torch.tensor([[n in r.kept for n in params] for r in reductions])
+    free = torch.tensor([[n in r.kept for n in params] for r in reductions], device="cpu")
     B = len(data)
     weights, centres, cv = torch.zeros(B, dtype=torch.float64, device="cpu"), None, ()
     if prior and B > 1:

@@ -205,21 +205,21 @@ class ThermalCondition:
         chain = dh_chain([list(r) for r in self.dh_rows], tool=self.tool, name=self.labels.get("robot", "dh"))
         model = CalibrationModel(chain, MeasurementSetup("point"), (ThermalGrowth(chain, reference=self.t0),))
         g = torch.Generator().manual_seed(derive_seed(self.seed, "thermal truth"))
-        std = torch.where(torch.tensor(chain.param_is_rotation), math.radians(0.05), 5e-4)
-        geometry = torch.randn(chain.n_params, generator=g, dtype=torch.float64) * std
+        std = torch.where(torch.tensor(chain.param_is_rotation, device="cpu"), math.radians(0.05), 5e-4)
+        geometry = torch.randn(chain.n_params, generator=g, dtype=torch.float64, device="cpu") * std
         x_true = model.vector({**dict(zip(chain.error_names, geometry.tolist())), "thermal.alpha": self.alpha})
         q = random_configurations(chain, self.n_points, torch.Generator().manual_seed(derive_seed(self.seed, "plan")))
         q_eval = random_configurations(chain, self.eval_points,
                                        torch.Generator().manual_seed(derive_seed(self.seed, "eval")))
-        i = torch.arange(self.n_points, dtype=torch.float64)
+        i = torch.arange(self.n_points, dtype=torch.float64, device="cpu")
         warm_up = self.t0 + self.delta_t * (1 - torch.exp(-3 * i / max(self.n_points - 1, 1)))
-        spread = torch.linspace(self.t0, self.t0 + self.delta_t, self.eval_points, dtype=torch.float64)
+        spread = torch.linspace(self.t0, self.t0 + self.delta_t, self.eval_points, dtype=torch.float64, device="cpu")
         geometric = identifiable_parameters(chain, "position").kept
         res = run_model_campaign(
             model, x_true, q, q_eval, (Identification("geometric", geometric),
                                        Identification("geometric+thermal", geometric + ("thermal.alpha",))),
             trials=self.trials, joint_std=torch.full((chain.n_joints,), math.radians(self.joint_noise_deg),
-                                                     dtype=torch.float64),
+                                                     dtype=torch.float64, device="cpu"),
             repeatability=self.repeatability, seed=self.seed, parts=("thermal", self.delta_t),
             context={"temperature": warm_up}, eval_context={"temperature": spread})
         return res.frame(model, **self.labels, delta_t_K=self.delta_t, alpha_true_per_K=self.alpha,
@@ -313,7 +313,7 @@ class RealCalibrationCondition:
         data = self._read(self.train)
         held = {}
         if self.split is not None:
-            perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(self.seed))
+            perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(self.seed), device="cpu")
             cut = int(round(self.split * len(data)))
             train_idx = perm[:cut] if self.n_train is None else perm[:cut][:self.n_train]
             held["held-out"] = (data.subset(perm[cut:]), False)
@@ -491,7 +491,7 @@ class DesignCondition:
         sc = load_scenario()
         chain = sc.chain()
         truth = sc.true_error_vector(chain)
-        js = torch.tensor(sc.joint_noise_std, dtype=torch.float64)
+        js = torch.tensor(sc.joint_noise_std, dtype=torch.float64, device="cpu")
         cand = draw_candidates(chain, self.n_candidates, derive_seed(self.seed, "design", "candidates"),
                                sc.measurement_box(self.region), inside=True)
         qe = plan_poses(chain, sc.evaluation_box(self.eval_region), self.eval_points,
@@ -509,8 +509,8 @@ class DesignCondition:
                 designs.append((c, 0, list(d.indices), d.value, d.seconds))
             g = torch.Generator().manual_seed(derive_seed(self.seed, "design", "random", k))
             for r in range(self.n_random):
-                designs.append(("random", r, torch.randperm(cand.shape[0], generator=g)[:k].tolist(), float("nan"),
-                                0.0))
+                chosen = torch.randperm(cand.shape[0], generator=g, device="cpu")[:k].tolist()
+                designs.append(("random", r, chosen, float("nan"), 0.0))
             # every design measured with the same draws per trial (common random numbers), identified in one batch
             res = run_model_campaign(model, truth, cand, qe,
                                      [Identification(f"{name}:{rep}", params, poses=tuple(idx))
@@ -536,15 +536,16 @@ class DesignCondition:
         chain = load_robot(f"{kind}:{root / path}", with_tool=False)
         fmt, _, dpath = self.data.partition(":")
         data = read_measurements(f"{fmt}:{root / dpath}")
-        perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(self.seed))
+        perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(self.seed), device="cpu")
         half = len(data) // 2
         cand, held = data.subset(perm[:half]), data.subset(perm[half:])
         qc = joint_readings(chain, cand)
         # nominal setup: no measurement used (rotation weight from the file's noise figures, as register does)
         reg = register(chain, cand, qc)
         if cand.kind == "pose":
-            tool = cand.tool_nominal if cand.tool_nominal is not None else torch.eye(4, dtype=torch.float64)
-            setup = MeasurementSetup("pose", torch.eye(4, dtype=torch.float64), tool,
+            tool = cand.tool_nominal if cand.tool_nominal is not None else torch.eye(4, dtype=torch.float64,
+                                                                                     device="cpu")
+            setup = MeasurementSetup("pose", torch.eye(4, dtype=torch.float64, device="cpu"), tool,
                                      rotation_weight=reg.rotation_weight)
         else:
             setup = reg
@@ -561,7 +562,7 @@ class DesignCondition:
                     rows += self._score(chain, cand, held, list(d.indices), c, dm, k, 0, d.value, d.seconds)
         for k in self.ks:
             for r in range(self.n_random):
-                idx = torch.randperm(half, generator=torch.Generator().manual_seed(r))[:k].tolist()
+                idx = torch.randperm(half, generator=torch.Generator().manual_seed(r), device="cpu")[:k].tolist()
                 rows += self._score(chain, cand, held, idx, "random", "-", k, r, float("nan"), 0.0)
         return pd.DataFrame(rows)
 
