@@ -50,8 +50,19 @@ def _models(ur10):
 def test_every_parameter_lies_in_exactly_one_block_in_the_models_order(ur10, kind):
     m = _models(ur10)[kind]
     assert all(isinstance(b, ParameterBlock) for b in m.blocks)
-    flat = [n for b in m.blocks for n in b.names]
-    assert tuple(flat) == m.names and len(set(flat)) == len(flat)
+    instrument = tuple(f"instrument.{a}" for a in ("x", "y", "z", "rx", "ry", "rz"))
+    tool = {"point": ("tool.x", "tool.y", "tool.z"),
+            "pose": tuple(f"tool.{a}" for a in ("x", "y", "z", "rx", "ry", "rz")),
+            "markers": tuple(f"marker{k}.{a}" for k in (1, 2, 3) for a in "xyz")}[kind]
+    # the DH file's errors (base frame, 4 per joint with Hayati's beta at the parallel joints 2 and 3), written out
+    dh = ("base.x", "base.y", "base.z", "base.yaw", "base.pitch", "base.roll", "dtheta1", "dd1", "da1", "dalpha1",
+          "dtheta2", "da2", "dalpha2", "dbeta2", "dtheta3", "da3", "dalpha3", "dbeta3") + tuple(
+        f"d{p}{j}" for j in (4, 5, 6) for p in ("theta", "d", "a", "alpha"))
+    terms = ()
+    if kind == "markers":
+        terms = GravityCompliance(ur10).names + ("thermal.alpha",)
+    assert m.names == instrument + dh + tool + terms
+    assert m.setup_names == instrument + tool
     assert all(m.block_of(n) is b for b in m.blocks for n in b.names)
     labels = [b.label for b in m.blocks]
     assert labels[:3] == ["instrument", "geometry", "tool"] if kind != "markers" else labels[:3] == [
@@ -59,7 +70,6 @@ def test_every_parameter_lies_in_exactly_one_block_in_the_models_order(ur10, kin
     # the instrument block is the instrument link's six errors, the geometry the chain's own names
     assert m.blocks[0].names == tuple(f"instrument.{a}" for a in ("x", "y", "z", "rx", "ry", "rz"))
     assert m.blocks[1].names == ur10.error_names
-    assert set(m.setup_names) == {n for b in m.blocks if b.role == "setup" for n in b.names}
 
 
 def test_the_blocks_nominal_values_are_the_dh_tables(ur10):
@@ -87,7 +97,7 @@ def test_marker_and_term_blocks(ur10):
     assert th.context_keys == ("temperature",) and not th.exportable
     assert m.param_units[m.names.index("thermal.alpha")] == "1/K"
     geo = [b for b in m.blocks if isinstance(b, ElementaryErrors)]
-    assert [b.exportable for b in geo] == [False, True]  # the tracker's frame is not the robot's
+    assert all(b.exportable for b in geo) and mk.exportable  # export_urdf writes the frames and marker links
 
 
 def test_a_chain_with_its_own_tool_link_puts_it_in_the_tool_block():

@@ -120,3 +120,29 @@ def test_identifications_measure_their_own_poses_with_common_draws(setup):
                                                       Identification("short", geometric, poses=a[:5])],
                            trials=1, joint_std=torch.zeros(6, dtype=torch.float64), repeatability=5e-5,
                            context=temps, eval_context=eval_temps)
+
+
+def test_the_engine_refuses_what_it_cannot_simulate(setup):
+    """Point models and one context value per pose only: a marker body, or a context per trial, is refused by name."""
+    chain, model, x_true, q, q_eval, temps, eval_temps, idents = setup
+    kw = dict(trials=2, joint_std=torch.zeros(6, dtype=torch.float64), repeatability=5e-5)
+    markers = CalibrationModel(chain, MeasurementSetup("markers", tool=torch.zeros(2, 3, dtype=torch.float64)))
+    with pytest.raises(ValueError, match="point measurements.*'markers'"):
+        run_model_campaign(markers, markers.zeros(), q, q_eval, [Identification("g", idents[0].params)], **kw)
+    per_trial = {"temperature": temps["temperature"].expand(2, -1)}
+    with pytest.raises(ValueError, match="context holds one value per pose"):
+        run_model_campaign(model, x_true, q, q_eval, idents, context=per_trial, eval_context=eval_temps, **kw)
+
+
+def test_a_float32_campaign_runs_in_float32_and_agrees_with_float64(setup):
+    chain, model, x_true, q, q_eval, temps, eval_temps, idents = setup
+    kw = dict(trials=2, joint_std=torch.full((6,), math.radians(0.002), dtype=torch.float64), repeatability=5e-5,
+              seed=4, parts=("f32",))
+    f64 = run_model_campaign(model, x_true, q, q_eval, idents, context=temps, eval_context=eval_temps, **kw)
+    f32 = run_model_campaign(model, x_true.float(), q.float(), q_eval.float(), idents,
+                             context={k: v.float() for k, v in temps.items()},
+                             eval_context={k: v.float() for k, v in eval_temps.items()}, **kw)
+    assert f32.fit.x.dtype == torch.float32 and f32.measured.dtype == torch.float32
+    assert bool((f32.status > 0).all()) and bool((f64.status > 0).all())  # float32 stops at its own tolerances
+    # float32 holds ~7 digits of a ~1 m reach: 1e-7 m, i.e. 1e-4 mm, far below the 0.04 mm noise floor
+    assert float((f32.after.double() - f64.after).abs().max()) < 2e-3

@@ -40,12 +40,11 @@ class ElementaryErrors(ParameterBlock):
 
     acts_on = "elementaries"
 
-    label = "geometry"
+    exportable = True  # export_urdf writes the robot, its tool and the instrument's frame as links
 
     def __init__(self, label: str, wrapped: Chain, names: tuple[str, ...]):
-        self.label = label
+        self._label = label
         self.role = "setup" if label in _SETUP_LINKS else "geometry"
-        self.exportable = label != "instrument"  # a URDF holds the robot and its tool, not where a tracker stood
         self.names = tuple(names)
         index = {n: i for i, n in enumerate(wrapped.error_names)}
         self.columns = tuple(index[n] for n in self.names)
@@ -53,6 +52,10 @@ class ElementaryErrors(ParameterBlock):
         self._units = tuple("rad" if rotation[n] else "m" for n in self.names)
         carried = {e.error: e.nominal for e in wrapped.elementaries if e.error is not None}
         self._nominal = tuple(carried[n] for n in self.names)
+
+    @property
+    def label(self) -> str:
+        return self._label
 
     @property
     def units(self) -> tuple[str, ...]:
@@ -73,6 +76,7 @@ class MarkerPoints(ParameterBlock):
     unit = "m"
     role = "setup"
     label = "markers"
+    exportable = True  # one fixed link per marker point
 
     def __init__(self, setup: MeasurementSetup):
         self.setup = setup

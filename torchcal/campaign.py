@@ -165,8 +165,7 @@ def campaign_parameters(scenario: Scenario, config: CampaignConfig, chain=None) 
 def _reduction(scenario: Scenario, chain):
     """The position-data reduction of the scenario's chain (:func:`~torchcal.identifiability.identifiable_parameters`),
     once per scenario."""
-    return scenario.memo(("identifiable", chain.name, chain.error_names),
-                         lambda: identifiable_parameters(chain, "position"))
+    return scenario.memo(("identifiable", chain), lambda: identifiable_parameters(chain, "position"))
 
 
 def _draw(gens: list, n: int, eval_sizes: Sequence[int], joint_std: torch.Tensor, sigma: float, repeats: int = 1):
@@ -286,13 +285,10 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
                                                   instrument_sigma(R))
     bar = progress_bar(max_iter, f"campaign {config.meas_region}{config.meas_volume or ''} x{T * K}", progress)
     cb = (lambda it, x, cost, active: bar.update(1)) if bar is not None else None
-    dt = getattr(torch, config.dtype)
-    # MINPACK's default tolerances (1e-10) lie below float32's rounding: there they are its eps x 10
-    tol = {} if dt == torch.float64 else {k: 10 * torch.finfo(dt).eps for k in ("ftol", "xtol", "gtol")}
     model = as_model(chain)  # the chain's end point, in its base frame
     core = _identify_trials(model, truth, plan.q, [Identification(s, tuple(model_params[s])) for s in config.models],
-                            dq_meas, noise, columns=base, dtype=dt, scale=scale_all, max_iter=max_iter, callback=cb,
-                            **tol)
+                            dq_meas, noise, columns=base, dtype=getattr(torch, config.dtype), scale=scale_all,
+                            max_iter=max_iter, callback=cb)
     if bar is not None:
         bar.close()
     res = core.fit.result
@@ -457,8 +453,8 @@ class ModelTrials:
         return self.fit.solver.status.reshape(self.after.shape[:2])
 
     def frame(self, model, **condition):
-        """Long format, one schema: ``trial, model, metric, value, unit, status, n_iter`` and the ``condition``
-        columns; the errors in mm (``after_mean``, ``after_max``, ``fit_residual_mean``, ``floor_mean``,
+        """Long format, one schema: the ``condition`` columns, ``trial, model, status, n_iter``, then ``metric,
+        value, unit``; the errors in mm (``after_mean``, ``after_max``, ``fit_residual_mean``, ``floor_mean``,
         ``before_mean``) and, where an identification identifies them, the term parameters' estimates in their
         SI unit (``model``: the campaign's :class:`~torchcal.model.CalibrationModel`)."""
         import pandas as pd
@@ -522,12 +518,15 @@ class _Identified:
 
 def _identify_trials(model, truth: torch.Tensor, q: torch.Tensor, identifications: Sequence[Identification],
                      dq: torch.Tensor, noise: torch.Tensor, *, context: dict | None = None,
-                     columns: Sequence[str] | None = None, dtype=torch.float64, **fit_options) -> _Identified:
+                     columns: Sequence[str] | None = None, dtype=None, **fit_options) -> _Identified:
     """The core of every campaign: the actual robot (``model`` at ``truth (T, P)``) measured with the drawn errors
     (:func:`_draw`) by the one simulator, then every trial identified by every model in one batch
     (:func:`~torchcal.learned.identify_with_terms`: the models as masks over ``columns``, default the union of
-    their parameters; a learned residual where a model asks for one), in ``dtype``."""
+    their parameters; a learned residual where a model asks for one), in ``dtype`` (default the readings')."""
     T, K = truth.shape[0], len(identifications)
+    dtype = q.dtype if dtype is None else dtype
+    if dtype != torch.float64:  # MINPACK's default tolerances (1e-10) lie below float32's rounding: its eps x 10
+        fit_options = {**{k: 10 * torch.finfo(dtype).eps for k in ("ftol", "xtol", "gtol")}, **fit_options}
     for i in identifications:
         model.param_index(i.params)
     term_names = model.term_names
@@ -575,12 +574,20 @@ def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: tor
     model's terms need; ``eval_context`` is that of the evaluation poses.
 
     Args:
-        model: a point-measuring :class:`~torchcal.model.CalibrationModel` (its terms are the truth's).
-        x_true: its true parameters, SI, ``(P,)``. q: ``(n, nj)`` rad. q_eval: ``(n_e, nj)`` rad.
+        model: a point-measuring :class:`~torchcal.model.CalibrationModel` (its terms are the truth's; marker
+            bodies and poses are refused).
+        x_true: its true parameters, SI, ``(P,)``. q: ``(n, nj)`` rad (its dtype is the campaign's).
+        q_eval: ``(n_e, nj)`` rad.
         identifications: the models, each a subset of ``model.names`` (+ an optional learned residual).
         joint_std: rad per joint ``(nj,)``. repeatability: R, m.
         context, eval_context: ``{name: (n,)}`` and ``{name: (n_e,)}``.
     """
+    if model.kind != "point":
+        raise ValueError(f"run_model_campaign simulates point measurements; the model measures {model.kind!r} data")
+    for name, ctx in (("context", context), ("eval_context", eval_context)):
+        bad = {k: tuple(v.shape) for k, v in (ctx or {}).items() if v.ndim != 1}
+        if bad:
+            raise ValueError(f"run_model_campaign: {name} holds one value per pose, (n,); got shapes {bad}")
     T, K = trials, len(identifications)
     sizes = {q.shape[0] if i.poses is None else len(i.poses) for i in identifications}
     if len(sizes) != 1:
@@ -588,7 +595,7 @@ def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: tor
     n = sizes.pop()
     gens = trial_generators(seed, T, *parts)  # trial t never depends on the trial count
     dq, noise, (dqe,) = _draw(gens, n, [q_eval.shape[0]], joint_std, instrument_sigma(repeatability))
-    dq, noise, dqe = dq.to(q.device), noise.to(q.device), dqe.to(q.device)
+    dq, noise, dqe = dq.to(q), noise.to(q), dqe.to(q)  # the readings' device and dtype
     core = _identify_trials(model, x_true.expand(T, -1), q, identifications, dq, noise, context=context,
                             weight_decay=weight_decay, mlp_steps=mlp_steps, seed=mlp_seed, max_iter=max_iter)
     pred = core.fit.predict(model, q_eval, _context_rows(eval_context, T * K)).reshape(T, K, q_eval.shape[0], 3)
@@ -614,7 +621,8 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
     ``hybrid``: the generic physical terms and learned residual of :mod:`torchcal.learned`, each kept only
     where 5-fold cross-validation on that trial's measurements shows a gain.
 
-    Returns a long-format DataFrame ``trial, n_points, model, status, fit_s, metric, value, unit`` (errors in mm).
+    Returns a long-format DataFrame ``trial, n_points, model, status, fit_s, kept, metric, value, unit`` (errors in
+    mm; ``kept``: what the hybrid's cross-validation kept, None for the other models).
     """
     import pandas as pd
 
@@ -645,7 +653,7 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
                                   ("fit_residual_mean", fitted[t, k].mean()), ("floor_mean", floor[t].mean()),
                                   ("before_mean", before[t].mean())):
                     rows.append({"trial": t, "n_points": n, "model": m, "status": int(status[t, k]), "fit_s": res.fit_s,
-                                 "metric": metric, "value": float(v), "unit": "mm"})
+                                 "kept": None, "metric": metric, "value": float(v), "unit": "mm"})
             t1 = time.perf_counter()  # the selected hybrid of this trial
             setup = MeasurementSetup("point")
             sel = select(chain, setup, plan.q, meas[t], seed=derive_seed(seed, "hybrid", n, t), max_iter=50)

@@ -587,7 +587,8 @@ def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: 
     use_t = torch.ones(B, dtype=torch.bool, device=measured.device) if use_terms is None else use_terms
     use_r = torch.zeros(B, dtype=torch.bool, device=measured.device) if use_residual is None else use_residual
     if mask is None:
-        mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool, device=measured.device), use_t[:, None].expand(B, Pt)], -1)
+        mask = torch.cat([torch.ones(B, Pg, dtype=torch.bool, device=measured.device),
+                          use_t[:, None].expand(B, Pt)], -1)
     mlp = ResidualMLP.start(qb.shape[-1], B, hidden=hidden, seed=seed, dtype=measured.dtype,
                             device=measured.device) if bool(use_r.any()) else None
     offset = torch.zeros_like(measured)  # what the learned residual explains

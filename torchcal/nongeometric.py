@@ -9,8 +9,8 @@ term is ``d p / d q @ basis(q)``). Learned terms (networks fitted on what the ph
 are in :mod:`torchcal.learned`.
 
 Joint compliance (:func:`JointCompliance`, a preset of the generic :class:`GravityCompliance` with known
-masses): ``dq_j = k_j tau_j(q)`` with ``tau_j`` the gravity torque about joint j of a point-mass link model (a mass at the end of every link, at the nominal geometry) and ``k_j`` in
-rad/(N m). The PUMA-560 masses below are the usual literature values (Armstrong, Khatib & Burdick
+masses): ``dq_j = k_j tau_j(q)`` with ``tau_j`` the gravity torque about joint j of a point-mass link model
+(a mass at the end of every link, at the nominal geometry) and ``k_j`` in rad/(N m). The PUMA-560 masses below are the usual literature values (Armstrong, Khatib & Burdick
 1986: 17.4 kg upper arm, 4.8 kg forearm, 0.82 / 0.34 / 0.09 kg wrist links) plus 1 kg at the tool,
 placed at the ends of the links (their frames' origins): crude, documented, enough to give the
 configuration dependence of real compliance errors.
@@ -173,8 +173,8 @@ class GravityCompliance(ErrorTerm):
                       float(torch.linalg.cross(Rs[self._joint_el[j]][0, :, els[self._joint_el[j]].axis], g).norm()) > 1e-6]
         self.joints = tuple(joints)
         self.points = points
-        if self.masses is not None:  # one known load per joint
-            self._pairs = [(j, "masses") for j in self.joints]
+        if self.masses is not None:  # one known load per joint (``points`` does not apply)
+            self._pairs = []
             self.names = tuple(f"k{j + 1}" if naming == "puma" else f"grav.{names[j]}" for j in self.joints)
             return
         self._pairs = []

@@ -450,7 +450,7 @@ class DesignCondition:
     ``model``) on exactly the selected measured rows and evaluated on the other half. ``"test"`` uses
     the candidate half as test poses; ``design_models`` lists the models designed for.
 
-    Rows: ``study, design (criterion or "random"), design_model, k, rep, trial, metric, value``
+    Rows: ``study, design (criterion or "random"), design_model, k, rep, trial, metric, value, unit``
     (+ ``criterion_value``, ``select_s``, ``fit_s``); metrics ``mean_mm`` / ``max_mm`` of the
     held-out position error.
     """
@@ -523,8 +523,8 @@ class DesignCondition:
                     base = {"study": "puma", "design": name, "design_model": str(len(params)), "k": k, "rep": rep,
                             "trial": t, "criterion_value": val, "select_s": sec, "fit_s": res.fit_s,
                             "status": status[t][j]}
-                    rows.append({**base, "metric": "mean_mm", "value": float(res.after[t, j].mean())})
-                    rows.append({**base, "metric": "max_mm", "value": float(res.after[t, j].max())})
+                    rows.append({**base, "metric": "mean_mm", "value": float(res.after[t, j].mean()), "unit": "mm"})
+                    rows.append({**base, "metric": "max_mm", "value": float(res.after[t, j].max()), "unit": "mm"})
         return pd.DataFrame(rows)
 
     # -- real data ---------------------------------------------------------------------------
@@ -574,8 +574,8 @@ class DesignCondition:
         base = {"study": "real", "design": name, "design_model": dm, "k": k, "rep": rep, "trial": 0,
                 "criterion_value": val, "select_s": sec, "fit_s": fit_s, "status": int(cal.success),
                 "n_params": len(cal.params)}
-        return [{**base, "metric": "mean_mm", "value": s["position_mean_mm"]},
-                {**base, "metric": "max_mm", "value": s["position_max_mm"]}]
+        return [{**base, "metric": "mean_mm", "value": s["position_mean_mm"], "unit": "mm"},
+                {**base, "metric": "max_mm", "value": s["position_max_mm"], "unit": "mm"}]
 
 
 def _file_stamp(spec: str) -> tuple:

@@ -91,9 +91,9 @@ class ErrorTerm(ParameterBlock):
         """Joint terms: ``(..., n_joints, P)``, the joint correction per unit parameter at readings ``q (..., n)``."""
         return q.new_zeros(q.shape + (0,))
 
-    def correction(self, q: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        """Joint terms: the correction ``basis(q) @ theta``, ``(..., n_joints)`` rad, for ``theta (..., P)``."""
-        return (self.basis(q) @ theta.unsqueeze(-1))[..., 0]
+    def correction(self, q: torch.Tensor, theta: torch.Tensor, context: dict | None = None) -> torch.Tensor:
+        """Joint terms: the correction ``basis(q, context) @ theta``, ``(..., n_joints)`` rad, for ``theta (..., P)``."""
+        return (self.basis(q, context) @ theta.unsqueeze(-1))[..., 0]
 
     def joint_offset(self, q: torch.Tensor) -> torch.Tensor | None:
         """A fixed joint correction ``(..., n_joints)`` rad (learned terms), or None."""
