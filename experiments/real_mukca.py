@@ -69,7 +69,7 @@ def _close(ours, ref):
 def claims(frame):
     out = []
     for unit in UNITS:
-        sel = dict(unit=unit, set="all placements", protocol="leave_one_out", stage="calibrated")
+        sel = dict(robot_unit=unit, set="all placements", protocol="leave_one_out", stage="calibrated")
         rms = {m: _mean(frame, model=m, metric="consistency_rms_mm", **sel) for m in MODELS}
         dist = {m: _mean(frame, model=m, metric="distance_error_mm", **sel) for m in MODELS}
         nom = (_mean(frame, model="geometric", metric="consistency_rms_mm", **{**sel, "stage": "nominal"}),
@@ -86,27 +86,27 @@ def claims(frame):
                          "data sheet: the reference is geometric only; what it leaves is non-geometric",
                          f"better than geometric on both metrics: {', '.join(beyond) or 'none'}", bool(beyond),
                          "compared on the held-out placements of all three models (a report, not a selection)"))
-        sel = dict(unit=unit, set="all placements", protocol="train_on", stage="calibrated", model="geometric")
+        sel = dict(robot_unit=unit, set="all placements", protocol="train_on", stage="calibrated", model="geometric")
         r1, d1 = _mean(frame, metric="consistency_rms_mm", **sel), _mean(frame, metric="distance_error_mm", **sel)
         out.append(Claim(f"{unit}: trained on the front placement only (geometric), judged on the others",
                          f"data sheet reference: {ref[1][0]:.2f} / {ref[1][1]:.2f} mm",
                          f"{r1:.3f} / {d1:.3f} mm", _close(r1, ref[1][0]) and _close(d1, ref[1][1]),
                          "agreement within 5 % or the reference's rounding (0.005 mm)"))
     for unit in UNITS if "robust" in set(frame.set) else ():
-        sel = dict(unit=unit, protocol="leave_one_out", stage="calibrated", model="geometric")
+        sel = dict(robot_unit=unit, protocol="leave_one_out", stage="calibrated", model="geometric")
         plain = [_mean(frame, set="all placements", metric=k, **sel) for k in ("consistency_rms_mm", "distance_error_mm")]
         rob = [_mean(frame, set="robust", metric=k, **sel) for k in ("consistency_rms_mm", "distance_error_mm")]
         out.append(Claim(f"{unit}: does a robust loss (Cauchy, reweighted means) pay? geometric, leave one out",
                          "data sheet: one dinova_1 socket moved mid-recording",
                          f"least squares {plain[0]:.3f} / {plain[1]:.3f}, Cauchy {rob[0]:.3f} / {rob[1]:.3f} mm",
                          rob[0] < plain[0] and rob[1] <= plain[1], "per-socket RMS / distance error, held out"))
-    sel = dict(unit="panda_2", set="without high", protocol="train_on", model="geometric", metric="mean_abs_error_mm")
+    sel = dict(robot_unit="panda_2", set="without high", protocol="train_on", model="geometric", metric="mean_abs_error_mm")
     before, after = _mean(frame, stage="nominal", **sel), _mean(frame, stage="calibrated", **sel)
     out.append(Claim("panda_2 without high, trained on front_center: mean absolute error of the other 7 placements",
                      "MUKCa README: 7.79 -> 0.347 mm", f"{before:.2f} -> {after:.3f} mm", after <= 0.347 * 1.05,
                      "mean distance of a predicted ball centre to its socket mean; agreement within 5 %"))
     for unit in ("panda_2", "panda_3"):
-        sel = dict(unit=unit, set="fleet", stage="calibrated", metric="consistency_rms_mm")
+        sel = dict(robot_unit=unit, set="fleet", stage="calibrated", metric="consistency_rms_mm")
         alone, shared = _mean(frame, prior=False, **sel), _mean(frame, prior=True, **sel)
         out.append(Claim(f"{unit} trained on one placement: the fleet's shared prior (the other Panda) against alone",
                          "(issue: show whether the prior helps a unit with few placements)",
@@ -122,11 +122,11 @@ def figure(frame):
     sns.set_theme(style="whitegrid", context="paper")
     d = frame[(frame.set == "all placements") & (frame.protocol == "leave_one_out")].copy()
     d["model"] = d.apply(lambda r: "nominal" if r.stage == "nominal" else r.model, axis=1)
-    d = d.drop_duplicates(["unit", "model", "eval", "metric", "value"])
+    d = d.drop_duplicates(["robot_unit", "model", "eval", "metric", "value"])
     d["metric"] = d.metric.map({"consistency_rms_mm": "per-socket RMS, mm", "distance_error_mm": "|d - 50 mm|, mm",
                                 "mean_abs_error_mm": "mean abs. error, mm"})
     d = d[d.metric != "mean abs. error, mm"]
-    g = sns.catplot(data=d, x="unit", y="value", hue="model", col="metric", kind="bar", height=3.2, aspect=1.3,
+    g = sns.catplot(data=d, x="robot_unit", y="value", hue="model", col="metric", kind="bar", height=3.2, aspect=1.3,
                     hue_order=["nominal", *MODELS], sharey=False, errorbar=None)
     for ax in g.axes.flat:
         ax.set_yscale("log")

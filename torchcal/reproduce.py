@@ -273,8 +273,8 @@ class RealCalibrationCondition:
     fraction of it trains (``n_train`` of those samples when given) and the rest is held out;
     ``evaluate`` names other files (``(spec, reregister)``), judged with no refit (or with the
     instrument frame re-registered). ``points`` keeps only those marker points of a marker body.
-    Rows: ``model, n_params, n_train, seed, eval, reregistered, metric, value`` (units in the metric
-    names) and ``fit_s``.
+    Rows: ``model, n_params, n_train, seed, eval, reregistered, metric, value, unit`` (the unit also ends the
+    metric's name: ``position_mean_mm``, ``rotation_max_deg``) and ``fit_s``.
     """
 
     labels: dict
@@ -342,7 +342,8 @@ class RealCalibrationCondition:
                 if d.kind == "markers":
                     summ["point1_rms_mm"] = float(ev.position_error[:, 0].pow(2).mean().sqrt()) * 1e3
                 for metric, value in summ.items():
-                    rows.append({**base, "eval": name, "reregistered": rereg, "metric": metric, "value": value})
+                    rows.append({**base, "eval": name, "reregistered": rereg, "metric": metric, "value": value,
+                                 "unit": metric.rpartition("_")[2]})
         return pd.DataFrame(rows), None
 
 
@@ -353,11 +354,11 @@ class FixedPointCondition:
 
     ``protocol``: ``"leave_one_out"`` (each placement held out in turn, trained on the others) or
     ``"train_on"`` (trained on the placements ``train_on``, judged on each of the others). ``exclude``
-    drops placements before anything; ``robust`` is :func:`~torchcal.calibrate.calibrate`'s. With ``fleet`` (more ``mukca:`` unit folders of the same robot) the
-    first unit is calibrated in one batch with them (:func:`torchcal.fleet.calibrate_fleet`), with the shared
-    prior when ``prior``. Rows: ``unit, model, protocol, train, eval, stage`` (``nominal`` / ``calibrated``),
-    ``metric`` (``consistency_rms_mm``, ``distance_error_mm``, ``mean_abs_error_mm``), ``value``, ``n_params``,
-    ``fit_s``.
+    drops placements before anything; ``robust`` is :func:`~torchcal.calibrate.calibrate`'s. With ``fleet``
+    (more ``mukca:`` unit folders of the same robot) the first unit is calibrated in one batch with them
+    (:func:`torchcal.fleet.calibrate_fleet`), with the shared prior when ``prior``. Rows: ``robot_unit, model,
+    protocol, train, eval, stage`` (``nominal`` / ``calibrated``), ``n_params``, ``fit_s``, then ``metric``
+    (``consistency_rms_mm``, ``distance_error_mm``, ``mean_abs_error_mm``), ``value``, ``unit`` (mm).
     """
 
     labels: dict
@@ -417,7 +418,7 @@ class FixedPointCondition:
                 cals = [self._fit(chain, train, model, others) for _, train, _ in splits]
             fit_s = (time.perf_counter() - t0) / len(splits)
             for (train_name, train, held), cal in zip(splits, cals):
-                base = {**self.labels, "unit": unit, "model": model, "protocol": self.protocol, "train": train_name,
+                base = {**self.labels, "robot_unit": unit, "model": model, "protocol": self.protocol, "train": train_name,
                         "fleet": "+".join(Path(f.partition(":")[2]).name for f in self.fleet), "prior": self.prior,
                         "robust": self.robust or "none", "n_params": len(cal.params), "fit_s": fit_s,
                         "success": bool(cal.success)}
@@ -429,7 +430,7 @@ class FixedPointCondition:
                                             ("distance_error_mm", "distance_error_mm"),
                                             ("mean_abs_error_mm", "position_mean_mm")):
                             rows.append({**base, "eval": eval_name, "stage": stage, "metric": metric,
-                                         "value": summ[key]})
+                                         "value": summ[key], "unit": "mm"})
         return pd.DataFrame(rows), None
 
 
