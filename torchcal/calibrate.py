@@ -46,7 +46,7 @@ from .learned import fit_hybrid, physical_candidates, select
 from .model import CalibrationModel
 from .nongeometric import GravityCompliance, ScalarDrift
 from .registration import register_points, register_pose
-from .terms import term_builder
+from .terms import as_context, term_builder
 from .util import kfold
 from . import thermal  # noqa: F401 - registers the "thermal" term
 
@@ -260,8 +260,7 @@ def residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.Tensor, m
     ``measured`` is a :class:`~torchcal.fixed_points.FixedPoints`)."""
     if model.kind == "fixed_point":
         return model.residual(q[None], x[None], measured)[0, :3 * q.shape[0]].reshape(-1, 3).norm(dim=-1)
-    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).reshape(1, -1)
-                                        for k, v in context.items()}
+    ctx = as_context(context, q, (1, q.shape[0]))
     return _batched_residual_report(model, q[None], x[None], measured[None], ctx)[0]
 
 
@@ -272,8 +271,7 @@ def _batched_residual_report(model: CalibrationModel, q: torch.Tensor, x: torch.
     ``{name: (B, N)}``; per-sample position residual norms, m, ``(B, N)`` (row ``b`` equals
     ``residual_report`` of problem ``b``)."""
     B, N = q.shape[:2]
-    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).reshape(B, N)
-                                        for k, v in context.items()}
+    ctx = as_context(context, q, (B, N))
     return model.position_error(residuals(model, q, measured, x, context=ctx).reshape(B, N, -1))
 
 

@@ -204,8 +204,8 @@ def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, 
     # what position data cannot see (a tool's orientation): its true errors stay zero
     unobserved = set(_reduction(scenario, chain).unobserved)
     unseen = [i for i, nm in enumerate(chain.error_names) if nm in unobserved]
+    std = torch.where(kinds, draw["angle"], draw["length"]) if draw is not None else None
     for t, g in enumerate(gens if draw is not None else ()):  # after the noise, from the same generator
-        std = torch.where(kinds, draw["angle"], draw["length"])
         truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64, device=cpu) * std
         truth[t, unseen] = 0.0
     dev = plan.q.device
@@ -468,14 +468,19 @@ class ModelTrials:
         for t in range(T):
             for k, name in enumerate(self.names):
                 common = {**condition, "trial": t, "model": name, "status": status[t][k], "n_iter": n_iter[t][k]}
-                for metric, v in (("after_mean", self.after[t, k].mean()), ("after_max", self.after[t, k].max()),
-                                  ("fit_residual_mean", self.fitted[t, k].mean()),
-                                  ("floor_mean", self.floor[t].mean()), ("before_mean", self.before[t].mean())):
+                for metric, v in _error_metrics(self.after[t, k], self.fitted[t, k], self.floor[t], self.before[t]):
                     rows.append({**common, "metric": metric, "value": float(v), "unit": "mm"})
                 for n, unit, i, c in terms:
                     if bool(self.identified[k, c]):
                         rows.append({**common, "metric": n, "value": float(x[t, k, i]), "unit": unit})
         return pd.DataFrame(rows)
+
+
+def _error_metrics(after: torch.Tensor, fitted: torch.Tensor, floor: torch.Tensor, before: torch.Tensor):
+    """The error metrics of one trial and model, mm, as ``(metric, value)``: from the errors at the evaluation poses
+    ``after``, ``floor``, ``before`` ``(n_e,)`` and the fit residuals at the measured poses ``fitted (n,)``."""
+    return (("after_mean", after.mean()), ("after_max", after.max()), ("fit_residual_mean", fitted.mean()),
+            ("floor_mean", floor.mean()), ("before_mean", before.mean()))
 
 
 def _context_rows(context: dict | None, B: int) -> dict | None:
@@ -649,9 +654,7 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
         status = res.status
         for t in range(trials):
             for k, m in enumerate(NONGEOMETRIC_MODELS):
-                for metric, v in (("after_mean", after[t, k].mean()), ("after_max", after[t, k].max()),
-                                  ("fit_residual_mean", fitted[t, k].mean()), ("floor_mean", floor[t].mean()),
-                                  ("before_mean", before[t].mean())):
+                for metric, v in _error_metrics(after[t, k], fitted[t, k], floor[t], before[t]):
                     rows.append({"trial": t, "n_points": n, "model": m, "status": int(status[t, k]), "fit_s": res.fit_s,
                                  "kept": None, "metric": metric, "value": float(v), "unit": "mm"})
             t1 = time.perf_counter()  # the selected hybrid of this trial
@@ -662,8 +665,7 @@ def run_nongeometric_campaign(scenario: Scenario, *, n_points=(16, 32, 56), tria
             err = (actual[t] - hf.model.predict(ep.q, x)[:, 0]).norm(dim=-1) * 1e3
             fit_err = (meas[t] - hf.model.predict(plan.q, x)[:, 0]).norm(dim=-1) * 1e3
             kept = "+".join([sel["physical"]] + (["learned"] if sel.get("learned") else []))
-            for metric, v in (("after_mean", err.mean()), ("after_max", err.max()), ("fit_residual_mean", fit_err.mean()),
-                              ("floor_mean", floor[t].mean()), ("before_mean", before[t].mean())):
+            for metric, v in _error_metrics(err, fit_err, floor[t], before[t]):
                 rows.append({"trial": t, "n_points": n, "model": "hybrid", "status": int(hf.fit.status[0]),
                              "fit_s": time.perf_counter() - t1, "kept": kept, "metric": metric, "value": float(v),
                              "unit": "mm"})

@@ -41,6 +41,7 @@ from .errors import IdentifiabilityError, check_choice, check_names
 from .kinematics import random_configurations
 from .model import CalibrationModel, as_model
 from .solve import condition_number, numerical_rank, rank_rtol
+from .terms import as_context
 
 __all__ = [
     "SCALINGS",
@@ -97,8 +98,7 @@ def sample_jacobian(model, q: torch.Tensor, params: Sequence[str] | None = None,
         context = {k: torch.rand(q.shape[0], generator=g, dtype=q.dtype).to(q.device) * 2 - 1 +
                    next(getattr(t, "reference", 0.0) for t in m.terms if k in t.context_keys)
                    for k in m.context_keys}
-    ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).reshape(1, -1)
-                                        for k, v in context.items()}
+    ctx = as_context(context, q, (1, q.shape[-2]))
     measured = m.predict(qb, xb, ctx).detach()
     _, J = m.residual_and_jacobian(qb, xb, measured, m.param_index(names), context=ctx)
     return J.reshape(q.shape[0], -1, len(names))

@@ -23,6 +23,7 @@ from . import _kernels as kernels
 from .kinematics import check_inputs
 from .model import CalibrationModel, as_model
 from .solve import SolverResult, condition_number, least_squares
+from .terms import as_context
 
 __all__ = ["IdentificationResult", "identify", "residuals", "measurement_shape"]
 
@@ -399,8 +400,7 @@ def identify(
     if jacobian not in ("auto", "twist", "autograd") and not (bare and not m.terms):
         raise ValueError(f"jacobian={jacobian!r} is a reference method for a bare chain; models use 'auto', "
                          "'twist' or 'autograd'")
-    ctx = None if context is None else {k: torch.as_tensor(v, dtype=dtype, device=q.device).expand(B, N)
-                                        for k, v in context.items()}
+    ctx = as_context(context, q, (B, N))
     data_rows, data_jac = _data_functions(m, q, measured, fixed, bad, e0, col_list, ctx, jacobian, n_eq)
 
     x0 = e0[:, cols].clone()

@@ -43,7 +43,7 @@ from .kinematics import Chain
 from .fixed_points import FixedPoints
 from .blocks import ElementaryErrors, MarkerPoints, model_blocks
 from .measurement_setup import MARKER_PLACEHOLDER, MeasurementSetup
-from .terms import ACTS_ON, ErrorTerm, ParameterBlock
+from .terms import ACTS_ON, ErrorTerm, ParameterBlock, as_context
 
 __all__ = ["CalibrationModel", "as_model"]
 
@@ -305,8 +305,7 @@ class CalibrationModel:
         qb, xb = (q if q.ndim == 3 else q[None]), (x if x.ndim == 2 else x[None])
         B = max(qb.shape[0], xb.shape[0])
         qb, xb = qb.expand(B, *qb.shape[1:]), xb.expand(B, xb.shape[-1])
-        ctx = None if context is None else {k: torch.as_tensor(v, dtype=q.dtype, device=q.device).expand(qb.shape[:-1])
-                                             for k, v in context.items()}
+        ctx = as_context(context, q, qb.shape[:-1])
         qa = self.actual_joints(qb, xb, ctx)
         es = self.sample_errors(xb, qb, ctx)  # (B, 1 or N, [K,] Pw)
         if self.kind == "pose":

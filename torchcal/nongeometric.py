@@ -30,7 +30,7 @@ import torch
 from .errors import check_choice
 from .kinematics import Chain, random_configurations
 from .model import CalibrationModel
-from .terms import ErrorTerm
+from .terms import ErrorTerm, as_context
 from . import _kernels as kernels
 
 __all__ = ["PUMA560_MASSES", "PUMA560_PAYLOAD", "JointCompliance", "GearHarmonics", "gravity_torques"]
@@ -322,7 +322,7 @@ class ScalarDrift(ErrorTerm):
 
     def basis(self, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """``(..., n_joints, P)``: joint correction per unit parameter, rad per unit of the scalar."""
-        s = torch.as_tensor(context[self.scalar], dtype=q.dtype, device=q.device).expand(q.shape[:-1]) - self.reference
+        s = as_context(context, q, q.shape[:-1])[self.scalar] - self.reference
         out = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype, device=q.device)
         for i, j in enumerate(self.joints):
             out[..., j, i] = s

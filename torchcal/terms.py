@@ -43,9 +43,18 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["ParameterBlock", "ErrorTerm", "ACTS_ON", "register_term", "term_builder", "TERM_BUILDERS"]
+__all__ = ["ParameterBlock", "ErrorTerm", "ACTS_ON", "register_term", "term_builder", "TERM_BUILDERS", "as_context"]
 
 ACTS_ON = ("joints", "elementaries", "point")
+
+
+def as_context(context: dict | None, like: torch.Tensor, shape) -> dict | None:
+    """Per-sample measured scalars ``{name: values}`` as tensors in ``like``'s dtype on its device, each viewed as
+    ``shape`` (``(B, N)``: an ``(N,)`` vector is shared by the problems); None stays None. The one conversion of
+    a ``context`` (the model, identify, the reports and the terms use it)."""
+    if context is None:
+        return None
+    return {k: torch.as_tensor(v, dtype=like.dtype, device=like.device).expand(shape) for k, v in context.items()}
 
 
 class ParameterBlock:

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import torch
 
 from .kinematics import Chain
-from .terms import ErrorTerm, register_term
+from .terms import ErrorTerm, as_context, register_term
 
 __all__ = ["ThermalGrowth"]
 
@@ -80,7 +80,7 @@ class ThermalGrowth(ErrorTerm):
         """``(B, N, P_chain, P)``: ``(T_n - T_ref) A`` for ``chain`` (the chain the instrument sees), m/K."""
         if context is None or self.scalar not in context:
             raise ValueError(f"ThermalGrowth needs the per-sample {self.scalar!r} (context={{{self.scalar!r}: (B, N)}})")
-        dT = torch.as_tensor(context[self.scalar], dtype=q.dtype, device=q.device).expand(q.shape[:-1]) - self.reference
+        dT = as_context(context, q, q.shape[:-1])[self.scalar] - self.reference
         return dT[..., None, None] * self._map(chain.error_names, q.dtype, q.device)
 
     def __repr__(self) -> str:
