@@ -59,7 +59,7 @@ def claims(frame):
 
 
 def figure(frame):
-    return accuracy_figure(frame, "delta_t_K", hue="model", value="value", xlabel="warm-up during the measurements, K",
+    return accuracy_figure(frame, "delta_t_K", hue="model", xlabel="warm-up during the measurements, K",
                            title="UR10 warming up: held-out error")
 
 

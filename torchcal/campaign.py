@@ -14,10 +14,10 @@ For a :class:`~torchcal.scenario.CampaignConfig` on a :class:`~torchcal.scenario
    nominal model, the *floor* the true parameters (joint noise only);
 5. compare the first-order prediction (parameter SDs, RMS error) with the Monte Carlo spread.
 
-Every campaign of this module runs on the same steps: one seed rule (:func:`_draw`), one simulator
-(:func:`torchcal.simulate.measure`), one batched identification (:func:`_identify_trials`) and one scoring
-(:func:`_score`); :func:`run_model_campaign` exposes them for any model with error terms (the non-geometric
-study, the pose-design study and the thermal study are configurations of it). Results are long-format pandas
+Every campaign of this module runs on the same steps: one seed rule (:func:`torchcal.simulate.draw_trials`),
+one simulator (:func:`torchcal.simulate.measure`), one batched identification (:func:`_identify_trials`) and
+one scoring (:func:`_score`); :func:`run_model_campaign` exposes them for any model with error terms (the
+non-geometric study, the pose-design study and the thermal study are configurations of it). Results are long-format pandas
 DataFrames in one schema: the condition columns, then ``metric, value, unit``.
 """
 
@@ -42,7 +42,7 @@ from .progress import progress_bar
 from .robots import puma560_params
 from .scenario import PRUNING_SPECS, RANDOM, CampaignConfig, Scenario, parse_model
 from .util import derive_seed, one_thread
-from .simulate import (instrument_sigma, measure, noise_covariance, predicted_covariance, predicted_errors,
+from .simulate import (draw_trials, instrument_sigma, measure, noise_covariance, predicted_covariance, predicted_errors,
                        trial_generators)
 
 __all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans", "RobotCampaignResult", "run_robot_campaign",
@@ -140,17 +140,18 @@ def _cached_plans(scenario: Scenario, chain, wanted: list) -> list:
     """Plans of ``(box or None, name, m, seed)`` from the scenario's cache, the missing box plans
     planned together (:func:`torchcal.plan.plan_many`), the random ones drawn."""
     keys = [("plan", chain.name, box, name, m, seed) for box, name, m, seed in wanted]
-    boxes = [(k, (box, m, seed)) for k, (box, _, m, seed) in zip(keys, wanted)
-             if box is not None and not scenario.remembers(k)]
-    boxes = list(dict(boxes).items())  # a region asked twice is planned once
-    for k, plan in zip([k for k, _ in boxes], plan_many(chain, [r for _, r in boxes], layers=scenario.layers)):
-        scenario.memo(k, lambda plan=plan: plan)
+    request = {k: (box, m, seed) for k, (box, _, m, seed) in zip(keys, wanted)}
 
     def random_plan(m, seed):
         q = random_configurations(chain, m, torch.Generator().manual_seed(seed))
         return Plan(points=kernels.tcp(chain, q, None), q=q, box=None, seed=seed)
 
-    return [scenario.memo(k, lambda m=m, seed=seed: random_plan(m, seed)) for k, (_, _, m, seed) in zip(keys, wanted)]
+    def plan_missing(missing):
+        boxes = [k for k in missing if request[k][0] is not None]
+        planned = dict(zip(boxes, plan_many(chain, [request[k] for k in boxes], layers=scenario.layers)))
+        return [planned[k] if k in planned else random_plan(*request[k][1:]) for k in missing]
+
+    return scenario.memo_many(keys, plan_missing)
 
 
 def campaign_parameters(scenario: Scenario, config: CampaignConfig, chain=None) -> tuple[str, ...]:
@@ -168,46 +169,26 @@ def _reduction(scenario: Scenario, chain):
     return scenario.memo(("identifiable", chain), lambda: identifiable_parameters(chain, "position"))
 
 
-def _draw(gens: list, n: int, eval_sizes: Sequence[int], joint_std: torch.Tensor, sigma: float, repeats: int = 1):
-    """The one seed rule of every campaign: trial ``t`` draws from its own generator ``gens[t]`` (seeded from the
-    configuration and ``t``, so its numbers never depend on the batch), in this order, its joint errors at the
-    measurements ``(repeats, n, nj)`` rad, its instrument noise ``(repeats, n, 3)`` m (``sigma`` per axis) and,
-    per evaluation set, its joint errors there ``(n_e, nj)`` rad; returned stacked over trials, on the CPU where
-    the generators are. A campaign that draws its true errors per trial goes on with the same generators."""
-    cpu = torch.device("cpu")
-    T, nj = len(gens), joint_std.shape[-1]
-    js = joint_std.to(cpu)
-    dq = torch.empty(T, repeats, n, nj, dtype=torch.float64, device=cpu)
-    noise = torch.empty(T, repeats, n, 3, dtype=torch.float64, device=cpu)
-    dq_eval = [torch.empty(T, m, nj, dtype=torch.float64, device=cpu) for m in eval_sizes]
-    for t, g in enumerate(gens):
-        dq[t] = torch.randn(repeats, n, nj, generator=g, dtype=torch.float64, device=cpu) * js
-        noise[t] = torch.randn(repeats, n, 3, generator=g, dtype=torch.float64, device=cpu) * sigma
-        for d, m in zip(dq_eval, eval_sizes):
-            d[t] = torch.randn(m, nj, generator=g, dtype=torch.float64, device=cpu) * js
-    return dq, noise, dq_eval
-
-
-def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, eval_plans: dict, seeds: list,
+def _draw_trials(scenario: Scenario, config: CampaignConfig, chain, plan: Plan, eval_plans: dict, gens: list,
                  joint_std: torch.Tensor, sigma: float):
-    """The random numbers of every trial, each from its own generator seeded with ``seeds[t]`` (its
-    numbers never depend on the batch): joint errors at the measurements ``(T, r, n, nj)`` rad,
-    instrument noise ``(T, r, n, 3)`` m (``sigma`` per axis), joint errors at the evaluation poses
-    ``{region: (T, n_e, nj)}`` rad, and the true errors ``(T, n_params)`` SI (the scenario's, or
-    drawn per trial)."""
+    """The random numbers of every trial, each from its own generator ``gens[t]`` (its numbers never depend on
+    the batch; :func:`~torchcal.simulate.draw_trials`): joint errors at the measurements ``(T, r, n, nj)`` rad,
+    instrument noise ``(T, r, n, 1, 3)`` m (``sigma`` per axis), joint errors at the evaluation poses
+    ``{region: (T, n_e, nj)}`` rad, and the true errors ``(T, n_params)`` SI (the scenario's, or drawn per
+    trial, after the noise, from the same generators)."""
     cpu = torch.device("cpu")  # drawn where the generators are, then moved to the plan's device
-    gens = [torch.Generator().manual_seed(sd) for sd in seeds]
-    dq_meas, noise, evals = _draw(gens, plan.n, [p.n for p in eval_plans.values()], joint_std, sigma, config.repeats)
-    truth = scenario.true_error_vector(chain).to(cpu).expand(len(seeds), -1).clone()
-    kinds = torch.tensor(chain.param_is_rotation, device=cpu)
+    dq_meas, noise, evals = draw_trials(gens, plan.n, joint_std=joint_std, sigma=sigma, repeats=config.repeats,
+                                        eval_sizes=[p.n for p in eval_plans.values()])
+    truth = scenario.true_error_vector(chain).to(cpu).expand(len(gens), -1).clone()
     draw = config.true_error_std if config.true_errors == "random" else scenario.true_error_std
-    # what position data cannot see (a tool's orientation): its true errors stay zero
-    unobserved = set(_reduction(scenario, chain).unobserved)
-    unseen = [i for i, nm in enumerate(chain.error_names) if nm in unobserved]
-    std = torch.where(kinds, draw["angle"], draw["length"]) if draw is not None else None
-    for t, g in enumerate(gens if draw is not None else ()):  # after the noise, from the same generator
-        truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64, device=cpu) * std
-        truth[t, unseen] = 0.0
+    if draw is not None:
+        std = torch.where(torch.tensor(chain.param_is_rotation, device=cpu), draw["angle"], draw["length"])
+        # what position data cannot see (a tool's orientation): its true errors stay zero
+        unobserved = set(_reduction(scenario, chain).unobserved)
+        unseen = [i for i, nm in enumerate(chain.error_names) if nm in unobserved]
+        for t, g in enumerate(gens):
+            truth[t] = torch.randn(chain.n_params, generator=g, dtype=torch.float64, device=cpu) * std
+            truth[t, unseen] = 0.0
     dev = plan.q.device
     return dq_meas.to(dev), noise.to(dev), {k: v.to(dev) for k, v in zip(eval_plans, evals)}, truth.to(dev)
 
@@ -279,10 +260,10 @@ def run_campaign(scenario: Scenario, config: CampaignConfig, *, progress: bool |
                              device=plan.q.device)
     R = scenario.repeatability if config.repeatability is None else config.repeatability
     key = config.simulation_key(scenario)
-    seeds = [derive_seed(key, t) for t in range(T)]
+    seeds = [derive_seed(key, t) for t in range(T)]  # trial_generators' seeds, for the rows
     n = plan.n
-    dq_meas, noise, dq_eval, truth = _draw_trials(scenario, config, chain, plan, eval_plans, seeds, joint_std,
-                                                  instrument_sigma(R))
+    dq_meas, noise, dq_eval, truth = _draw_trials(scenario, config, chain, plan, eval_plans, trial_generators(key, T),
+                                                  joint_std, instrument_sigma(R))
     bar = progress_bar(max_iter, f"campaign {config.meas_region}{config.meas_volume or ''} x{T * K}", progress)
     cb = (lambda it, x, cost, active: bar.update(1)) if bar is not None else None
     model = as_model(chain)  # the chain's end point, in its base frame
@@ -423,8 +404,9 @@ class ModelTrials:
     """Outcome of :func:`run_model_campaign` for ``T`` trials x ``K`` identifications.
 
     Attributes:
-        names: the identification models. params: the identified columns (``fit.params``).
-        identified: ``(K, len(params))`` bool, which columns each model identifies.
+        names: the identification models.
+        identified: ``(K, len(params))`` bool, which of the identified columns (:attr:`params`) each model
+            identifies.
         measured: the simulated measurements ``(T, K, n, 3)`` m (each model's poses). actual: the actual robot
             at the evaluation poses (moved with fresh joint errors) ``(T, n_e, 3)`` m.
         after: calibrated errors at the evaluation poses ``(T, K, n_e)`` mm. fitted: fit residuals at the
@@ -436,7 +418,6 @@ class ModelTrials:
     """
 
     names: tuple[str, ...]
-    params: tuple[str, ...]
     identified: torch.Tensor
     measured: torch.Tensor
     actual: torch.Tensor
@@ -446,6 +427,11 @@ class ModelTrials:
     before: torch.Tensor
     fit: object
     fit_s: float
+
+    @property
+    def params(self) -> tuple[str, ...]:
+        """The identified columns (the fit's)."""
+        return self.fit.params
 
     @property
     def status(self) -> torch.Tensor:
@@ -508,11 +494,10 @@ def _measure_each(model, x_true, q, identifications, dq, noise, context):
 
 @dataclass(frozen=True)
 class _Identified:
-    """What :func:`_identify_trials` gives: the identified columns ``names`` and which each model identifies
-    ``(K, len(names))``, the readings and measurements of the ``T K`` problems (``q`` ``(T K, n, nj)`` or shared
+    """What :func:`_identify_trials` gives: which of the fit's columns each model identifies
+    ``(K, len(fit.params))``, the readings and measurements of the ``T K`` problems (``q`` ``(T K, n, nj)`` or shared
     ``(n, nj)``, ``measured (T, K, n, 3)`` m), their context rows, the fit and its wall time."""
 
-    names: tuple[str, ...]
     identified: torch.Tensor
     q: torch.Tensor
     measured: torch.Tensor
@@ -525,9 +510,10 @@ def _identify_trials(model, truth: torch.Tensor, q: torch.Tensor, identification
                      dq: torch.Tensor, noise: torch.Tensor, *, context: dict | None = None,
                      columns: Sequence[str] | None = None, dtype=None, **fit_options) -> _Identified:
     """The core of every campaign: the actual robot (``model`` at ``truth (T, P)``) measured with the drawn errors
-    (:func:`_draw`) by the one simulator, then every trial identified by every model in one batch
-    (:func:`~torchcal.learned.identify_with_terms`: the models as masks over ``columns``, default the union of
-    their parameters; a learned residual where a model asks for one), in ``dtype`` (default the readings')."""
+    (:func:`~torchcal.simulate.draw_trials`) by the one simulator, then every trial identified by every model in
+    one batch (:func:`~torchcal.learned.identify_with_terms`: the models as masks over ``columns``, default the
+    union of their parameters; a learned residual where a model asks for one), in ``dtype`` (default the
+    readings')."""
     T, K = truth.shape[0], len(identifications)
     dtype = q.dtype if dtype is None else dtype
     if dtype != torch.float64:  # MINPACK's default tolerances (1e-10) lie below float32's rounding: its eps x 10
@@ -545,7 +531,7 @@ def _identify_trials(model, truth: torch.Tensor, q: torch.Tensor, identification
     t0 = time.perf_counter()
     fit = identify_with_terms(model, qb.to(dtype), meas.reshape(T * K, *meas.shape[2:]).to(dtype), params, mask=mask,
                               use_residual=use_res, context=ctx, **fit_options)
-    return _Identified(names, chosen, qb, meas, ctx, fit, time.perf_counter() - t0)
+    return _Identified(chosen, qb, meas, ctx, fit, time.perf_counter() - t0)
 
 
 def _score(model, truth: torch.Tensor, q_eval: torch.Tensor, dq_eval: torch.Tensor, pred: torch.Tensor,
@@ -571,7 +557,7 @@ def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: tor
     one batch and scored at ``q_eval`` with fresh joint errors (:func:`run_campaign` runs the paper's
     configurations on the same draws, simulator, identification and scoring).
 
-    One seed rule (:func:`_draw`): trial ``t`` draws from its own generator
+    One seed rule (:func:`~torchcal.simulate.draw_trials`): trial ``t`` draws from its own generator
     (:func:`~torchcal.simulate.trial_generators` of ``(seed, *parts, t)``), in this order, its joint errors
     ``(n, nj)`` rad, its instrument noise ``(n, 3)`` m (``sigma = R / sqrt 3``) and its evaluation joint errors
     ``(n_e, nj)`` rad -- the same numbers whatever the number of trials. One simulator:
@@ -599,7 +585,8 @@ def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: tor
         raise ValueError(f"run_model_campaign: every identification must measure as many poses, got {sorted(sizes)}")
     n = sizes.pop()
     gens = trial_generators(seed, T, *parts)  # trial t never depends on the trial count
-    dq, noise, (dqe,) = _draw(gens, n, [q_eval.shape[0]], joint_std, instrument_sigma(repeatability))
+    dq, noise, (dqe,) = draw_trials(gens, n, joint_std=joint_std, sigma=instrument_sigma(repeatability),
+                                    eval_sizes=[q_eval.shape[0]])
     dq, noise, dqe = dq.to(q), noise.to(q), dqe.to(q)  # the readings' device and dtype
     core = _identify_trials(model, x_true.expand(T, -1), q, identifications, dq, noise, context=context,
                             weight_decay=weight_decay, mlp_steps=mlp_steps, seed=mlp_seed, max_iter=max_iter)
@@ -607,7 +594,7 @@ def run_model_campaign(model, x_true: torch.Tensor, q: torch.Tensor, q_eval: tor
     actual, after, floor, before = _score(model, x_true, q_eval, dqe, pred, eval_context)
     meas_b = core.measured.reshape(T * K, n, 3)
     fitted = (meas_b - core.fit.predict(model, core.q, core.context)).norm(dim=-1).reshape(T, K, n) * 1e3
-    return ModelTrials(names=tuple(i.name for i in identifications), params=core.names, identified=core.identified,
+    return ModelTrials(names=tuple(i.name for i in identifications), identified=core.identified,
                        measured=core.measured, actual=actual, after=after, fitted=fitted, floor=floor, before=before,
                        fit=core.fit, fit_s=core.fit_s)
 

@@ -13,12 +13,12 @@ __all__ = ["accuracy_figure", "held_out_figure"]
 
 def accuracy_figure(frame, x: str, *, hue: str | None = None, col: str | None = None, metric: str = "after_mean",
                     floor: bool = True, title: str = "", xlabel: str | None = None, logy: bool = False,
-                    cond: bool = False, order=None, value: str = "value"):
+                    cond: bool = False, order=None):
     """Mean and 90 % interval of ``metric`` over trials against ``x``, with the floor as a dashed line.
 
     Args:
         frame: a campaign frame (the one schema ``metric, value, unit``, errors in mm, and the columns named
-            here); ``value`` names another value column.
+            here).
         x, hue, col: columns for the x axis, colour and panels. metric: which metric to draw.
         floor: also draw ``floor_mean`` (joint noise only) in grey.
         cond: add the median scaled condition number on a second axis.
@@ -30,13 +30,13 @@ def accuracy_figure(frame, x: str, *, hue: str | None = None, col: str | None = 
     for ax, c in zip(axes[0], cols):
         dd = d if c is None else d[d[col] == c]
         categorical = dd[x].dtype == object
-        kw = dict(data=dd, x=x, y=value, hue=hue, ax=ax, errorbar=("pi", 90), marker="o")
+        kw = dict(data=dd, x=x, y="value", hue=hue, ax=ax, errorbar=("pi", 90), marker="o")
         if order is not None:
             kw["hue_order"] = order
         sns.lineplot(**kw, sort=not categorical)
         if floor:
             f = frame[(frame.metric == "floor_mean")] if c is None else frame[(frame.metric == "floor_mean") & (frame[col] == c)]
-            sns.lineplot(data=f, x=x, y=value, ax=ax, color="0.5", linestyle="--", errorbar=None,
+            sns.lineplot(data=f, x=x, y="value", ax=ax, color="0.5", linestyle="--", errorbar=None,
                          label="floor (joint noise)", sort=not categorical)
         if cond:
             ax2 = ax.twinx()

@@ -103,9 +103,13 @@ class Scenario:
             self._cache[key] = compute()
         return self._cache[key]
 
-    def remembers(self, key: tuple) -> bool:
-        """Whether :meth:`memo` holds ``key`` (to compute many missing entries in one batch)."""
-        return key in self._cache
+    def memo_many(self, keys: list, compute) -> list:
+        """:meth:`memo` of many keys at once: ``compute(missing)`` gives the values of the keys not yet held, in one
+        batch (each key once, in the order asked)."""
+        missing = [k for k in dict.fromkeys(keys) if k not in self._cache]
+        if missing:
+            self._cache.update(zip(missing, compute(missing)))
+        return [self._cache[k] for k in keys]
 
     @property
     def is_puma(self) -> bool:
@@ -114,9 +118,9 @@ class Scenario:
     def chain(self, target: str = "tcp") -> Chain:
         """The model: ``target="tcp"`` (the scenario's tool point) or ``"flange"`` (the PUMA's flange)."""
         check_choice("target", target, ("tcp", "flange"))
-        key = ("chain", target)
-        if key in self._cache:
-            return self._cache[key]
+        return self.memo(("chain", target), lambda: self._build_chain(target))
+
+    def _build_chain(self, target: str) -> Chain:
         spec = dict(self.robot)
         if spec["kind"] == "chain":  # a chain object given in Python (not a file)
             ch = spec["chain"]
@@ -132,7 +136,6 @@ class Scenario:
                               limits=spec.get("limits"), name=spec.get("name", self.name))
             else:
                 ch = urdf_chain(spec["path"], spec["tip"], tool=tool, name=spec.get("name"))
-        self._cache[key] = ch
         return ch
 
     def true_error_vector(self, chain: Chain, dtype=torch.float64) -> torch.Tensor:

@@ -115,12 +115,34 @@ def trial_generators(seed: int, trials: int, *parts) -> list[torch.Generator]:
     return [torch.Generator().manual_seed(derive_seed(seed, *parts, t)) for t in range(trials)]
 
 
+def draw_trials(gens: list, n: int, *, joint_std: torch.Tensor, sigma: float, repeats: int = 1, points: int = 1,
+                eval_sizes=(), dtype=torch.float64):
+    """The one seed rule of every simulation: trial ``t`` draws from its own generator ``gens[t]``
+    (:func:`trial_generators`), in this order, its joint errors at the measurements ``(repeats, n, nj)`` rad
+    (``N(0, joint_std^2)``), its instrument noise ``(repeats, n, points, 3)`` m (``sigma`` per axis) and, per
+    evaluation set, its joint errors there ``(n_e, nj)`` rad. Returned stacked over trials in ``dtype``, on the
+    CPU where the generators are; a campaign that draws its true errors per trial goes on with the same
+    generators."""
+    cpu = torch.device("cpu")
+    T, nj = len(gens), joint_std.shape[-1]
+    js = joint_std.to(device=cpu, dtype=dtype)
+    dq = torch.empty(T, repeats, n, nj, dtype=dtype, device=cpu)
+    noise = torch.empty(T, repeats, n, points, 3, dtype=dtype, device=cpu)
+    dq_eval = [torch.empty(T, m, nj, dtype=dtype, device=cpu) for m in eval_sizes]
+    for t, g in enumerate(gens):
+        dq[t] = torch.randn(repeats, n, nj, generator=g, dtype=dtype, device=cpu) * js
+        noise[t] = torch.randn(repeats, n, points, 3, generator=g, dtype=dtype, device=cpu) * sigma
+        for d, m in zip(dq_eval, eval_sizes):
+            d[t] = torch.randn(m, nj, generator=g, dtype=dtype, device=cpu) * js
+    return dq, noise, dq_eval
+
+
 def simulate(model, q: torch.Tensor, truth: torch.Tensor, *, joint_std, repeatability: float = 5e-5,
              repeats: int = 1, seed: int = 0, trials: int | None = None, context: dict | None = None) -> torch.Tensor:
     """Simulated measurements of the actual robot: ``T`` trials at the planned readings ``q``.
 
-    Each trial has its own generator (:func:`trial_generators`): joint-encoder errors
-    ``N(0, joint_std^2)`` and instrument noise ``N(0, (R / sqrt 3)^2)`` per axis, ``repeats``
+    Each trial has its own generator (:func:`trial_generators`, :func:`draw_trials`): joint-encoder
+    errors ``N(0, joint_std^2)`` and instrument noise ``N(0, (R / sqrt 3)^2)`` per axis, ``repeats``
     repeats averaged.
 
     Args:
@@ -137,14 +159,11 @@ def simulate(model, q: torch.Tensor, truth: torch.Tensor, *, joint_std, repeatab
     m = as_model(model)
     truth = truth if truth.ndim == 2 else truth[None].expand(trials or 1, -1)
     T, N, n = truth.shape[0], q.shape[0], q.shape[-1]
-    js = torch.as_tensor(joint_std, dtype=q.dtype, device=q.device).expand(n)
-    sigma = instrument_sigma(repeatability)
-    K = m.setup.n_markers
-    dq, noise = [], []
-    for g in trial_generators(seed, T, "simulate"):  # drawn on the CPU, one generator per trial
-        dq.append(torch.randn(repeats, N, n, generator=g, dtype=q.dtype, device=g.device).to(q.device) * js)
-        noise.append(torch.randn(repeats, N, K, 3, generator=g, dtype=q.dtype, device=g.device).to(q.device) * sigma)
-    return measure(m, q, truth, torch.stack(dq), torch.stack(noise), context)
+    js = torch.as_tensor(joint_std, dtype=q.dtype, device="cpu").expand(n)
+    dq, noise, _ = draw_trials(trial_generators(seed, T, "simulate"), N, joint_std=js,
+                               sigma=instrument_sigma(repeatability), repeats=repeats, points=m.setup.n_markers,
+                               dtype=q.dtype)
+    return measure(m, q, truth, dq.to(q.device), noise.to(q.device), context)
 
 
-__all__ += ["simulate", "trial_generators"]
+__all__ += ["simulate", "trial_generators", "draw_trials"]
