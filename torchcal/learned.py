@@ -312,7 +312,7 @@ def select(chain: Chain, setup, q: torch.Tensor, meas: torch.Tensor, *, physical
     # is a member of one batched training (torchcal.nets), trained on its fold's training rows only
     m, fit = fits[chosen]
     base = errs[chosen]
-    net_table, best = _net_candidates(chain, m, q, meas, fit.errors, W, nets, seed=seed, steps=steps,
+    net_table, best = _net_candidates(chain, m, q, meas, fit.errors, W, Tm, ntest, nets, seed=seed, steps=steps,
                                       restarts=restarts, base=base, bar=bar, race=race)
     if bar is not None:
         bar.close()
@@ -349,12 +349,12 @@ def _standardised(feats: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
     return torch.maximum(torch.minimum(X, hi), lo)
 
 
-def _net_candidates(chain, m, q, meas, errors, W, nets, *, seed, steps, restarts, race, base, bar):
+def _net_candidates(chain, m, q, meas, errors, W, Tm, ntest, nets, *, seed, steps, restarts, race, base, bar):
     """CV table of the learned candidates (module docstring): ``(rows, best row)``. One member per kind x
     hidden size x weight decay x fold x restart, all trained in one :func:`torchcal.nets.train_linearised`
     call per hidden size (module docstring of :mod:`torchcal.nets`: padding a narrow member to the widest
     would cost it the wide one's arithmetic); per fold and candidate the restart of lowest training loss
-    is kept."""
+    is kept. ``W``, ``Tm``: the folds' training and held-out masks ``(folds, N)``, ``ntest`` their sizes."""
     folds, N = W.shape
     if not nets["kinds"] or not nets["hidden"] or not nets["weight_decay"]:
         return [], None
@@ -366,8 +366,6 @@ def _net_candidates(chain, m, q, meas, errors, W, nets, *, seed, steps, restarts
     O = max(A.shape[-1] for _, A in lin.values())
     # training rows of each fold (the same count in every fold: the folds are equal-size test sets)
     train_rows = torch.stack([torch.nonzero(W[k] > 0)[:, 0] for k in range(folds)])  # (K, Nt)
-    Tm = (W == 0).to(q.dtype)
-    ntest = Tm.sum(-1)
     wds = tuple(float(v) for v in nets["weight_decay"])
     # the members of one size: every kind x weight decay x fold x start (the start varies fastest); the same
     # problems for every size, so their data are stacked and gathered once
@@ -392,7 +390,8 @@ def _net_candidates(chain, m, q, meas, errors, W, nets, *, seed, steps, restarts
         with torch.no_grad():
             res = r_all + (A_all @ trained.net(Xf)[..., None])[..., 0]
         e = (m.position_error(res) * Tm[fold]).sum(-1) / ntest[fold]  # (G,) held-out mean, mm
-        by = {(kind, wd, k): g for g, (kind, wd, k, _) in enumerate(members) if trained.survived[g]}
+        survived = trained.survived.tolist()
+        by = {(kind, wd, k): g for g, (kind, wd, k, _) in enumerate(members) if survived[g]}
         for kind in nets["kinds"]:
             for wd in wds:
                 ek = torch.stack([e[by[(kind, wd, k)]] for k in range(folds)])
@@ -536,17 +535,22 @@ class ResidualMLP:
 
 @dataclass(frozen=True)
 class TermIdentification:
-    """Outcome of :func:`identify_with_terms`: every parameter of the model ``x (B, n_params)`` SI
-    (geometric errors and term parameters), the fitted residual module (or None), the last LM's
-    :class:`~torchcal.solve.SolverResult` (and its whole :class:`~torchcal.identify.IdentificationResult`),
-    and the identified names."""
+    """Outcome of :func:`identify_with_terms`: the last LM's :class:`~torchcal.identify.IdentificationResult`
+    (``x`` and ``solver`` are its estimates and :class:`~torchcal.solve.SolverResult`), the fitted residual module
+    (or None) and the identified names."""
 
-    x: torch.Tensor
+    result: object
     residual: ResidualMLP | None
-    solver: object
     params: tuple[str, ...]
-    term_names: tuple[str, ...]
-    result: object = None  # the last LM's IdentificationResult (status, cond_scaled, ...)
+
+    @property
+    def x(self) -> torch.Tensor:
+        """Every parameter of the model, SI, ``(B, n_params)`` (geometric errors and term parameters)."""
+        return self.result.errors
+
+    @property
+    def solver(self):
+        return self.result.solver
 
     def predict(self, model, q: torch.Tensor, context: dict | None = None) -> torch.Tensor:
         """Calibrated point at readings ``q (N, n)`` (or ``(B, N, n)``), m, ``(B, N, 3)``; ``context`` the
@@ -605,5 +609,4 @@ def identify_with_terms(model, q: torch.Tensor, measured: torch.Tensor, params: 
         mlp = mlp.fit(qb, target, use_r, steps=mlp_steps, lr=mlp_lr, weight_decay=weight_decay)
         with torch.no_grad():
             offset = torch.where(use_r[:, None, None], mlp(qb), torch.zeros_like(measured))
-    return TermIdentification(x=res.errors, residual=mlp, solver=res.solver, params=names,
-                              term_names=model.term_names, result=res)
+    return TermIdentification(result=res, residual=mlp, params=names)
