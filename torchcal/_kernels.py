@@ -682,12 +682,13 @@ def twist_jacobian(chain: Chain, q, errors, batch, cols=None, with_joints: bool 
 
 
 # ---- the nominal walk of planning: frames before given elementaries, skipping exact zeros ----------------
+@functools.lru_cache(maxsize=64)
 def jacobian_layout(chain: Chain):
     """Per elementary whether it moves the frame (joints and non-zero fixed values), and the
-    elementary index of every joint."""
+    elementary index of every joint (each joint drives one elementary); cached per chain (by value)."""
     els = chain.elementaries
     moves = tuple(e.joint is not None or e.nominal != 0.0 for e in els)
-    index = {e.joint: k for k, e in reversed(list(enumerate(els))) if e.joint is not None}
+    index = {e.joint: k for k, e in enumerate(els) if e.joint is not None}
     return moves, index
 
 

@@ -346,7 +346,7 @@ def export_urdf(model, errors: torch.Tensor) -> CalibratedURDF:
         markers = None
         if kind == "markers":
             markers = model.marker_points(e_in)  # (K, 3): the calibrated marker points in the tip frame
-        terms = tuple(b.label for b in model.blocks if b.role == "term" and not b.exportable)
+        terms = tuple(t.label for t in model.terms if not t.exportable)
     else:
         chain = wrapped = model
         e, markers, terms, kind = e_in, None, (), "point"

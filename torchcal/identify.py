@@ -239,12 +239,11 @@ def _nonfinite_problems(fixed, q, measured, on_nonfinite) -> torch.Tensor:
     return bad
 
 
-def _data_functions(m, q, measured, fixed, bad, e0, col_list, ctx, jacobian, n_eq):
+def _data_functions(m, q, measured, fixed, bad, e0, col_list, cols, ctx, jacobian, n_eq):
     """``data_rows(x, sel)`` and ``data_jac(x, sel)``: the data rows (mm) of the problems ``sel`` at the identified
     values ``x`` (the other parameters at ``e0``), and with their Jacobian. Marked problems (``bad``) see finite
     readings and NaN data, so the batched model never meets a NaN."""
     B = q.shape[0]
-    cols = torch.tensor(col_list, dtype=torch.long, device=q.device)
     q_ = q.contiguous()  # an expanded (shared) q is slow to index in the model
     meas_ = _as_samples(m, measured) if fixed is None else fixed
     if bool(bad.any()):
@@ -401,7 +400,7 @@ def identify(
         raise ValueError(f"jacobian={jacobian!r} is a reference method for a bare chain; models use 'auto', "
                          "'twist' or 'autograd'")
     ctx = as_context(context, q, (B, N))
-    data_rows, data_jac = _data_functions(m, q, measured, fixed, bad, e0, col_list, ctx, jacobian, n_eq)
+    data_rows, data_jac = _data_functions(m, q, measured, fixed, bad, e0, col_list, cols, ctx, jacobian, n_eq)
 
     x0 = e0[:, cols].clone()
     # every problem starts at the same model on the same poses: one Jacobian at x0 serves them all

@@ -141,9 +141,6 @@ class CalibrationModel:
             out[t.acts_on].append((t, [self.names.index(n) for n in t.names]))
         return out
 
-    def _kind_idx(self, kind: str) -> list[int]:
-        return self._kind_indices[kind]
-
     @cached_property
     def _kind_indices(self) -> dict[str, list[int]]:
         """Per kind of term, the columns of its parameters in ``x`` (built once: read on every Jacobian)."""
@@ -236,7 +233,7 @@ class CalibrationModel:
         elementary terms change the values per sample (``q (B, N, n)``, ``x (B, P)``; ``E`` their
         :meth:`elementary_bases` when already computed)."""
         e = self.chain_errors(x)[:, None]
-        idx = self._kind_idx("elementaries")
+        idx = self._kind_indices["elementaries"]
         if not idx:
             return e
         E = self.elementary_bases(q, context) if E is None else E
@@ -252,7 +249,7 @@ class CalibrationModel:
         joint_terms = self._term_columns["joints"]
         if not joint_terms:
             return q
-        th = x[..., self._kind_idx("joints")]
+        th = x[..., self._kind_indices["joints"]]
         if th.shape[-1] and basis is None:
             basis = self.term_basis(q, context)
         qa = q + (basis @ th[:, None, :, None])[..., 0] if th.shape[-1] else q
@@ -370,7 +367,7 @@ class CalibrationModel:
         a marker coordinate, a joint term's ``J_q B`` or an elementary term's ``J_e E`` -- assembled."""
         B, N = q.shape[:2]
         frame_idx, frame_pos, marker_pos, marker_idx = self._layout
-        joint_idx, elem_idx = self._kind_idx("joints"), self._kind_idx("elementaries")
+        joint_idx, elem_idx = self._kind_indices["joints"], self._kind_indices["elementaries"]
         Bt = self.term_basis(q, context) if joint_idx else None  # (B, N, n, P_joint): once, for qa and J
         qa = self.actual_joints(q, x, context, Bt).detach()
         E = self.elementary_bases(q, context) if elem_idx else None  # (B, N, Pw, P_elem)

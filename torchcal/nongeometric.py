@@ -173,11 +173,11 @@ class GravityCompliance(ErrorTerm):
                       float(torch.linalg.cross(Rs[self._joint_el[j]][0, :, els[self._joint_el[j]].axis], g).norm()) > 1e-6]
         self.joints = tuple(joints)
         self.points = points
+        self._pairs = []
         if self.masses is not None:  # one known load per joint (``points`` does not apply)
-            self._pairs = []
+            self._weight = tuple(STANDARD_GRAVITY * v for v in self.gravity)  # m/s^2: the masses' weight
             self.names = tuple(f"k{j + 1}" if naming == "puma" else f"grav.{names[j]}" for j in self.joints)
             return
-        self._pairs = []
         for j in self.joints:
             later = [] if points == "tip" else [c for c in range(j + 1, chain.n_joints)]
             for c in later:
@@ -212,8 +212,7 @@ class GravityCompliance(ErrorTerm):
     def _basis(self, q: torch.Tensor) -> torch.Tensor:
         """:meth:`basis`, computed."""
         if self.masses is not None:
-            tau = gravity_torques(self.chain, q, self.masses, self.payload,
-                                  tuple(STANDARD_GRAVITY * v for v in self.gravity))
+            tau = gravity_torques(self.chain, q, self.masses, self.payload, self._weight)
             B = torch.zeros(q.shape + (len(self.joints),), dtype=q.dtype, device=q.device)
             for i, j in enumerate(self.joints):
                 B[..., j, i] = tau[..., j]
@@ -283,8 +282,7 @@ def JointCompliance(chain: Chain, joints: Sequence[int] = (1, 2, 4), masses: Seq
     tau_j(q)`` for ``joints`` (0-based; default 2, 3, 5), ``tau_j`` the gravity torque of :data:`PUMA560_MASSES`
     at the ends of the links and :data:`PUMA560_PAYLOAD` at the tool; parameters ``k<j+1>`` in rad/(N m) (the
     names of :data:`DEFAULT_NONGEOMETRIC`)."""
-    return GravityCompliance(chain, joints=joints, gravity=(0.0, 0.0, -1.0), masses=masses, payload=payload,
-                             naming="puma")
+    return GravityCompliance(chain, joints=joints, masses=masses, payload=payload, naming="puma")
 
 
 def GearHarmonics(chain: Chain, joints: Sequence[int] = (0, 1, 2), multiples: Sequence[int] = (1, 2)) -> JointHarmonics:
