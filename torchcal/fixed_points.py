@@ -190,18 +190,19 @@ class FixedPoints:
         the samples' ``sqrt(w_n) (p_n - m_k(n))`` (zero for padding), then the weighted distance errors."""
         return self._rows(p, self._group_mean(p))
 
-    def _rows(self, p: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-        root = self._weights(p.dtype).sqrt()[..., None]
-        return torch.cat([(self.centred(p, m) * root).flatten(1), self._distance_rows(m)], -1)
+    def _rows(self, p: torch.Tensor, m: torch.Tensor, root: torch.Tensor | None = None,
+              dist: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`rows` at the points' means ``m``; ``root`` (the samples' root weights ``(B, N, 1)``) and ``dist``
+        (the pairs' distances ``|m_i - m_j|`` ``(B, D)``) when the caller has them already."""
+        root = self._weights(p.dtype).sqrt()[..., None] if root is None else root
+        dist = self._pair_delta(m).norm(dim=-1) if dist is None else dist
+        distance_rows = self.pair_weight.to(m.dtype) * (dist - self.distance.to(m.dtype))
+        return torch.cat([(self.centred(p, m) * root).flatten(1), distance_rows], -1)
 
     def _pair_delta(self, m: torch.Tensor) -> torch.Tensor:
         idx = self.pairs.reshape(self.batch, -1)[..., None].expand(-1, -1, m.shape[-1])
         g = torch.gather(m, 1, idx).reshape(self.batch, -1, 2, m.shape[-1])
         return g[:, :, 0] - g[:, :, 1]
-
-    def _distance_rows(self, m: torch.Tensor) -> torch.Tensor:
-        delta = self._pair_delta(m)
-        return self.pair_weight.to(m.dtype) * (delta.norm(dim=-1) - self.distance.to(m.dtype))
 
     def rows_and_jacobian(self, p: torch.Tensor, J: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Rows ``(B, 3 N + D)`` and their Jacobian ``(B, 3 N + D, P)`` from the predicted points ``p (B, N, 3)``
@@ -213,10 +214,11 @@ class FixedPoints:
         root = self._weights(p.dtype).sqrt()[..., None]
         Jc = (Jf - self._at_samples(Jm)) * root
         delta = self._pair_delta(m)
-        u = delta / delta.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(p.dtype).tiny)
+        dist = delta.norm(dim=-1)
+        u = delta / dist[..., None].clamp_min(torch.finfo(p.dtype).tiny)
         Jdelta = self._pair_delta(Jm).reshape(B, -1, 3, P)
         Jd = self.pair_weight.to(p.dtype)[..., None] * (u[..., None] * Jdelta).sum(-2)
-        return self._rows(p, m), torch.cat([Jc.reshape(B, 3 * N, P), Jd], 1)
+        return self._rows(p, m, root, dist), torch.cat([Jc.reshape(B, 3 * N, P), Jd], 1)
 
     def gauge_free(self, p: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
         """The rows' Jacobian ``(B, 3 N + D, P)`` (of :meth:`rows_and_jacobian`) with the rotations of all

@@ -485,8 +485,7 @@ def data_reduction(model: CalibrationModel, q: torch.Tensor, measured, *, params
     x = model.zeros(q.dtype, q.device) if x is None else x.to(q.dtype)
     cols = model.param_index(names)
     if model.kind == "fixed_point":  # the points' Jacobian, then the fixed points' rows, gauge-free
-        p, Jp = model.points_model().residual_and_jacobian(q[None], x[None], q.new_zeros(1, q.shape[0], 1, 3), cols)
-        p, Jp = p.reshape(1, -1, 3), Jp.reshape(1, q.shape[0], 3, -1)
+        p, Jp = model.tool_points_and_jacobian(q[None], x[None], cols)
         J = measured.gauge_free(p, measured.rows_and_jacobian(p, Jp)[1])[0]
     else:
         _, J = model.residual_and_jacobian(q[None], x[None], measured[None], cols)

@@ -348,18 +348,24 @@ class CalibrationModel:
         ``method``: ``"twist"`` (:func:`torchcal._kernels.twist_jacobian`), ``"autograd"`` (reverse passes)
         or ``"auto"`` (twists for poses, reverse passes for points: the faster of the two); they agree
         to rounding."""
-        if method not in ("auto", "twist", "autograd"):
-            raise ValueError(f"method must be 'auto', 'twist' or 'autograd', got {method!r}")
-        method = kernels.jacobian_method(method, self.kind == "pose")
-        cols = list(range(self.n_params)) if cols is None else list(cols)
-        B, N = q.shape[:2]
         if self.kind == "fixed_point":  # the predicted points and their Jacobian, then the fixed points' rows
             fixed = _fixed(measured)
-            zeros = q.new_zeros(B, N, 1, 3)
-            p, J = self._point_rows_and_jacobian(q, x, zeros, cols, out_scale, context, method)
-            r, Jr = fixed.rows_and_jacobian(p.reshape(B, N, 3) / out_scale, J.reshape(B, N, 3, -1))
+            p, J = self.tool_points_and_jacobian(q, x, cols, out_scale, context, method)
+            r, Jr = fixed.rows_and_jacobian(p / out_scale, J)
             return out_scale * r, Jr
-        return self._point_rows_and_jacobian(q, x, measured, cols, out_scale, context, method)
+        cols = list(range(self.n_params)) if cols is None else list(cols)
+        return self._point_rows_and_jacobian(q, x, measured, cols, out_scale, context, _method(method, self.kind))
+
+    def tool_points_and_jacobian(self, q: torch.Tensor, x: torch.Tensor, cols: Sequence[int] | None = None,
+                                 out_scale: float = 1.0, context: dict | None = None, method: str = "auto"):
+        """The predicted tool points ``(B, N, 3)`` of point or fixed-point data (in the base frame for the latter)
+        and their Jacobian ``(B, N, 3, len(cols))`` w.r.t. ``x[:, cols]``, both times ``out_scale``: what the
+        fixed points' rows are made of (:meth:`residual_and_jacobian`, the data's reduction)."""
+        cols = list(range(self.n_params)) if cols is None else list(cols)
+        B, N = q.shape[:2]
+        p, J = self._point_rows_and_jacobian(q, x, q.new_zeros(B, N, 1, 3), cols, out_scale, context,
+                                             _method(method, self.kind))
+        return p.reshape(B, N, 3), J.reshape(B, N, 3, -1)
 
     def _point_rows_and_jacobian(self, q, x, measured, cols, out_scale, context, method):
         """Rows and Jacobian columns ``cols`` of instrument data (and of the points of fixed-point data): the
@@ -431,6 +437,13 @@ class CalibrationModel:
                 blocks.append(Je[..., elem_idx.index(c)])
         J = torch.stack(blocks, -1).reshape(B, -1, len(cols))
         return r, J
+
+
+def _method(method: str, kind: str) -> str:
+    """The Jacobian method of :meth:`CalibrationModel.residual_and_jacobian` (``"auto"`` resolved for ``kind``)."""
+    if method not in ("auto", "twist", "autograd"):
+        raise ValueError(f"method must be 'auto', 'twist' or 'autograd', got {method!r}")
+    return kernels.jacobian_method(method, kind == "pose")
 
 
 def _fixed(measured) -> FixedPoints:
