@@ -5,6 +5,22 @@ from torchcal.scenario import CampaignConfig
 MODELS = ("27", "pruned", "27-dpz3")
 
 
+def standard_error(values) -> float:
+    """Standard error of the mean of a pandas Series (inf with fewer than two values)."""
+    return float(values.std(ddof=1) / len(values) ** 0.5) if len(values) > 1 else float("inf")
+
+
+def paired_gain(frame, model, base, **where):
+    """``(gain mm, its standard error)``: the paired per-trial held-out gain (``after_mean``) of ``model`` over
+    ``base`` among the rows with the given column values."""
+    rows = frame[frame.metric == "after_mean"]
+    for k, v in where.items():
+        rows = rows[rows[k] == v]
+    diff = rows.pivot_table(index="trial", columns="model", values="value")
+    diff = diff[base] - diff[model]
+    return float(diff.mean()), standard_error(diff)
+
+
 def campaign(mode, **kw):
     kw.setdefault("models", ("27",))
     return CampaignConfig(trials=mode.n_trials, **kw)

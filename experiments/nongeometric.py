@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import main  # noqa: E402
+from _common import main, paired_gain  # noqa: E402
 
 from torchcal.campaign import NONGEOMETRIC_MODELS  # noqa: E402
 from torchcal.plotting import accuracy_figure  # noqa: E402
@@ -23,12 +23,9 @@ def conditions(mode):
 MODELS = NONGEOMETRIC_MODELS + ("hybrid",)
 
 
-def _pays(frame, model, n_points, base="geometry"):
-    """(gain mm, its standard error): the paired per-trial held-out gain of ``model`` over ``base``."""
-    d = frame[(frame.metric == "after_mean") & (frame.n_points == n_points)].pivot_table(
-        index="trial", columns="model", values="value")
-    diff = d[base] - d[model]
-    return float(diff.mean()), float(diff.std(ddof=1) / len(diff) ** 0.5) if len(diff) > 1 else float("inf")
+def _pays(frame, model, n_points):
+    """(gain mm, its standard error): the paired per-trial held-out gain of ``model`` over geometry alone."""
+    return paired_gain(frame, model, "geometry", n_points=n_points)
 
 
 def claims(frame):

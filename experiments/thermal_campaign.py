@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import main  # noqa: E402
+from _common import main, paired_gain, standard_error  # noqa: E402
 
 from torchcal.plotting import accuracy_figure  # noqa: E402
 from torchcal.reproduce import Claim, Experiment, ThermalCondition  # noqa: E402
@@ -25,23 +25,15 @@ def conditions(mode):
                              trials=mode.n_trials) for dt in DELTA_T]
 
 
-def _paired_gain(frame, dt):
-    """(gain mm, its standard error): the per-trial held-out gain of the thermal term at warm-up ``dt``."""
-    w = frame[(frame.metric == "after_mean") & (frame.delta_t_K == dt)].pivot_table(index="trial", columns="model",
-                                                                                  values="value")
-    diff = w["geometric"] - w["geometric+thermal"]
-    return float(diff.mean()), float(diff.std(ddof=1) / len(diff) ** 0.5) if len(diff) > 1 else float("inf")
-
-
 def claims(frame):
     top = max(DELTA_T)
     alpha = frame[(frame.metric == "thermal.alpha") & (frame.delta_t_K == top)].value
-    se = float(alpha.std(ddof=1) / len(alpha) ** 0.5) if len(alpha) > 1 else float("inf")
+    se = standard_error(alpha)
     acc = frame[frame.metric == "after_mean"].groupby(["delta_t_K", "model"]).value.mean()
     floor = frame[frame.metric == "floor_mean"].groupby("delta_t_K").value.mean()
     text = "; ".join(f"{dt:g} K: {acc[dt, 'geometric']:.3f} -> {acc[dt, 'geometric+thermal']:.3f} (floor "
                      f"{floor[dt]:.3f})" for dt in DELTA_T)
-    gain, gain_se = _paired_gain(frame, top)
+    gain, gain_se = paired_gain(frame, "geometric+thermal", "geometric", delta_t_K=top)
     return [
         Claim(f"the thermal term recovers the links' expansion coefficient ({top:g} K warm-up)",
               f"(beyond the paper) the simulated truth: alpha = {ALPHA:.3g} / K (aluminium)",

@@ -349,7 +349,7 @@ def reading_warnings(chain: Chain, q: torch.Tensor, data: Measurements) -> list[
                    f"({int(big.sum())} reading(s) like it): were degrees given as radians?")
     out_ = chain.outside_limits(q)  # only limits the robot file states
     if bool(out_.any()):
-        lim = torch.tensor(chain.joint_limits, dtype=q.dtype, device=q.device)
+        lim = chain.limits_tensor(q.dtype, q.device)
         i, j = (int(v) for v in out_.nonzero()[0])
         more = f" ({int(out_.sum()) - 1} more reading(s) outside the limits)" if int(out_.sum()) > 1 else ""
         f, unit = (180 / math.pi, "deg") if bool(revolute[j]) else (1e3, "mm")  # reports in deg and mm

@@ -48,6 +48,9 @@ from .simulate import (draw_trials, instrument_sigma, measure, noise_covariance,
 __all__ = ["CampaignResult", "run_campaign", "summarize", "campaign_plans", "RobotCampaignResult", "run_robot_campaign",
            "NONGEOMETRIC_MODELS", "run_nongeometric_campaign", "Identification", "ModelTrials", "run_model_campaign"]
 
+# the true robot's errors a generic campaign draws per trial, N(0, std): 0.5 mm and 0.05 deg
+DEFAULT_TRUE_ERROR_STD = {"length": 5e-4, "angle": math.radians(0.05)}
+
 METRICS = ("after_mean", "after_max", "after_rms", "before_mean", "before_max", "floor_mean", "floor_max")
 
 
@@ -367,7 +370,7 @@ def run_robot_campaign(chain, *, n_points=(32,), eval_points: int = 64, trials: 
     (:class:`~torchcal.plan.Box`, generic IK), the identifiable set as the model."""
     import pandas as pd
 
-    std = {"length": 5e-4, "angle": math.radians(0.05), **(true_error_std or {})}
+    std = {**DEFAULT_TRUE_ERROR_STD, **(true_error_std or {})}
     sc = Scenario(name=chain.name, raw={}, robot={"kind": "chain", "chain": chain}, true_error_std=std,
                   joint_noise_std=None if joint_noise_std is None else tuple(float(v) for v in joint_noise_std),
                   repeatability=repeatability,

@@ -85,10 +85,10 @@ class _PoseChecks:
             return
         import torch
 
-        lim = torch.rad2deg(torch.tensor(limits, dtype=torch.float64, device="cpu"))
         bad = self.chain.outside_limits(torch.deg2rad(q_deg))  # only limits the robot file states
         n = int(bad.sum())
         if n and self.first_outside is None:
+            lim = torch.rad2deg(self.chain.limits_tensor())
             i, j = (int(v) for v in bad.nonzero()[0])
             self.first_outside = (first_row + i, j, float(q_deg[i, j]), float(lim[j, 0]), float(lim[j, 1]))
         self.n_outside += n
@@ -1188,7 +1188,7 @@ def _design_joint_checks(chain, data, q, warnings: list) -> None:
         checks.report(warnings)
     bad = chain.outside_limits(q)
     if bool(bad.any()):
-        lim = torch.tensor(chain.joint_limits, dtype=torch.float64, device="cpu")
+        lim = chain.limits_tensor()
         i, j = (int(v) for v in bad.nonzero()[0])
         col, unit, f = spec[j]
         n = int(bad.sum())

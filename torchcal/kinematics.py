@@ -237,7 +237,7 @@ class Chain:
         all False for a chain without limits."""
         if self.joint_limits is None:
             return torch.zeros(q.shape, dtype=torch.bool, device=q.device)
-        lim = torch.tensor(self.joint_limits, dtype=q.dtype, device=q.device)
+        lim = self.limits_tensor(q.dtype, q.device)
         limited = torch.tensor(self.meta.get("limited", (True,) * self.n_joints), dtype=torch.bool, device=q.device)
         return ((q < lim[:, 0] - tol) | (q > lim[:, 1] + tol)) & limited
 

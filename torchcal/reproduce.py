@@ -41,7 +41,7 @@ import torch
 from . import __version__
 from .builders import dh_chain, load_robot
 from .calibrate import build_model, calibrate, register
-from .campaign import (Identification, campaign_plans, run_campaign, run_model_campaign, run_nongeometric_campaign,
+from .campaign import (DEFAULT_TRUE_ERROR_STD, Identification, campaign_plans, run_campaign, run_model_campaign, run_nongeometric_campaign,
                        run_robot_campaign)
 from .design import design_blocks, draw_candidates, position_rows, select_from_blocks
 from .disk_cache import platform_key
@@ -205,7 +205,8 @@ class ThermalCondition:
         chain = dh_chain([list(r) for r in self.dh_rows], tool=self.tool, name=self.labels.get("robot", "dh"))
         model = CalibrationModel(chain, MeasurementSetup("point"), (ThermalGrowth(chain, reference=self.t0),))
         g = torch.Generator().manual_seed(derive_seed(self.seed, "thermal truth"))
-        std = torch.where(torch.tensor(chain.param_is_rotation, device="cpu"), math.radians(0.05), 5e-4)
+        std = torch.where(torch.tensor(chain.param_is_rotation, device="cpu"), DEFAULT_TRUE_ERROR_STD["angle"],
+                          DEFAULT_TRUE_ERROR_STD["length"])
         geometry = torch.randn(chain.n_params, generator=g, dtype=torch.float64, device="cpu") * std
         x_true = model.vector({**dict(zip(chain.error_names, geometry.tolist())), "thermal.alpha": self.alpha})
         q = random_configurations(chain, self.n_points, torch.Generator().manual_seed(derive_seed(self.seed, "plan")))
@@ -586,7 +587,7 @@ def _file_stamp(spec: str) -> tuple:
     path = Path(spec.partition(":")[2])
     try:
         files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-        return tuple((str(f), os.stat(f).st_size, os.stat(f).st_mtime_ns) for f in files)
+        return tuple((str(f), st.st_size, st.st_mtime_ns) for f, st in ((f, os.stat(f)) for f in files))
     except OSError:
         return ()
 
@@ -807,8 +808,8 @@ def mean_value(frame, metric: str = "position_mean_mm", **where) -> float:
 
 
 def mean_of(frame, metric: str = "after_mean", **where) -> float:
-    """Mean of ``value`` (mm) over the rows with ``metric`` and the given column values."""
-    return float(_rows_where(frame, metric, where).value.mean())
+    """:func:`mean_value` with a campaign's default metric (``after_mean``, mm)."""
+    return mean_value(frame, metric, **where)
 
 
 def _stream(conditions, n_jobs, backend, scheduler):
