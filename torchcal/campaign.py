@@ -17,8 +17,8 @@ For a :class:`~torchcal.scenario.CampaignConfig` on a :class:`~torchcal.scenario
 Every campaign of this module runs on the same steps: one seed rule (:func:`torchcal.simulate.draw_trials`),
 one simulator (:func:`torchcal.simulate.measure`), one batched identification (:func:`_identify_trials`) and
 one scoring (:func:`_score`); :func:`run_model_campaign` exposes them for any model with error terms (the
-non-geometric study, the pose-design study and the thermal study are configurations of it). Results are long-format pandas
-DataFrames in one schema: the condition columns, then ``metric, value, unit``.
+non-geometric study, the pose-design study and the thermal study are configurations of it). Results are
+long-format pandas DataFrames in one schema: the condition columns, then ``metric, value, unit``.
 """
 
 from __future__ import annotations

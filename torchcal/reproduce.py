@@ -41,8 +41,8 @@ import torch
 from . import __version__
 from .builders import dh_chain, load_robot
 from .calibrate import build_model, calibrate, register
-from .campaign import (DEFAULT_TRUE_ERROR_STD, Identification, campaign_plans, run_campaign, run_model_campaign, run_nongeometric_campaign,
-                       run_robot_campaign)
+from .campaign import (DEFAULT_TRUE_ERROR_STD, Identification, campaign_plans, run_campaign, run_model_campaign,
+                       run_nongeometric_campaign, run_robot_campaign)
 from .design import design_blocks, draw_candidates, position_rows, select_from_blocks
 from .disk_cache import platform_key
 from .errors import check_choice
